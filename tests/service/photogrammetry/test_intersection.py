@@ -1,0 +1,146 @@
+"""Forward intersection: noise-free truth, OpenCV's triangulatePoints, honest statistics."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from service.photogrammetry.collinearity import project
+from service.photogrammetry.errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
+from service.photogrammetry.intersection import intersect
+from service.photogrammetry.rotation import cam_from_world_from_rotation, rotation_matrix
+
+F = 152.0
+
+
+def _block(rng: np.random.Generator, n: int, images: int = 3):  # type: ignore[no-untyped-def]
+    C = np.column_stack([np.arange(images) * 400.0, np.zeros(images), np.full(images, 1000.0)])
+    R = rotation_matrix(
+        rng.normal(0, 0.02, images), rng.normal(0, 0.02, images), rng.normal(0, 0.02, images)
+    )
+    X = rng.uniform([-100, -300, -50], [(images - 1) * 400 + 100, 300, 50], (n, 3))
+    pi = np.repeat(np.arange(n), images)
+    ii = np.tile(np.arange(images), n)
+    xy = project(object_xyz=X[pi], position=C[ii], rotation=R[ii], focal_mm=F)
+    return C, R, X, pi, ii, xy
+
+
+def test_noise_free_is_exact() -> None:
+    rng = np.random.default_rng(1)
+    C, R, X, pi, ii, xy = _block(rng, 500)
+    res = intersect(image_mm=xy, point_index=pi, image_index=ii, position=C, rotation=R, focal_mm=F)
+    assert_allclose(res.points, X, atol=1e-8)
+    assert res.sigma0_pooled < 1e-9
+    assert np.all(res.dof == 3)
+
+
+def test_against_opencv_two_views() -> None:
+    rng = np.random.default_rng(2)
+    C, R, X, pi, ii, xy = _block(rng, 200, images=2)
+    xy = xy + rng.normal(0, 0.004, xy.shape)
+    res = intersect(image_mm=xy, point_index=pi, image_index=ii, position=C, rotation=R, focal_mm=F)
+    Ps = []
+    for k in range(2):
+        R_cw = cam_from_world_from_rotation(R[k])
+        Ps.append(np.column_stack([R_cw, -R_cw @ C[k]]))
+    # Normalised camera coordinates, OpenCV's y down: (x'/f, -y'/f).
+    uv = [np.column_stack([xy[ii == k, 0] / F, -xy[ii == k, 1] / F]).T for k in range(2)]
+    Xh = cv2.triangulatePoints(Ps[0], Ps[1], uv[0], uv[1])
+    Xcv = (Xh[:3] / Xh[3]).T
+    # The DLT minimises an algebraic error, we the image residuals: they agree to a fraction of
+    # the point's precision (a few cm here), and exactly on noise-free data (above).
+    sig = np.sqrt(res.covariance.diagonal(axis1=1, axis2=2))
+    assert np.all(np.abs(res.points - Xcv) < 0.2 * sig + 1e-6)
+
+
+def test_statistics_are_honest() -> None:
+    """sigma0 recovers the noise and the covariance predicts the Monte-Carlo spread."""
+    rng = np.random.default_rng(3)
+    C, R, X, pi, ii, xy = _block(rng, 20)
+    sigma = 0.005
+    trials = 200
+    errors = np.empty((trials, 20, 3))
+    s0 = np.empty(trials)
+    for t in range(trials):
+        res = intersect(
+            image_mm=xy + rng.normal(0, sigma, xy.shape),
+            point_index=pi,
+            image_index=ii,
+            position=C,
+            rotation=R,
+            focal_mm=F,
+            weights=np.full(len(pi), 1 / sigma**2),
+        )
+        errors[t] = res.points - X
+        s0[t] = res.sigma0_pooled
+    assert abs(s0.mean() - 1.0) < 0.10
+    predicted = np.sqrt(res.cofactor.diagonal(axis1=1, axis2=2))  # a priori, sigma known
+    observed = errors.std(axis=0)
+    ratio = observed / predicted
+    assert abs(np.median(ratio) - 1) < 0.15
+    assert np.all(np.abs(ratio.mean(axis=0) - 1) < 0.15)
+
+
+def test_errors_name_the_point() -> None:
+    rng = np.random.default_rng(4)
+    C, R, X, pi, ii, xy = _block(rng, 5)
+    keep = ~((pi == 3) & (ii > 0))  # point 3 only in image 0
+    with pytest.raises(TooFewPoints, match="point 3"):
+        intersect(
+            image_mm=xy[keep],
+            point_index=pi[keep],
+            image_index=ii[keep],
+            position=C,
+            rotation=R,
+            focal_mm=F,
+        )
+    # Two observations of point 2 in the same image are not an intersection (PITFALLS.md).
+    sel = ~((pi == 2) & (ii == 2))
+    ii2 = ii[sel].copy()
+    ii2[(pi[sel] == 2)] = 0
+    with pytest.raises(TooFewPoints, match="point 2"):
+        intersect(
+            image_mm=xy[sel],
+            point_index=pi[sel],
+            image_index=ii2,
+            position=C,
+            rotation=R,
+            focal_mm=F,
+        )
+    with pytest.raises(ShapeMismatch, match="point_index"):
+        intersect(
+            image_mm=xy, point_index=pi[:-1], image_index=ii, position=C, rotation=R, focal_mm=F
+        )
+
+
+def test_parallel_rays_are_degenerate() -> None:
+    C = np.array([[0.0, 0, 1000], [0.0, 0, 900]])  # one above the other, on the ray
+    R = np.stack([np.eye(3), np.eye(3)])
+    xy = np.array([[0.0, 0.0], [0.0, 0.0]])
+    with pytest.raises(DegenerateConfiguration, match="point 0"):
+        intersect(
+            image_mm=xy,
+            point_index=np.array([0, 0]),
+            image_index=np.array([0, 1]),
+            position=C,
+            rotation=R,
+            focal_mm=F,
+        )
+
+
+def test_point_behind_an_image_is_named() -> None:
+    C = np.array([[0.0, 0, 1000], [400.0, 0, 1000]])
+    R = np.stack([np.eye(3), np.eye(3)])
+    X = np.array([200.0, 0, 1500])  # above both cameras: rays meet behind them
+    xy = project(object_xyz=np.stack([X, X]), position=C, rotation=R, focal_mm=F, allow_behind=True)
+    with pytest.raises(DegenerateConfiguration, match="point 0: lies behind"):
+        intersect(
+            image_mm=xy,
+            point_index=np.array([0, 0]),
+            image_index=np.array([0, 1]),
+            position=C,
+            rotation=R,
+            focal_mm=F,
+        )

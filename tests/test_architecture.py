@@ -1,0 +1,30 @@
+"""The dependency rules of DESIGN.md, checked mechanically by import-linter."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_import_contracts_hold() -> None:
+    exe = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
+    assert exe, "import-linter is not installed in this environment"
+    proc = subprocess.run([exe], cwd=ROOT, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "Contracts: 4 kept, 0 broken" in proc.stdout, proc.stdout
+
+
+def test_photogrammetry_imports_no_heavy_packages() -> None:
+    """Importing the core must not pull in pycolmap, pyproj, cv2, web or database packages."""
+    code = (
+        "import sys, importlib, pkgutil, service.photogrammetry as p\n"
+        "for m in pkgutil.iter_modules(p.__path__): importlib.import_module(p.__name__+'.'+m.name)\n"
+        "bad = [n for n in ('pycolmap','pyproj','cv2','fastapi','sqlalchemy') if n in sys.modules]\n"
+        "print(bad); raise SystemExit(1 if bad else 0)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
