@@ -1,0 +1,756 @@
+"""The project CRS and the adjustment frame (CONVENTIONS.md, "Coordinate systems").
+
+Object coordinates come in the project's CRS: a horizontal CRS (projected, e.g. S-JTSK /
+Krovak East North EPSG:5514 or ETRS89 / UTM 33N EPSG:25833, or geographic, e.g. EPSG:4326)
+plus a vertical CRS (e.g. Baltic 1957 height "Bpv" EPSG:8357, EGM96 height EPSG:5773) or
+``"ellipsoidal"`` for ellipsoidal heights. A projected CRS is not Cartesian (its scale varies,
+the Earth curves below it), so all orientation and adjustment runs in the *adjustment frame*:
+
+    project CRS (E, N, H)  --pyproj-->  geocentric (ECEF) of the horizontal CRS's datum
+                           --rotation-->  east-north-up, tangent to the ellipsoid at the centre
+
+The first step is one PROJ coordinate operation, chosen explicitly (never a silent fallback):
+
+- A vertical datum needs its geoid grid (Bpv the CR-2005 grid ``cz_cuzk_CR-2005.tif``, EGM96
+  ``us_nga_egm96_15.tif``); the pyproj wheel ships neither. Without the grid PROJ would use a
+  "ballpark" step that copies H into h. :meth:`ProjectCRS.create` refuses that with
+  :class:`VerticalGridMissing` unless ``allow_ballpark_vertical=True``, in which case the
+  ballpark step is used and :attr:`ProjectCRS.notes` says so (for every report).
+- Grids are looked up in PROJ's data folders and, per project, in ``proj_data_dir``: a grid
+  found there is referenced by its absolute path in the operation's pipeline, so no global
+  PROJ setting changes (``pyproj.datadir`` stays as it is).
+
+Coordinates are arrays ``(n, 3)`` of columns (E, N, H): easting, northing, height in metres for
+a projected CRS; longitude, latitude in degrees and height in metres for a geographic one,
+whatever the CRS's own axis order.
+
+Errors: :class:`CRSError` (a ``ValueError``) for unusable CRS definitions and for points PROJ
+cannot transform; :class:`VerticalGridMissing` (a :class:`CRSError`) for the ballpark refusal.
+Bad coordinate arrays raise the errors of :mod:`service.photogrammetry.errors` (NaN:
+``NonFiniteInput``; wrong shape: ``ShapeMismatch``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from pyproj import CRS, Transformer
+from pyproj.crs import CompoundCRS
+from pyproj.enums import TransformDirection
+from pyproj.exceptions import CRSError as _PyprojCRSError
+from pyproj.exceptions import ProjError
+from pyproj.transformer import AreaOfInterest, TransformerGroup
+
+from service.photogrammetry._validate import FloatArray, as_points, readonly
+
+__all__ = [
+    "ELLIPSOIDAL",
+    "CRSError",
+    "LocalFrame",
+    "ProjectCRS",
+    "VerticalGridMissing",
+    "enu_rotation",
+]
+
+#: The ``vertical`` value for ellipsoidal heights of the horizontal CRS's datum.
+ELLIPSOIDAL = "ellipsoidal"
+
+#: Half-width (degrees) of the area of interest around a block centre used to choose the
+#: PROJ operation (about 50 km).
+_AOI_HALF_WIDTH_DEG = 0.5
+
+#: Round-trip tolerance of every transform: 1 mm (CONVENTIONS.md), 1e-8 deg for lon/lat.
+_ROUND_TRIP_TOL_M = 1e-3
+_ROUND_TRIP_TOL_DEG = 1e-8
+
+#: Step (degrees, about 10 m) of the central differences of the projection's Jacobian.
+_JACOBIAN_STEP_DEG = 1e-4
+
+
+class CRSError(ValueError):
+    """The project CRS is unusable, or PROJ cannot transform a point."""
+
+
+class VerticalGridMissing(CRSError):
+    """The vertical datum's geoid grid is missing and the ballpark step was not allowed."""
+
+
+# --------------------------------------------------------------------------------------------
+# rotation (closed form)
+
+
+def enu_rotation(*, latitude: ArrayLike, longitude: ArrayLike) -> FloatArray:
+    """Rotation from geocentric (ECEF) axes to the local east-north-up axes.
+
+    ``enu = R (X - X0)`` with, for geodetic latitude phi and longitude lambda (radians)::
+
+        R = [[-sin lam,          cos lam,         0      ],
+             [-sin phi cos lam, -sin phi sin lam, cos phi],
+             [ cos phi cos lam,  cos phi sin lam, sin phi]]
+
+    Parameters
+    ----------
+    latitude, longitude
+        Geodetic latitude and longitude in radians, scalars or arrays of one shape ``S``.
+
+    Returns
+    -------
+    ndarray, shape ``S + (3, 3)``
+
+    Notes
+    -----
+    IOGP Guidance Note 7-2 (EPSG), method 9837 "Geocentric/topocentric conversions";
+    Hofmann-Wellenhof, Lichtenegger, Wasle: "GNSS", Springer 2008, section 10.2.2
+    (there written as ``R1(90 deg - phi) R3(90 deg + lambda)``).
+    """
+    lat, lon = np.broadcast_arrays(
+        np.asarray(latitude, dtype=np.float64), np.asarray(longitude, dtype=np.float64)
+    )
+    sp, cp = np.sin(lat), np.cos(lat)
+    sl, cl = np.sin(lon), np.cos(lon)
+    R = np.empty(lat.shape + (3, 3))
+    R[..., 0, 0] = -sl
+    R[..., 0, 1] = cl
+    R[..., 0, 2] = 0.0
+    R[..., 1, 0] = -sp * cl
+    R[..., 1, 1] = -sp * sl
+    R[..., 1, 2] = cp
+    R[..., 2, 0] = cp * cl
+    R[..., 2, 1] = cp * sl
+    R[..., 2, 2] = sp
+    return R
+
+
+# --------------------------------------------------------------------------------------------
+# CRS parsing and validation
+
+
+def _parse(name: str, value: object) -> CRS:
+    if not isinstance(value, str) or not value.strip():
+        raise CRSError(f"{name}: expected a CRS string such as 'EPSG:5514', got {value!r}")
+    try:
+        return CRS.from_user_input(value)
+    except _PyprojCRSError:
+        raise CRSError(f"{name}: unknown CRS {value!r}") from None
+
+
+def _axis_directions(crs: CRS) -> list[str]:
+    return [a.direction.lower() for a in crs.axis_info]
+
+
+def _check_horizontal(value: str, crs: CRS, *, ellipsoidal: bool) -> None:
+    name = "crs.horizontal"
+    label = f"{value!r} ({crs.name})"
+    if crs.is_compound:
+        raise CRSError(
+            f"{name}: {label} is a compound CRS; give its horizontal part as crs.horizontal "
+            "and its vertical part as crs.vertical"
+        )
+    if crs.is_vertical:
+        raise CRSError(f"{name}: {label} is a vertical CRS; give it as crs.vertical")
+    if crs.is_geocentric:
+        raise CRSError(f"{name}: {label} is geocentric; a projected or geographic CRS is needed")
+    if not (crs.is_projected or crs.is_geographic) or crs.geodetic_crs is None:
+        raise CRSError(
+            f"{name}: {label} is a {crs.type_name}; a projected or geographic CRS is needed"
+        )
+    axes = crs.axis_info
+    if len(axes) == 3:
+        if not ellipsoidal:
+            raise CRSError(
+                f"{name}: {label} is 3D (ellipsoidal heights); set crs.vertical to "
+                f"{ELLIPSOIDAL!r} or give the 2D CRS"
+            )
+        if axes[2].direction.lower() != "up" or axes[2].unit_name not in ("metre", "meter"):
+            raise CRSError(f"{name}: {label}: the third axis must be a height up in metres")
+    elif len(axes) != 2:
+        raise CRSError(f"{name}: {label} has {len(axes)} axes; 2 (or 3, ellipsoidal) expected")
+    if sorted(_axis_directions(crs)[:2]) != ["east", "north"]:
+        raise CRSError(
+            f"{name}: {label} has axes {_axis_directions(crs)[:2]}; east and north axes are "
+            "needed (for S-JTSK use EPSG:5514 Krovak East North)"
+        )
+    unit = "degree" if crs.is_geographic else "metre"
+    units = {a.unit_name for a in axes[:2]}
+    if units != {unit} and not (unit == "metre" and units == {"meter"}):
+        raise CRSError(f"{name}: {label} is in {sorted(units)}; {unit} is needed")
+
+
+def _check_vertical(value: str, crs: CRS) -> None:
+    name = "crs.vertical"
+    label = f"{value!r} ({crs.name})"
+    if not crs.is_vertical or crs.is_compound:
+        raise CRSError(
+            f"{name}: {label} is a {crs.type_name}, not a vertical CRS "
+            f"(use {ELLIPSOIDAL!r} for ellipsoidal heights)"
+        )
+    axis = crs.axis_info[0]
+    if axis.direction.lower() != "up" or axis.unit_name not in ("metre", "meter"):
+        raise CRSError(
+            f"{name}: {label} is a {axis.direction} axis in {axis.unit_name}; "
+            "heights up in metres are needed"
+        )
+
+
+def _geocentric_of(crs: CRS) -> CRS:
+    """The geocentric CRS (X, Y, Z in metres) of the datum (or datum ensemble) of ``crs``."""
+    geodetic = crs.geodetic_crs
+    assert geodetic is not None  # checked by _check_horizontal
+    src = geodetic.to_json_dict()
+    out: dict[str, Any] = {"type": "GeodeticCRS", "name": f"{src['name']} (geocentric)"}
+    for key in ("datum", "datum_ensemble"):
+        if key in src:
+            out[key] = src[key]
+    out["coordinate_system"] = {
+        "subtype": "Cartesian",
+        "axis": [
+            {
+                "name": f"Geocentric {c}",
+                "abbreviation": c,
+                "direction": f"geocentric{c}",
+                "unit": "metre",
+            }
+            for c in ("X", "Y", "Z")
+        ],
+    }
+    return CRS.from_json_dict(out)
+
+
+# --------------------------------------------------------------------------------------------
+# choosing the PROJ operation
+
+
+@dataclass(frozen=True)
+class _Operation:
+    transformer: Transformer
+    name: str
+    ballpark: bool
+    notes: tuple[str, ...]
+
+
+def _grid_label(grid: Any) -> str:
+    url = f" <{grid.url}>" if getattr(grid, "url", "") else ""
+    return f"{grid.short_name}{url}"
+
+
+def _with_local_grids(definition: str, folder: Path) -> str | None:
+    """``definition`` with every grid name that exists in ``folder`` replaced by its path.
+
+    Returns None unless every grid of the pipeline (other than optional ``@`` grids) is found.
+    """
+    complete = True
+
+    def replace(match: re.Match[str]) -> str:
+        nonlocal complete
+        tokens = []
+        for token in match.group(1).split(","):
+            optional = token.startswith("@")
+            path = folder / token.lstrip("@")
+            if path.is_file():
+                token = ("@" if optional else "") + str(path)
+            elif not optional:
+                complete = False
+            tokens.append(token)
+        joined = ",".join(tokens)
+        return f'+grids="{joined}"' if " " in joined else f"+grids={joined}"
+
+    rewritten = re.sub(r"\+grids=(\S+)", replace, definition)
+    return rewritten if complete else None
+
+
+def _choose_operation(pcrs: ProjectCRS, aoi: AreaOfInterest | None) -> _Operation:
+    """The PROJ operation project CRS -> geocentric, with the ballpark policy applied.
+
+    PROJ ranks the operations (by area of use, then accuracy) and pyproj splits them into
+    instantiable ones and ones with missing grids. Used, in this order: PROJ's best operation
+    if its missing grids are all in ``proj_data_dir``; else the first instantiable operation
+    that is not a ballpark step (with a note if PROJ knows a better one); else the first
+    operation whose grids are in ``proj_data_dir``; else the ballpark step, refused unless
+    ``allow_ballpark_vertical``.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Best transformation is not available", UserWarning)
+        group = TransformerGroup(
+            pcrs.source_crs, pcrs.geocentric_crs, always_xy=False, area_of_interest=aoi
+        )
+    local: list[tuple[int, _Operation]] = []  # (rank among the unavailable, operation)
+    if pcrs.proj_data_dir is not None:
+        folder = Path(pcrs.proj_data_dir)
+        for rank, op in enumerate(group.unavailable_operations):
+            definition = _with_local_grids(op.to_proj4(), folder)
+            if "ballpark" in op.name.lower() or definition is None:
+                continue
+            try:
+                transformer = Transformer.from_pipeline(definition)
+            except ProjError as exc:
+                raise CRSError(
+                    f"crs.proj_data_dir: PROJ cannot use the grid(s) of {op.name!r} found in "
+                    f"{folder}: {exc}"
+                ) from None
+            local.append((rank, _Operation(transformer, op.name, False, ())))
+    candidates = [
+        _Operation(t, t.description, "ballpark" in t.description.lower(), ())
+        for t in group.transformers
+    ]
+    missing = list(
+        dict.fromkeys(
+            _grid_label(g)
+            for op in group.unavailable_operations
+            for g in op.grids
+            if not g.available
+        )
+    )
+    where = (
+        f"PROJ's data folders or crs.proj_data_dir ({pcrs.proj_data_dir})"
+        if pcrs.proj_data_dir is not None
+        else "PROJ's data folders (no crs.proj_data_dir given)"
+    )
+    if local and local[0][0] == 0 and not group.best_available:
+        return local[0][1]
+    exact = [c for c in candidates if not c.ballpark]
+    if exact:
+        if group.best_available or not missing:
+            return exact[0]
+        note = (
+            f"{pcrs.label}: operation {exact[0].name!r} used; a more accurate one needs "
+            f"grid(s) {', '.join(missing)}, not found in {where}"
+        )
+        return replace(exact[0], notes=(note,))
+    if local:
+        return local[0][1]
+    if not candidates:
+        raise CRSError(f"{pcrs.label}: PROJ knows no operation to geocentric coordinates")
+    chosen = candidates[0]
+    datum = pcrs.geocentric_crs.datum
+    ellipsoid = pcrs.geocentric_crs.ellipsoid
+    datum_name = datum.name if datum is not None else "its datum"
+    ellipsoid_name = ellipsoid.name if ellipsoid is not None else "its"
+    grids = (
+        f"its geoid grid; PROJ's operations for it need {', '.join(missing)}, none found in {where}"
+        if missing
+        else f"a geoid grid, and PROJ knows none relating it to {datum_name}"
+    )
+    if not pcrs.allow_ballpark_vertical:
+        raise VerticalGridMissing(
+            f"crs.vertical: {pcrs.vertical} ({pcrs.vertical_name}) needs {grids}. Without it "
+            "PROJ would use a ballpark step (H copied into h), tens of metres off on a global "
+            "ellipsoid. Install the grid (PROJ data folder or crs.proj_data_dir), or set "
+            "allow_ballpark_vertical=True to run with ellipsoidal heights and a warning."
+        )
+    note = (
+        f"vertical datum {pcrs.vertical} ({pcrs.vertical_name}) without its geoid grid: "
+        f"ballpark step, heights are used as ellipsoidal heights above the {ellipsoid_name} "
+        f"ellipsoid of {datum_name}, off by the geoid height there (unknown without the grid; "
+        "tens of metres on a global ellipsoid, up to about 100 m)"
+    )
+    return _Operation(chosen.transformer, chosen.name, True, (note,))
+
+
+# --------------------------------------------------------------------------------------------
+# public values
+
+
+@dataclass(frozen=True)
+class ProjectCRS:
+    """A validated project CRS: horizontal + vertical (or ellipsoidal heights).
+
+    Build it with :meth:`create`. ``notes`` holds texts for every report (the ballpark
+    warning); ``ballpark_vertical`` is True when heights go through a ballpark step.
+    """
+
+    horizontal: str
+    vertical: str
+    allow_ballpark_vertical: bool
+    proj_data_dir: str | None
+    ballpark_vertical: bool
+    notes: tuple[str, ...]
+    horizontal_crs: CRS = field(repr=False, compare=False)
+    source_crs: CRS = field(repr=False, compare=False)
+    geocentric_crs: CRS = field(repr=False, compare=False)
+    vertical_name: str = field(repr=False, compare=False)
+
+    @classmethod
+    def create(
+        cls,
+        *,
+        horizontal: str,
+        vertical: str,
+        allow_ballpark_vertical: bool = False,
+        proj_data_dir: str | os.PathLike[str] | None = None,
+    ) -> ProjectCRS:
+        """Validate and build a project CRS.
+
+        Parameters
+        ----------
+        horizontal
+            A 2D projected or geographic CRS with east and north axes ("EPSG:5514",
+            "EPSG:25833", "EPSG:4326"); a 3D geographic/projected CRS ("EPSG:4979") only
+            with ``vertical="ellipsoidal"``.
+        vertical
+            A vertical CRS ("EPSG:8357" Bpv, "EPSG:5773" EGM96), or ``"ellipsoidal"``.
+        allow_ballpark_vertical
+            Run with PROJ's ballpark vertical step when the geoid grid is missing (heights
+            then are ellipsoidal heights); the note in :attr:`notes` says so.
+        proj_data_dir
+            A folder with PROJ grids (e.g. ``cz_cuzk_CR-2005.tif`` from the PROJ-data distribution),
+            searched besides PROJ's own data folders, for this project only.
+
+        Raises
+        ------
+        CRSError
+            Unknown CRS, wrong kind of CRS, axes other than east/north, units other than
+            metre/degree, or no such folder; the message names the field.
+        VerticalGridMissing
+            The vertical datum's grid is missing and ``allow_ballpark_vertical`` is False.
+        """
+        ellipsoidal = vertical == ELLIPSOIDAL
+        h_crs = _parse("crs.horizontal", horizontal)
+        _check_horizontal(horizontal, h_crs, ellipsoidal=ellipsoidal)
+        if ellipsoidal:
+            source = h_crs if len(h_crs.axis_info) == 3 else h_crs.to_3d()
+            vertical_name = "ellipsoidal heights"
+        else:
+            v_crs = _parse("crs.vertical", vertical)
+            _check_vertical(vertical, v_crs)
+            source = CompoundCRS(name=f"{h_crs.name} + {v_crs.name}", components=[h_crs, v_crs])
+            vertical_name = v_crs.name
+        folder: str | None = None
+        if proj_data_dir is not None:
+            path = Path(proj_data_dir)
+            if not path.is_dir():
+                raise CRSError(f"crs.proj_data_dir: not a folder: {str(path)!r}")
+            folder = str(path.resolve())
+        draft = cls(
+            horizontal=horizontal,
+            vertical=vertical,
+            allow_ballpark_vertical=bool(allow_ballpark_vertical),
+            proj_data_dir=folder,
+            ballpark_vertical=False,
+            notes=(),
+            horizontal_crs=h_crs,
+            source_crs=source,
+            geocentric_crs=_geocentric_of(h_crs),
+            vertical_name=vertical_name,
+        )
+        op = _choose_operation(draft, None)
+        return replace(draft, ballpark_vertical=op.ballpark, notes=op.notes)
+
+    @property
+    def label(self) -> str:
+        """``"EPSG:5514 + EPSG:8357"`` (or ``"... + ellipsoidal"``), for messages."""
+        return f"{self.horizontal} + {self.vertical}"
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """The adjustment frame: Cartesian east-north-up, tangent to the ellipsoid at the centre.
+
+    ``enu = R0 (X - X0)``: ``X`` geocentric (ECEF) coordinates of the horizontal CRS's datum,
+    ``X0 = origin_ecef`` the block centre, ``R0 = rotation`` from :func:`enu_rotation` at the
+    centre's geodetic latitude and longitude (converted from its E, N on the same datum). The
+    x axis points east, y north and z along the ellipsoid normal (up) at the centre. Build it
+    with :meth:`create`.
+
+    Attributes
+    ----------
+    crs
+        The project CRS.
+    centre
+        The block centre in the project CRS, (E, N, H).
+    origin_ecef
+        ``X0``, metres.
+    latitude, longitude
+        Geodetic latitude and longitude of the centre, radians.
+    rotation
+        ``R0`` (3, 3), geocentric axes -> adjustment frame axes.
+    operation
+        Name of the PROJ operation project CRS -> geocentric.
+    ballpark_vertical, notes
+        As :class:`ProjectCRS`, for the operation chosen at the centre.
+    """
+
+    crs: ProjectCRS
+    centre: FloatArray
+    origin_ecef: FloatArray
+    latitude: float
+    longitude: float
+    rotation: FloatArray
+    operation: str
+    ballpark_vertical: bool
+    notes: tuple[str, ...]
+    _to_geocentric: Transformer = field(repr=False, compare=False)
+    _to_geographic: Transformer = field(repr=False, compare=False)
+    _axis_order: tuple[int, int, int] = field(repr=False, compare=False)
+    _tolerance: FloatArray = field(repr=False, compare=False)
+
+    @classmethod
+    def create(cls, *, crs: ProjectCRS, centre: ArrayLike) -> LocalFrame:
+        """The adjustment frame at ``centre`` (E, N, H in the project CRS).
+
+        The PROJ operation is chosen for an area of about 50 km around the centre and used for
+        every point afterwards (one operation: PROJ never switches operations inside a block).
+
+        Raises
+        ------
+        NonFiniteInput, ShapeMismatch
+            ``centre`` is not three finite numbers.
+        CRSError, VerticalGridMissing
+            The centre cannot be transformed; the vertical grid is missing there.
+        """
+        c = as_points("centre", centre, 3)
+        if c.shape[0] != 1:
+            raise CRSError(f"centre: one point (E, N, H) expected, got {c.shape[0]}")
+        to_geographic = _horizontal_to_geographic(crs.horizontal_crs)
+        lon_deg, lat_deg = _geographic(to_geographic, c, "centre")
+        half = _AOI_HALF_WIDTH_DEG
+        aoi = AreaOfInterest(
+            max(-180.0, float(lon_deg[0]) - half),
+            max(-90.0, float(lat_deg[0]) - half),
+            min(180.0, float(lon_deg[0]) + half),
+            min(90.0, float(lat_deg[0]) + half),
+        )
+        op = _choose_operation(crs, aoi)
+        order = _axis_order(crs.source_crs)
+        deg = crs.horizontal_crs.is_geographic
+        tol = _ROUND_TRIP_TOL_DEG if deg else _ROUND_TRIP_TOL_M
+        tolerance = np.array([tol, tol, _ROUND_TRIP_TOL_M])
+        origin = _transform(op.transformer, c, order, True, "centre", tolerance)[0]
+        lat, lon = math.radians(float(lat_deg[0])), math.radians(float(lon_deg[0]))
+        return cls(
+            crs=crs,
+            centre=readonly(c[0]),
+            origin_ecef=readonly(origin),
+            latitude=lat,
+            longitude=lon,
+            rotation=readonly(enu_rotation(latitude=lat, longitude=lon)),
+            operation=op.name,
+            ballpark_vertical=op.ballpark,
+            notes=op.notes,
+            _to_geocentric=op.transformer,
+            _to_geographic=to_geographic,
+            _axis_order=order,
+            _tolerance=readonly(tolerance),
+        )
+
+    def to_local(self, *, xyz: ArrayLike) -> FloatArray:
+        """Project CRS (E, N, H) ``(n, 3)`` -> adjustment frame (x east, y north, z up).
+
+        Raises
+        ------
+        NonFiniteInput, ShapeMismatch
+            ``xyz`` has NaN/inf or is not ``(n, 3)``.
+        CRSError
+            PROJ cannot transform a point (named by index).
+        """
+        pts = as_points("xyz", xyz, 3)
+        ecef = _transform(self._to_geocentric, pts, self._axis_order, True, "xyz", self._tolerance)
+        return (ecef - self.origin_ecef) @ self.rotation.T
+
+    def from_local(self, *, enu: ArrayLike) -> FloatArray:
+        """Adjustment frame ``(n, 3)`` -> project CRS (E, N, H); the inverse of :meth:`to_local`.
+
+        Raises
+        ------
+        NonFiniteInput, ShapeMismatch
+            ``enu`` has NaN/inf or is not ``(n, 3)``.
+        CRSError
+            PROJ cannot transform a point (named by index).
+        """
+        pts = as_points("enu", enu, 3)
+        ecef = pts @ self.rotation + self.origin_ecef
+        return _transform(
+            self._to_geocentric, ecef, self._axis_order, False, "enu", self._tolerance
+        )
+
+    def meridian_convergence(self, *, xyz: ArrayLike) -> FloatArray:
+        """Meridian convergence (radians) at points (E, N, H) ``(n, 3)``: ``(n,)``.
+
+        The angle from true north to grid north, positive clockwise (grid north east of true
+        north), the sign of PROJ's ``Factors.meridian_convergence``. Zero for a geographic CRS.
+
+        Notes
+        -----
+        Computed as the rotation angle of the projection's Jacobian with respect to metric
+        east/north displacements on the ellipsoid, ``J = d(E, N) / d(e, n)`` (central
+        differences, 1e-4 deg), ``gamma = atan2(J21 - J12, J11 + J22)``: the rotation nearest to
+        ``J`` (its polar factor), exact for a conformal projection where ``J = k R(gamma)``.
+        Radii of curvature rho (meridian) and nu (prime vertical) as in IOGP Guidance Note 7-2.
+        """
+        pts = as_points("xyz", xyz, 3)
+        return self._convergence(pts)
+
+    def station_rotation(self, *, xyz: ArrayLike) -> FloatArray:
+        """Rotation ``M`` (n, 3, 3) from the adjustment frame's axes to the grid axes at stations.
+
+        For a vector ``v`` given in the adjustment frame, ``M @ v`` is the same vector in the
+        components (grid east, grid north, up) of the project CRS at the station ``xyz`` (E, N,
+        H): "grid east/north" are the directions in which E and N grow (for a conformal
+        projection orthogonal, rotated from true east/north by the meridian convergence), "up"
+        is the ellipsoid normal at the station. So for an image rotation ``R_local`` (image ->
+        adjustment frame, CONVENTIONS.md "Rotation"), ``R_out = M @ R_local`` maps image space
+        to the station's grid east/north/up axes, and its omega-phi-kappa are the reported ones.
+        The height ``H`` of ``xyz`` is not used.
+
+        ``M = G(gamma) @ R(phi_s, lam_s) @ R0.T``: ``R0.T`` adjustment frame -> ECEF,
+        ``R(phi_s, lam_s)`` ECEF -> true east/north/up at the station (:func:`enu_rotation`,
+        the tilt of the local vertical), ``G`` the rotation by the meridian convergence gamma
+        about up (:meth:`meridian_convergence`)::
+
+            G = [[cos g, -sin g, 0], [sin g, cos g, 0], [0, 0, 1]]
+
+        (a vector at true azimuth a has grid bearing a - g).
+
+        Exact for directions on the ellipsoid below the station. At height h the map from metric
+        east/north to grid coordinates is ``k G diag(nu / (nu + h), rho / (rho + h))``, so a
+        single bearing there differs from ``M``'s by up to ``h (nu - rho) / (2 nu rho)``, 3.3e-7
+        rad (0.07 arcsec) at 1500 m; and "up" is the ellipsoid normal, not the plumb line
+        (the deflection of the vertical, seconds of arc, is not modelled).
+
+        Raises
+        ------
+        NonFiniteInput, ShapeMismatch
+            ``xyz`` has NaN/inf or is not ``(n, 3)``.
+        CRSError
+            PROJ cannot transform a point (named by index).
+        """
+        pts = as_points("xyz", xyz, 3)
+        lon_deg, lat_deg = _geographic(self._to_geographic, pts, "xyz")
+        R_station = enu_rotation(latitude=np.radians(lat_deg), longitude=np.radians(lon_deg))
+        g = self._convergence(pts, lon_deg=lon_deg, lat_deg=lat_deg)
+        G = np.zeros((pts.shape[0], 3, 3))
+        G[:, 0, 0] = np.cos(g)
+        G[:, 0, 1] = -np.sin(g)
+        G[:, 1, 0] = np.sin(g)
+        G[:, 1, 1] = np.cos(g)
+        G[:, 2, 2] = 1.0
+        out: FloatArray = G @ R_station @ self.rotation.T
+        return out
+
+    def _convergence(
+        self,
+        pts: FloatArray,
+        *,
+        lon_deg: FloatArray | None = None,
+        lat_deg: FloatArray | None = None,
+    ) -> FloatArray:
+        if lon_deg is None or lat_deg is None:
+            lon_deg, lat_deg = _geographic(self._to_geographic, pts, "xyz")
+        h_crs = self.crs.horizontal_crs
+        if h_crs.is_geographic:
+            return np.zeros(pts.shape[0])
+        ellipsoid = h_crs.ellipsoid
+        assert ellipsoid is not None
+        a = ellipsoid.semi_major_metre
+        b = ellipsoid.semi_minor_metre
+        e2 = 1.0 - (b / a) ** 2
+        lat = np.radians(lat_deg)
+        w = np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
+        radius_n = a / w  # prime vertical
+        radius_m = a * (1.0 - e2) / w**3  # meridian
+        d = _JACOBIAN_STEP_DEG
+        step = math.radians(2.0 * d)
+        E1, N1 = self._to_geographic.transform(lon_deg + d, lat_deg, direction="INVERSE")
+        E0, N0 = self._to_geographic.transform(lon_deg - d, lat_deg, direction="INVERSE")
+        E3, N3 = self._to_geographic.transform(lon_deg, lat_deg + d, direction="INVERSE")
+        E2, N2 = self._to_geographic.transform(lon_deg, lat_deg - d, direction="INVERSE")
+        east = radius_n * np.cos(lat) * step  # metres on the ellipsoid for 2 d of longitude
+        north = radius_m * step
+        j11 = (np.asarray(E1) - E0) / east
+        j21 = (np.asarray(N1) - N0) / east
+        j12 = (np.asarray(E3) - E2) / north
+        j22 = (np.asarray(N3) - N2) / north
+        gamma: FloatArray = np.arctan2(j21 - j12, j11 + j22)
+        return gamma
+
+
+# --------------------------------------------------------------------------------------------
+# transforms
+
+
+def _axis_order(crs: CRS) -> tuple[int, int, int]:
+    """Column of (E, N, H) that feeds each axis of ``crs`` (e.g. (1, 0, 2) for lat, lon, h)."""
+    index = {"east": 0, "north": 1, "up": 2}
+    dirs = _axis_directions(crs)
+    if sorted(dirs) != ["east", "north", "up"]:
+        raise CRSError(f"{crs.name}: axes {dirs}; east, north and up expected")
+    return (index[dirs[0]], index[dirs[1]], index[dirs[2]])
+
+
+def _run(transformer: Transformer, pts: FloatArray, direction: TransformDirection) -> FloatArray:
+    a, b, c = (np.ascontiguousarray(pts[:, k]) for k in range(3))
+    return np.column_stack(transformer.transform(a, b, c, direction=direction))
+
+
+def _check(name: str, err: FloatArray, what: str) -> None:
+    """Raise naming the first point whose scaled round-trip error ``err`` is not <= 1."""
+    bad = ~np.all(err <= 1.0, axis=1)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise CRSError(
+            f"{name}: point {i} cannot be transformed {what} (outside the CRS's domain?)"
+        )
+
+
+def _transform(
+    transformer: Transformer,
+    pts: FloatArray,
+    order: tuple[int, int, int],
+    forward: bool,
+    name: str,
+    tolerance: FloatArray,
+) -> FloatArray:
+    """Project CRS (E, N, H) -> geocentric (``forward``) or back, checked by the round trip.
+
+    ``order`` maps the CRS's axes to the columns (E, N, H); ``tolerance`` is the round-trip
+    tolerance of the columns E, N, H (1 mm, as an angle for degrees). A point that does not come
+    back within it (outside a projection's domain, PROJ's inf) raises :class:`CRSError`.
+    """
+    fwd, inv = TransformDirection.FORWARD, TransformDirection.INVERSE
+    axes = list(order)
+    if forward:
+        src = pts[:, axes]
+        out = _run(transformer, src, fwd)
+        back = _run(transformer, out, inv)
+        _check(
+            name,
+            np.abs(back - src) / tolerance[axes],
+            "to geocentric coordinates and back within 1 mm",
+        )
+        return out
+    out_axes = _run(transformer, pts, inv)
+    back = _run(transformer, out_axes, fwd)
+    _check(
+        name,
+        np.abs(back - pts) / _ROUND_TRIP_TOL_M,
+        "from geocentric coordinates and back within 1 mm",
+    )
+    result = np.empty_like(pts)
+    result[:, axes] = out_axes
+    return result
+
+
+def _horizontal_to_geographic(h_crs: CRS) -> Transformer:
+    """Conversion horizontal CRS (E, N) -> its geographic CRS (lon, lat degrees), same datum."""
+    h2 = h_crs.to_2d()
+    geodetic = h2.geodetic_crs
+    assert geodetic is not None
+    return Transformer.from_crs(h2, geodetic.to_2d(), always_xy=True)
+
+
+def _geographic(
+    transformer: Transformer, pts: FloatArray, name: str
+) -> tuple[FloatArray, FloatArray]:
+    lon, lat = transformer.transform(
+        np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    )
+    out = np.column_stack([lon, lat])
+    _check(name, np.where(np.isfinite(out), 0.0, np.inf), "to geographic coordinates")
+    return out[:, 0], out[:, 1]
