@@ -1,0 +1,1 @@
+"""Bundle block adjustment: problem, solver (LM + Schur), statistics."""

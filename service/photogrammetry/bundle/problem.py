@@ -1,0 +1,257 @@
+"""The bundle block adjustment problem: unknowns, observations, weights, datum.
+
+A :class:`BundleProblem` holds everything the solver needs, as arrays with one row per image,
+point or observation (DESIGN.md "Bundle block adjustment"):
+
+- images ``k``: camera index, initial projection centre (m) and omega-phi-kappa (rad);
+- cameras ``c``: camera constant f and principal point (mm) — the interior orientation is
+  already applied to the observations, which are *ideal* image coordinates in mm;
+- points ``n``: initial object coordinates (m) and a role: tie, control or check;
+- observations ``m``: image coordinates (mm) of a point in an image, with sigmas (mm);
+- control: given coordinates of control points with per-component sigmas (m); a component
+  that is not given (xy-only or z-only control) has sigma ``inf``;
+- optional GNSS projection centres and IMU attitudes with sigmas.
+
+Check points are measured in images but never enter the adjustment: their observations are
+kept apart and the points are intersected with the adjusted images afterwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .._validate import FloatArray, as_float_array, readonly
+from ..errors import NonFiniteInput, ShapeMismatch, TooFewPoints
+
+__all__ = ["BundleProblem", "PointRole", "problem_from_arrays"]
+
+IntArray = NDArray[np.int64]
+
+
+class PointRole(IntEnum):
+    """Role of an object point in the adjustment."""
+
+    TIE = 0
+    CONTROL = 1
+    CHECK = 2
+
+
+@dataclass(frozen=True)
+class BundleProblem:
+    """A validated bundle adjustment problem (build it with :func:`problem_from_arrays`).
+
+    Attributes
+    ----------
+    image_camera : (k,) int
+        Camera (interior orientation group) of each image.
+    position, angles : (k, 3)
+        Initial projection centres (m) and omega, phi, kappa (rad).
+    focal_mm : (c,), principal_point_mm : (c, 2)
+        Camera constants and principal points.
+    points : (n, 3)
+        Initial object coordinates (m).
+    point_role : (n,) int
+        :class:`PointRole` of each point.
+    obs_image, obs_point : (m,) int
+        Image and point of each observation.
+    obs_mm : (m, 2)
+        Ideal image coordinates (mm).
+    obs_sigma_mm : (m, 2)
+        Standard deviations of the image coordinates (mm).
+    control_xyz : (n, 3)
+        Given coordinates of control and check points (m); zero for tie points.
+    control_sigma_m : (n, 3)
+        Standard deviations of the given coordinates (m); ``inf`` where a component is not
+        given (and for tie and check points).
+    gnss_image, gnss_xyz, gnss_sigma_m
+        Observed projection centres of some images (``(g,)``, ``(g, 3)``, ``(g, 3)``).
+    imu_image, imu_angles, imu_sigma_rad
+        Observed omega, phi, kappa of some images (``(a,)``, ``(a, 3)``, ``(a, 3)``).
+    image_names, point_names
+        Names used in messages and results.
+    """
+
+    image_camera: IntArray
+    position: FloatArray
+    angles: FloatArray
+    focal_mm: FloatArray
+    principal_point_mm: FloatArray
+    points: FloatArray
+    point_role: IntArray
+    obs_image: IntArray
+    obs_point: IntArray
+    obs_mm: FloatArray
+    obs_sigma_mm: FloatArray
+    control_xyz: FloatArray
+    control_sigma_m: FloatArray
+    gnss_image: IntArray
+    gnss_xyz: FloatArray
+    gnss_sigma_m: FloatArray
+    imu_image: IntArray
+    imu_angles: FloatArray
+    imu_sigma_rad: FloatArray
+    image_names: tuple[str, ...]
+    point_names: tuple[str, ...]
+
+    @property
+    def n_images(self) -> int:
+        return int(self.position.shape[0])
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def n_observations(self) -> int:
+        return int(self.obs_mm.shape[0])
+
+    @property
+    def has_control(self) -> bool:
+        """True when control points or GNSS centres can fix a datum."""
+        ctrl = self.point_role == PointRole.CONTROL
+        return bool(np.isfinite(self.control_sigma_m[ctrl]).any() or self.gnss_image.size)
+
+
+def _ints(name: str, value: ArrayLike | None, length: int | None, upper: int) -> IntArray:
+    arr = np.asarray([] if value is None else value)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        raise ShapeMismatch(f"{name}: must be integers")
+    arr = arr.astype(np.int64).reshape(-1)
+    if length is not None and arr.shape[0] != length:
+        raise ShapeMismatch(f"{name}: expected {length} entries, got {arr.shape[0]}")
+    if arr.size and (arr.min() < 0 or arr.max() >= upper):
+        bad = int(arr[(arr < 0) | (arr >= upper)][0])
+        raise ShapeMismatch(f"{name}: index {bad} out of range 0..{upper - 1}")
+    return arr
+
+
+def _rows(name: str, value: ArrayLike | None, n: int, dim: int, *, default: float) -> FloatArray:
+    if value is None:
+        return np.full((n, dim), default)
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0 or (arr.ndim == 1 and arr.shape[0] == n and dim > 1):
+        arr = np.repeat(np.broadcast_to(arr, (n,))[:, None], dim, axis=1)
+    arr = np.broadcast_to(arr, (n, dim)) if arr.shape != (n, dim) else arr
+    if np.isnan(arr).any():
+        raise NonFiniteInput(f"{name}: NaN at row {int(np.argwhere(np.isnan(arr))[0][0])}")
+    return np.array(arr)
+
+
+def _sigmas(name: str, value: ArrayLike | None, n: int, dim: int, default: float) -> FloatArray:
+    arr = _rows(name, value, n, dim, default=default)
+    if np.any(arr <= 0):
+        raise ShapeMismatch(f"{name}: sigmas must be > 0 (row {int(np.argwhere(arr <= 0)[0][0])})")
+    return arr
+
+
+def problem_from_arrays(
+    *,
+    image_camera: ArrayLike,
+    position: ArrayLike,
+    angles: ArrayLike,
+    focal_mm: ArrayLike,
+    principal_point_mm: ArrayLike,
+    points: ArrayLike,
+    point_role: ArrayLike,
+    obs_image: ArrayLike,
+    obs_point: ArrayLike,
+    obs_mm: ArrayLike,
+    obs_sigma_mm: ArrayLike,
+    control_xyz: ArrayLike | None = None,
+    control_sigma_m: ArrayLike | None = None,
+    gnss_image: ArrayLike | None = None,
+    gnss_xyz: ArrayLike | None = None,
+    gnss_sigma_m: ArrayLike | None = None,
+    imu_image: ArrayLike | None = None,
+    imu_angles: ArrayLike | None = None,
+    imu_sigma_rad: ArrayLike | None = None,
+    image_names: tuple[str, ...] | list[str] | None = None,
+    point_names: tuple[str, ...] | list[str] | None = None,
+) -> BundleProblem:
+    """Validate arrays into a :class:`BundleProblem`.
+
+    Sigmas broadcast: a scalar, one per row or one per component. ``control_sigma_m`` may be
+    ``inf`` for components that are not given (``components: "xy"`` or ``"z"`` in API.md).
+
+    Raises
+    ------
+    ShapeMismatch, NonFiniteInput, TooFewPoints
+        Naming the argument and row.
+    """
+    C = as_float_array("position", position).reshape(-1, 3)
+    k = C.shape[0]
+    if k == 0:
+        raise TooFewPoints("position: no images")
+    A = as_float_array("angles", angles)
+    if A.shape != (k, 3):
+        raise ShapeMismatch(f"angles: expected shape ({k}, 3), got {A.shape}")
+    f = as_float_array("focal_mm", focal_mm).reshape(-1)
+    c = f.shape[0]
+    if np.any(f <= 0):
+        raise ShapeMismatch("focal_mm: must be > 0")
+    pp = as_float_array("principal_point_mm", principal_point_mm).reshape(-1, 2)
+    if pp.shape[0] == 1 and c > 1:
+        pp = np.repeat(pp, c, axis=0)
+    if pp.shape != (c, 2):
+        raise ShapeMismatch(f"principal_point_mm: expected shape ({c}, 2), got {pp.shape}")
+    cam = _ints("image_camera", image_camera, k, c)
+    X = as_float_array("points", points).reshape(-1, 3)
+    n = X.shape[0]
+    role = _ints("point_role", point_role, n, 3)
+    obs = as_float_array("obs_mm", obs_mm).reshape(-1, 2)
+    m = obs.shape[0]
+    oi = _ints("obs_image", obs_image, m, k)
+    op = _ints("obs_point", obs_point, m, n)
+    osig = _sigmas("obs_sigma_mm", obs_sigma_mm, m, 2, 1.0)
+    if not np.all(np.isfinite(osig)):
+        raise NonFiniteInput("obs_sigma_mm: must be finite")
+    cxyz = _rows("control_xyz", control_xyz, n, 3, default=0.0)
+    if not np.all(np.isfinite(cxyz)):
+        raise NonFiniteInput("control_xyz: must be finite")
+    csig = _sigmas("control_sigma_m", control_sigma_m, n, 3, np.inf)
+    csig = np.where((role == PointRole.CONTROL)[:, None], csig, np.inf)
+    gi = _ints("gnss_image", gnss_image, None, k)
+    g = gi.shape[0]
+    gxyz = as_float_array("gnss_xyz", np.zeros((0, 3)) if gnss_xyz is None else gnss_xyz)
+    gxyz = gxyz.reshape(-1, 3)
+    if gxyz.shape[0] != g:
+        raise ShapeMismatch(f"gnss_xyz: expected {g} rows, got {gxyz.shape[0]}")
+    gsig = _sigmas("gnss_sigma_m", gnss_sigma_m, g, 3, 1.0)
+    ai = _ints("imu_image", imu_image, None, k)
+    a = ai.shape[0]
+    aang = as_float_array("imu_angles", np.zeros((0, 3)) if imu_angles is None else imu_angles)
+    aang = aang.reshape(-1, 3)
+    if aang.shape[0] != a:
+        raise ShapeMismatch(f"imu_angles: expected {a} rows, got {aang.shape[0]}")
+    asig = _sigmas("imu_sigma_rad", imu_sigma_rad, a, 3, 1.0)
+    inames = tuple(image_names) if image_names is not None else tuple(f"#{i}" for i in range(k))
+    pnames = tuple(point_names) if point_names is not None else tuple(f"#{j}" for j in range(n))
+    if len(inames) != k or len(pnames) != n:
+        raise ShapeMismatch("image_names/point_names: one name per image and per point")
+    return BundleProblem(
+        image_camera=cam,
+        position=readonly(C),
+        angles=readonly(A),
+        focal_mm=readonly(f),
+        principal_point_mm=readonly(pp),
+        points=readonly(X),
+        point_role=role,
+        obs_image=oi,
+        obs_point=op,
+        obs_mm=readonly(obs),
+        obs_sigma_mm=readonly(osig),
+        control_xyz=readonly(cxyz),
+        control_sigma_m=readonly(csig),
+        gnss_image=gi,
+        gnss_xyz=readonly(gxyz),
+        gnss_sigma_m=readonly(gsig),
+        imu_image=ai,
+        imu_angles=readonly(aang),
+        imu_sigma_rad=readonly(asig),
+        image_names=inames,
+        point_names=pnames,
+    )

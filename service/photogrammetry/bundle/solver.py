@@ -1,0 +1,1035 @@
+"""Bundle block adjustment (blokové vyrovnání) on the collinearity equations.
+
+Levenberg-Marquardt (Marquardt 1963; the damping update of Nielsen 1999, as in Madsen,
+Nielsen & Tingleff, "Methods for non-linear least squares problems", 2004, sec. 3.2) on the
+whitened collinearity equations (seed, "Rovnice kolinearity"; CONVENTIONS.md), with the
+points eliminated by the Schur complement so that each step solves only the reduced camera
+system (Triggs et al., "Bundle adjustment - a modern synthesis", 2000, sec. 6.1), by a dense
+Cholesky factorisation for small blocks and a sparse LU (SuperLU, minimum-degree ordering on
+``A^T + A``, symmetric mode: the damped system is positive definite) for large ones.
+
+Observations: image coordinates (mm, ideal), control point coordinates (per point and
+component sigmas; xyz, xy or z), GNSS projection centres and IMU attitudes. The datum comes
+from control and/or GNSS, from parameters the caller holds fixed, or, when neither is given,
+from inner constraints on the exterior orientation (a free network, said so in the result).
+
+Blunders: robust IRLS weights (Huber, Cauchy) and data snooping (Baarda 1968; Pope 1976 with
+the a posteriori sigma0) on normalised residuals ``w_i = v_i / (sigma0 sqrt(r_i))``, with the
+redundancy numbers ``r_i`` from :mod:`._kernels_stats`; the largest is rejected and the block
+adjusted again until none exceeds the critical value.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.sparse.linalg
+from numpy.typing import NDArray
+from scipy.special import ndtri
+
+from .._validate import FloatArray, readonly
+from ..errors import DegenerateConfiguration, NoConvergence, ShapeMismatch, TooFewPoints
+from ..intersection import intersect
+from ..rotation import rotation_derivatives, rotation_matrix
+from . import _kernels, _kernels_stats
+from .problem import BundleProblem, PointRole
+
+__all__ = ["AdjustmentOptions", "BundleResult", "Rejection", "adjust"]
+
+IntArray = NDArray[np.int64]
+
+#: Above this many images the reduced camera system is solved by sparse LU, below it dense.
+DENSE_LIMIT_IMAGES = 400
+_DEBUG = False
+
+
+@dataclass(frozen=True)
+class AdjustmentOptions:
+    """Options of :func:`adjust`; the defaults work on an ordinary block.
+
+    Attributes
+    ----------
+    max_iterations
+        Levenberg-Marquardt iterations per adjustment (each blunder round restarts the count).
+    function_tolerance, parameter_tolerance, gradient_tolerance
+        Stop when the relative cost decrease, the relative step or the largest whitened
+        gradient element falls below these (Ceres's criteria, tighter defaults).
+    initial_damping
+        Starting Marquardt damping ``lambda`` (relative to the normal matrix diagonal).
+    robust, robust_threshold
+        IRLS loss on image observations: ``"none"``, ``"huber"`` or ``"cauchy"``, with its
+        threshold in units of the observation's sigma.
+    blunder_detection, alpha, critical_value, max_rejections
+        Data snooping: reject the largest normalised residual above ``critical_value`` (default:
+        the two-sided normal quantile of ``alpha`` divided among all tests, Bonferroni, and never
+        below 3.29), at most ``max_rejections`` observations in all.
+    fixed_images, fixed_parameters
+        Exterior orientation held fixed: whole images, or ``(image, element)`` pairs with
+        element 0..5 = X0, Y0, Z0, omega, phi, kappa. Used to fix a gauge like Ceres's.
+    compute_covariance
+        Compute the covariance of every image and point (a dense inverse of the reduced
+        camera system: about (6k)^2 * 8 bytes).
+    """
+
+    max_iterations: int = 100
+    function_tolerance: float = 1e-12
+    parameter_tolerance: float = 1e-12
+    gradient_tolerance: float = 1e-10
+    initial_damping: float = 1e-4
+    robust: Literal["none", "huber", "cauchy"] = "none"
+    robust_threshold: float = 3.0
+    blunder_detection: bool = True
+    alpha: float = 0.001
+    critical_value: float | None = None
+    max_rejections: int = 1000
+    fixed_images: tuple[int, ...] = ()
+    fixed_parameters: tuple[tuple[int, int], ...] = ()
+    compute_covariance: bool = True
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """An observation removed by data snooping.
+
+    ``kind`` is ``"image"`` (an image measurement of a point) or ``"control"`` (the given
+    coordinates of a control point, which then stays in the block as a tie point).
+    """
+
+    kind: Literal["image", "control"]
+    observation: int
+    image: str | None
+    point: str
+    normalized_residual: float
+    residual: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """The adjusted block with its precision.
+
+    Attributes
+    ----------
+    position, angles : (k, 3)
+        Adjusted projection centres (m) and omega, phi, kappa (rad).
+    points : (n, 3)
+        Adjusted coordinates of tie and control points; check points: intersected from their
+        measurements in the adjusted images (never adjusted), where ``check_intersected``.
+    residuals_mm : (m, 2)
+        Observed minus computed image coordinates of every observation (check points'
+        against their intersected coordinates).
+    used : (m,) bool
+        Whether an observation entered the final adjustment (False: rejected or check point).
+    normalized_residuals : (m, 2)
+        ``w = v / (sigma0 sigma sqrt(r))`` of used observations, 0 elsewhere.
+    redundancy_numbers : (m, 2)
+        ``r`` of used observations, 0 elsewhere.
+    control_residuals_m : (n, 3)
+        Adjusted minus given coordinates of control and check points (0 for tie points).
+    sigma0, redundancy, n_equations, n_unknowns, iterations, converged, cost
+        Whitened cost ``v'Pv``; ``sigma0 = sqrt(v'Pv / redundancy)``.
+    datum
+        ``"control"``, ``"fixed parameters"`` or ``"inner constraints"`` (free network).
+    covariance_exterior : (k, 6, 6) or None
+        ``sigma0^2 Q`` of X0, Y0, Z0 (m) and omega, phi, kappa (rad).
+    covariance_points : (n, 3, 3) or None
+    rms_image_mm : (k,), rms_point_mm : (n,)
+        RMS of used image residuals per image and per point (0 where none).
+    rejections
+        Observations removed by data snooping, in order.
+    timings
+        Seconds per phase.
+    warnings
+        Flagged conditions (free network, images left with few observations, ...).
+    """
+
+    position: FloatArray
+    angles: FloatArray
+    points: FloatArray
+    residuals_mm: FloatArray
+    used: NDArray[np.bool_]
+    normalized_residuals: FloatArray
+    redundancy_numbers: FloatArray
+    control_residuals_m: FloatArray
+    check_intersected: NDArray[np.bool_]
+    sigma0: float
+    redundancy: int
+    n_equations: int
+    n_unknowns: int
+    iterations: int
+    converged: bool
+    cost: float
+    datum: str
+    covariance_exterior: FloatArray | None
+    covariance_points: FloatArray | None
+    rms_image_mm: FloatArray
+    rms_point_mm: FloatArray
+    rejections: tuple[Rejection, ...]
+    timings: dict[str, float] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+
+# ----------------------------------------------------------------------------------------------
+# Structure: observations sorted by point, Schur block pattern, sparse layout.
+
+
+@dataclass
+class _Structure:
+    order: IntArray  # sorted position -> problem observation index
+    oi: IntArray
+    op: IntArray
+    ptr: IntArray
+    pair_block: IntArray
+    diag_block: IntArray
+    n_blocks: int
+    block_i: IntArray
+    block_k: IntArray
+    csc_src: IntArray
+    csc_indices: NDArray[np.int32]
+    csc_indptr: NDArray[np.int32]
+    csc_diag: IntArray  # position of each diagonal entry in the CSC data
+
+
+def _structure(oi: IntArray, op: IntArray, n: int, k: int, used: IntArray) -> _Structure:
+    sel = used[np.argsort(op[used], kind="stable")]
+    oi_s = np.ascontiguousarray(oi[sel])
+    op_s = np.ascontiguousarray(op[sel])
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(op_s, minlength=n), out=ptr[1:])
+    keys = _kernels.pair_keys(ptr, oi_s, k)
+    diag_keys = np.arange(k, dtype=np.int64) * (k + 1)
+    uniq, inv = np.unique(np.concatenate([diag_keys, keys]), return_inverse=True)
+    diag_block = inv[:k].astype(np.int64)
+    pair_block = inv[k:].astype(np.int64)
+    bi, bk = uniq // k, uniq % k
+    # Scalar entries of the full symmetric matrix: upper blocks and their mirror images.
+    r6 = np.repeat(np.arange(6), 6)
+    c6 = np.tile(np.arange(6), 6)
+    nb = len(uniq)
+    src = np.arange(nb * 36).reshape(nb, 36)
+    rows = (6 * bi)[:, None] + r6[None, :]
+    cols = (6 * bk)[:, None] + c6[None, :]
+    off = bi != bk
+    all_rows = np.concatenate([rows.ravel(), cols[off].ravel()])
+    all_cols = np.concatenate([cols.ravel(), rows[off].ravel()])
+    all_src = np.concatenate([src.ravel(), src[off].ravel()])
+    perm = np.lexsort((all_rows, all_cols))
+    indices = all_rows[perm].astype(np.int32)
+    colsorted = all_cols[perm]
+    indptr = np.zeros(6 * k + 1, dtype=np.int32)
+    np.cumsum(np.bincount(colsorted, minlength=6 * k), out=indptr[1:])
+    diag = np.flatnonzero(indices == colsorted)
+    return _Structure(
+        order=sel,
+        oi=oi_s,
+        op=op_s,
+        ptr=ptr,
+        pair_block=pair_block,
+        diag_block=diag_block,
+        n_blocks=nb,
+        block_i=bi,
+        block_k=bk,
+        csc_src=all_src[perm],
+        csc_indices=indices,
+        csc_indptr=indptr,
+        csc_diag=diag,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# The state and one linearisation.
+
+
+@dataclass
+class _State:
+    C: FloatArray
+    ang: FloatArray
+    X: FloatArray
+
+
+@dataclass
+class _Data:
+    """Observations in the adjustment, aligned with the structure's sorted order."""
+
+    obs: FloatArray
+    sig: FloatArray
+    f: FloatArray  # per image
+    pp: FloatArray  # per image
+    ctrl_idx: IntArray
+    ctrl_xyz: FloatArray
+    ctrl_sig: FloatArray  # inf where not given
+    gnss_idx: IntArray
+    gnss_xyz: FloatArray
+    gnss_sig: FloatArray
+    imu_idx: IntArray
+    imu_ang: FloatArray
+    imu_sig: FloatArray
+
+
+def _wrap(a: FloatArray) -> FloatArray:
+    out: FloatArray = (a + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+def _robust_weights(lres: FloatArray, options: AdjustmentOptions) -> tuple[FloatArray, FloatArray]:
+    """IRLS weight and robust cost per observation from its whitened 2D residual norm."""
+    s2 = np.sum(lres * lres, axis=1)
+    c = options.robust_threshold
+    if options.robust == "huber":
+        s = np.sqrt(s2)
+        w = np.where(s <= c, 1.0, c / np.maximum(s, 1e-300))
+        rho = np.where(s <= c, s2, 2 * c * s - c * c)
+    elif options.robust == "cauchy":
+        w = 1.0 / (1.0 + s2 / (c * c))
+        rho = c * c * np.log1p(s2 / (c * c))
+    else:
+        w = np.ones_like(s2)
+        rho = s2
+    return w, rho
+
+
+def _prior_terms(st: _State, d: _Data) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Whitened residuals of control, GNSS and IMU observations (finite-sigma components)."""
+    lc = np.where(np.isfinite(d.ctrl_sig), (d.ctrl_xyz - st.X[d.ctrl_idx]) / d.ctrl_sig, 0.0)
+    lg = (d.gnss_xyz - st.C[d.gnss_idx]) / d.gnss_sig
+    la = _wrap(d.imu_ang - st.ang[d.imu_idx]) / d.imu_sig
+    return lc, lg, la
+
+
+def _cost(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> float:
+    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
+    dR = np.zeros((len(R), 3, 3, 3))
+    lres, *_rest, behind = _kernels.linearize(
+        d.obs, d.sig, np.ones(len(d.obs)), s.oi, s.op, st.C, R, dR, d.f, d.pp, st.X, False
+    )
+    if behind >= 0:
+        return np.inf
+    _, rho = _robust_weights(lres, options)
+    lc, lg, la = _prior_terms(st, d)
+    return float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
+
+
+@dataclass
+class _Linear:
+    lres: FloatArray
+    wt: FloatArray
+    U: FloatArray
+    V: FloatArray
+    W: FloatArray
+    gc: FloatArray
+    gp: FloatArray
+    R: FloatArray
+    d_rot: FloatArray
+    cost: float
+
+
+def _linearize(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> _Linear:
+    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
+    dR = np.ascontiguousarray(
+        np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
+    )
+    lres0, *_r, behind = _kernels.linearize(
+        d.obs, d.sig, np.ones(len(d.obs)), s.oi, s.op, st.C, R, dR, d.f, d.pp, st.X, False
+    )
+    wt, rho = _robust_weights(lres0, options)
+    lres, U, V, W, gc, gp, behind = _kernels.linearize(
+        d.obs, d.sig, wt, s.oi, s.op, st.C, R, dR, d.f, d.pp, st.X, True
+    )
+    if behind >= 0:
+        raise DegenerateConfiguration(
+            f"observation {int(s.order[behind])}: point lies behind its image during adjustment"
+        )
+    lc, lg, la = _prior_terms(st, d)
+    wc = np.where(np.isfinite(d.ctrl_sig), 1.0 / d.ctrl_sig**2, 0.0)
+    for c in range(3):
+        np.add.at(V[:, c, c], d.ctrl_idx, wc[:, c])
+        np.add.at(gp[:, c], d.ctrl_idx, lc[:, c] * np.sqrt(wc[:, c]))
+        np.add.at(U[:, c, c], d.gnss_idx, 1.0 / d.gnss_sig[:, c] ** 2)
+        np.add.at(gc[:, c], d.gnss_idx, lg[:, c] / d.gnss_sig[:, c])
+        np.add.at(U[:, 3 + c, 3 + c], d.imu_idx, 1.0 / d.imu_sig[:, c] ** 2)
+        np.add.at(gc[:, 3 + c], d.imu_idx, la[:, c] / d.imu_sig[:, c])
+    # Points outside the adjustment (check points, points left without observations) get an
+    # identity block: no observation touches them, so their update is zero.
+    idle = np.diff(s.ptr) == 0
+    V[idle] = np.eye(3)
+    gp[idle] = 0.0
+    cost = float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
+    return _Linear(lres, wt, U, V, W, gc, gp, R, dR, cost)
+
+
+# ----------------------------------------------------------------------------------------------
+# Datum.
+
+
+def _nullspace(st: _State) -> tuple[FloatArray, FloatArray]:
+    """The 7 similarity directions of the exterior orientation (6k x 7), angles scaled to m.
+
+    A small similarity ``X -> X + t + delta x (X - Xc) + s (X - Xc)`` moves each centre by the
+    same and turns every rotation by ``dR = [delta]x R``; the angle changes follow from
+    ``dR = sum_a dR/da da`` by least squares. Angle rows are scaled by the mean distance of
+    the centres from their centroid so that the constraint norm is in consistent units.
+    """
+    k = st.C.shape[0]
+    Cc = st.C - st.C.mean(axis=0)
+    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
+    dRs = np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=-1)
+    J = dRs.reshape(k, 9, 3)  # d vec(R) / d angles
+    pinv = np.linalg.pinv(J)  # (k, 3, 9)
+    H = np.zeros((k, 6, 7))
+    for a in range(3):
+        H[:, a, a] = 1.0
+        e = np.zeros(3)
+        e[a] = 1.0
+        H[:, :3, 3 + a] = np.cross(e, Cc)
+        E = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
+        target = (E @ R).reshape(k, 9)
+        H[:, 3:, 3 + a] = np.einsum("kij,kj->ki", pinv, target)
+    H[:, :3, 6] = Cc
+    scale = max(float(np.sqrt((Cc**2).sum(axis=1).mean())), 1.0)
+    G = H.copy()
+    G[:, 3:, :] *= scale
+    return G.reshape(6 * k, 7), H.reshape(6 * k, 7)
+
+
+def _check_datum(problem: BundleProblem, d: _Data, ctrl_points: FloatArray) -> None:
+    """Raise when control and GNSS together do not fix the 7 similarity parameters."""
+    rows = []
+    pts = [(ctrl_points[i], d.ctrl_sig[i]) for i in range(len(d.ctrl_idx))]
+    pts += [(problem.gnss_xyz[g], d.gnss_sig[g]) for g in range(len(d.gnss_idx))]
+    if not pts:
+        return
+    centre = np.mean([p for p, _ in pts], axis=0)
+    for p, sig in pts:
+        x = p - centre
+        # d(point)/d(tx, ty, tz, rx, ry, rz, s): [I, -[x]x, x]
+        Jp = np.zeros((3, 7))
+        Jp[:, :3] = np.eye(3)
+        Jp[:, 3:6] = -np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]])
+        Jp[:, 6] = x
+        for c in range(3):
+            if np.isfinite(sig[c]):
+                rows.append(Jp[c])
+    A = np.array(rows) if rows else np.zeros((0, 7))
+    sv: FloatArray = (
+        np.linalg.svd(A / max(np.abs(A).max(), 1.0), compute_uv=False) if len(A) else np.zeros(0)
+    )
+    rank = int(np.sum(sv > 1e-9 * (sv[0] if len(sv) else 1.0)))
+    if rank < 7:
+        n_full = int(np.sum(np.all(np.isfinite(d.ctrl_sig), axis=1)))
+        raise DegenerateConfiguration(
+            f"control: the control points and GNSS centres fix only {rank} of the 7 datum "
+            f"parameters ({n_full} full control points; points on a line leave the rotation "
+            "about it free, heights need 3 points not on a line)"
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Levenberg-Marquardt.
+
+
+class _Solver:
+    def __init__(
+        self,
+        s: _Structure,
+        d: _Data,
+        options: AdjustmentOptions,
+        fixed: IntArray,
+        inner: bool,
+        k: int,
+    ) -> None:
+        self.s = s
+        self.d = d
+        self.options = options
+        self.fixed = fixed
+        self.inner = inner
+        self.k = k
+        fixed_mask = np.zeros(6 * k, dtype=bool)
+        fixed_mask[fixed] = True
+        rows = s.csc_indices
+        cols = np.repeat(np.arange(6 * k), np.diff(s.csc_indptr))
+        self.fixed_entries = np.flatnonzero(fixed_mask[rows] | fixed_mask[cols])
+        self.fixed_diag = s.csc_diag[fixed_mask[rows[s.csc_diag]]]
+        self.fixed_mask = fixed_mask
+
+    def reduced(self, lin: _Linear, lam: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Damped ``V^-1``, the reduced system's CSC data and its right-hand side."""
+        U = lin.U.copy()
+        V = lin.V.copy()
+        if lam > 0:
+            iu = np.arange(6)
+            iv = np.arange(3)
+            U[:, iu, iu] += lam * np.clip(U[:, iu, iu], 1e-6, 1e32)
+            V[:, iv, iv] += lam * np.clip(V[:, iv, iv], 1e-6, 1e32)
+        Vinv, bad = _kernels.invert_sym3(V)
+        if bad >= 0:
+            raise DegenerateConfiguration(f"point {bad}: not determined (rays parallel or too few)")
+        S, b = _kernels.schur(
+            U,
+            lin.W,
+            Vinv,
+            lin.gc,
+            lin.gp,
+            self.s.ptr,
+            self.s.oi,
+            self.s.pair_block,
+            self.s.diag_block,
+            self.s.n_blocks,
+        )
+        data = S.reshape(-1)[self.s.csc_src]
+        data[self.fixed_entries] = 0.0
+        data[self.fixed_diag] = 1.0
+        rhs = b.reshape(-1).copy()
+        rhs[self.fixed_mask] = 0.0
+        return Vinv, data, rhs
+
+    def solve(self, data: FloatArray, rhs: FloatArray, G: FloatArray | None) -> FloatArray:
+        n = 6 * self.k
+        S = scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
+        if self.k <= DENSE_LIMIT_IMAGES or G is not None:
+            M = S.toarray()
+            if G is not None:
+                M += G @ G.T
+            try:
+                cf = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
+            except np.linalg.LinAlgError as exc:
+                raise DegenerateConfiguration(
+                    "reduced camera system is singular: the datum is not fixed or a part of "
+                    "the block is not connected"
+                ) from exc
+            x: FloatArray = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
+            return x
+        try:
+            lu = scipy.sparse.linalg.splu(
+                S,
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError as exc:
+            raise DegenerateConfiguration(
+                "reduced camera system is singular: the datum is not fixed or a part of the "
+                "block is not connected"
+            ) from exc
+        x = lu.solve(rhs)
+        return x
+
+    def run(self, st: _State) -> tuple[_State, _Linear, int, bool]:
+        o = self.options
+        lam = o.initial_damping
+        nu = 2.0
+        lin = _linearize(st, self.s, self.d, o)
+        it = 0
+        converged = False
+        while it < o.max_iterations:
+            it += 1
+            G = _nullspace(st)[0] if self.inner else None
+            Vinv, data, rhs = self.reduced(lin, lam)
+            dc = self.solve(data, rhs, G).reshape(self.k, 6)
+            dp = _kernels.back_substitute(lin.W, Vinv, lin.gp, dc, self.s.ptr, self.s.oi)
+            new = _State(st.C + dc[:, :3], st.ang + dc[:, 3:], st.X + dp)
+            new_cost = _cost(new, self.s, self.d, o)
+            # Predicted decrease of the Gauss-Newton model: dx'g + lam dx'D dx.
+            Ud = np.clip(np.diagonal(lin.U, axis1=1, axis2=2), 1e-6, 1e32)
+            Vd = np.clip(np.diagonal(lin.V, axis1=1, axis2=2), 1e-6, 1e32)
+            g_dot = float(np.sum(dc * lin.gc) + np.sum(dp * lin.gp))
+            pred = g_dot + lam * float(np.sum(Ud * dc * dc) + np.sum(Vd * dp * dp))
+            actual = lin.cost - new_cost
+            rho = actual / pred if pred > 0 else -1.0
+            step = float(np.sqrt(np.sum(dc**2) + np.sum(dp**2)))
+            size = float(np.sqrt(np.sum(st.C**2) + np.sum(st.ang**2) + np.sum(st.X**2)))
+            if _DEBUG:
+                print(it, lin.cost, new_cost, rho, lam, step)
+            if np.isfinite(new_cost) and rho > 1e-3:
+                st = new
+                old_cost = lin.cost
+                lin = _linearize(st, self.s, self.d, o)
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                small_cost = abs(old_cost - lin.cost) <= o.function_tolerance * max(
+                    old_cost, 1e-300
+                )
+                small_step = step <= o.parameter_tolerance * (size + o.parameter_tolerance)
+                grad = max(float(np.abs(lin.gc).max(initial=0.0)), float(np.abs(lin.gp).max()))
+                if small_cost or small_step or grad <= o.gradient_tolerance:
+                    converged = True
+                    break
+            else:
+                lam *= nu
+                nu *= 2.0
+                if step <= o.parameter_tolerance * (size + o.parameter_tolerance) or lam > 1e16:
+                    converged = True  # no better point within rounding
+                    break
+        return st, lin, it, converged
+
+
+# ----------------------------------------------------------------------------------------------
+# The public entry point.
+
+
+def _check_geometry(problem: BundleProblem, used: IntArray) -> list[str]:
+    """Named errors for images with too few observations and blocks that fall apart."""
+    k, n = problem.n_images, problem.n_points
+    oi, op = problem.obs_image[used], problem.obs_point[used]
+    counts = np.bincount(oi, minlength=k)
+    few = np.flatnonzero(counts < 3)
+    if few.size:
+        names = ", ".join(f"'{problem.image_names[i]}' ({counts[i]})" for i in few[:10])
+        raise TooFewPoints(f"images with fewer than 3 observations: {names}")
+    # Connected components of the bipartite image-point graph.
+    graph = scipy.sparse.coo_matrix((np.ones(len(oi)), (oi, k + op)), shape=(k + n, k + n))
+    _, comp_all = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    comp = comp_all[:k]
+    labels = np.unique(comp)
+    if labels.size > 1:
+        groups = [[problem.image_names[i] for i in np.flatnonzero(comp == c)] for c in labels]
+        described = "; ".join(
+            "[" + ", ".join(g[:5]) + (", ..." if len(g) > 5 else "") + "]" for g in groups
+        )
+        raise DegenerateConfiguration(
+            f"the block falls into {labels.size} parts that share no points: {described}"
+        )
+    return []
+
+
+def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> BundleResult:
+    """Adjust a bundle block.
+
+    Parameters
+    ----------
+    problem : BundleProblem
+    options : AdjustmentOptions, optional
+
+    Returns
+    -------
+    BundleResult
+
+    Raises
+    ------
+    TooFewPoints
+        An image with fewer than 3 observations (named).
+    DegenerateConfiguration
+        The block falls into parts that share no points (named), control that does not fix
+        the datum (e.g. all on a line), a point that is not determined.
+    NoConvergence
+        The adjustment did not converge within ``max_iterations``.
+    """
+    o = options or AdjustmentOptions()
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    k, n, m = problem.n_images, problem.n_points, problem.n_observations
+    role = problem.point_role
+    is_check_obs = role[problem.obs_point] == PointRole.CHECK
+    used_mask = ~is_check_obs
+    ctrl_sig_all = problem.control_sigma_m.copy()
+    ctrl_sig_all[role != PointRole.CONTROL] = np.inf
+
+    fixed = sorted(
+        {6 * i + p for i in o.fixed_images for p in range(6)}
+        | {6 * i + p for i, p in o.fixed_parameters}
+    )
+    if any(not 0 <= x < 6 * k for x in fixed):
+        raise ShapeMismatch("fixed_images/fixed_parameters: image or element out of range")
+    fixed_arr = np.asarray(fixed, dtype=np.int64)
+
+    st = _State(problem.position.copy(), problem.angles.copy(), problem.points.copy())
+    rejections: list[Rejection] = []
+    total_iterations = 0
+    converged = False
+    datum = "control"
+    rounds = 0
+    while True:
+        used = np.flatnonzero(used_mask)
+        _check_geometry(problem, used)
+        t0 = time.perf_counter()
+        s = _structure(problem.obs_image, problem.obs_point, n, k, used)
+        timings["structure"] = timings.get("structure", 0.0) + time.perf_counter() - t0
+        ctrl_idx = np.flatnonzero(np.isfinite(ctrl_sig_all).any(axis=1))
+        d = _Data(
+            obs=np.ascontiguousarray(problem.obs_mm[s.order]),
+            sig=np.ascontiguousarray(problem.obs_sigma_mm[s.order]),
+            f=np.ascontiguousarray(problem.focal_mm[problem.image_camera]),
+            pp=np.ascontiguousarray(problem.principal_point_mm[problem.image_camera]),
+            ctrl_idx=ctrl_idx,
+            ctrl_xyz=problem.control_xyz[ctrl_idx],
+            ctrl_sig=ctrl_sig_all[ctrl_idx],
+            gnss_idx=problem.gnss_image,
+            gnss_xyz=problem.gnss_xyz,
+            gnss_sig=problem.gnss_sigma_m,
+            imu_idx=problem.imu_image,
+            imu_ang=problem.imu_angles,
+            imu_sig=problem.imu_sigma_rad,
+        )
+        has_datum = bool(ctrl_idx.size or d.gnss_idx.size)
+        if has_datum:
+            _check_datum(problem, d, problem.control_xyz[ctrl_idx])
+            datum = "control" if ctrl_idx.size else "gnss"
+            if fixed_arr.size:
+                datum += " + fixed parameters"
+        elif fixed_arr.size:
+            datum = "fixed parameters"
+        else:
+            datum = "inner constraints"
+        # Points measured in a single image and without full control are not determined.
+        n_img = np.zeros(n, dtype=np.int64)
+        pairs = np.unique(s.op * k + s.oi)
+        np.add.at(n_img, pairs // k, 1)
+        full_ctrl = np.zeros(n, dtype=bool)
+        full_ctrl[ctrl_idx] = np.all(np.isfinite(d.ctrl_sig), axis=1)
+        bad = np.flatnonzero((role != PointRole.CHECK) & (n_img < 2) & ~full_ctrl)
+        if bad.size:
+            names = ", ".join(f"'{problem.point_names[j]}'" for j in bad[:10])
+            raise TooFewPoints(
+                f"points measured in fewer than 2 images (and not full control): {names}"
+            )
+        solver = _Solver(s, d, o, fixed_arr, datum == "inner constraints", k)
+        t0 = time.perf_counter()
+        st, lin, its, converged = solver.run(st)
+        timings["iterations"] = timings.get("iterations", 0.0) + time.perf_counter() - t0
+        total_iterations += its
+        if not converged:
+            raise NoConvergence(
+                f"bundle adjustment: no convergence in {o.max_iterations} iterations "
+                f"(cost {lin.cost:.6g})"
+            )
+        stats = _statistics(problem, st, s, d, lin, solver, o, datum, fixed_arr.size, timings)
+        rounds += 1
+        if not o.blunder_detection or len(rejections) >= o.max_rejections:
+            break
+        new = _snoop(problem, s, d, stats, o, len(rejections))
+        if not new:
+            break
+        for rej in new:
+            rejections.append(rej)
+            if rej.kind == "image":
+                used_mask[rej.observation] = False
+            else:
+                ctrl_sig_all[problem.point_names.index(rej.point)] = np.inf
+                warnings.append(
+                    f"control point '{rej.point}' rejected (normalised residual "
+                    f"{rej.normalized_residual:.1f}); kept as a tie point"
+                )
+    if datum == "inner constraints":
+        warnings.append("no control and no GNSS: free network adjusted with inner constraints")
+    counts = np.bincount(problem.obs_image[used_mask], minlength=k)
+    for i in np.flatnonzero(counts < 6):
+        warnings.append(f"image '{problem.image_names[i]}' has only {counts[i]} observations")
+
+    # Check points: intersected from their measurements in the adjusted images.
+    points = st.X.copy()
+    check_ok = np.zeros(n, dtype=bool)
+    residuals = np.zeros((m, 2))
+    residuals[s.order] = stats.v_mm
+    check_pts = np.flatnonzero(role == PointRole.CHECK)
+    if check_pts.size:
+        t0 = time.perf_counter()
+        obs_c = np.flatnonzero(is_check_obs)
+        pc = problem.obs_point[obs_c]
+        n_imgs = np.array([len(np.unique(problem.obs_image[obs_c][pc == j])) for j in check_pts])
+        good = check_pts[n_imgs >= 2]
+        for j in check_pts[n_imgs < 2]:
+            warnings.append(f"check point '{problem.point_names[j]}' is in fewer than 2 images")
+        if good.size:
+            sel = obs_c[np.isin(pc, good)]
+            local = np.searchsorted(good, problem.obs_point[sel])
+            Rk = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
+            cam = problem.image_camera
+            res = intersect(
+                image_mm=problem.obs_mm[sel],
+                point_index=local,
+                image_index=problem.obs_image[sel],
+                position=st.C,
+                rotation=Rk,
+                focal_mm=problem.focal_mm[cam],
+                principal_point_mm=problem.principal_point_mm[cam],
+                weights=1.0 / problem.obs_sigma_mm[sel] ** 2,
+            )
+            points[good] = res.points
+            check_ok[good] = True
+            residuals[sel] = res.residuals
+            if stats.qcc is not None and stats.cov_p is not None:
+                stats.cov_p[good] = _check_point_covariance(
+                    problem, st, sel, local, res.points, stats.qcc, stats.sigma0
+                )
+        timings["check points"] = time.perf_counter() - t0
+    ctrl_res = np.zeros((n, 3))
+    cp = np.flatnonzero((role == PointRole.CONTROL) | check_ok)
+    ctrl_res[cp] = points[cp] - problem.control_xyz[cp]
+
+    used_final = used_mask.copy()
+    wn = np.zeros((m, 2))
+    rn = np.zeros((m, 2))
+    wn[s.order] = stats.w
+    rn[s.order] = stats.r
+    v2 = np.sum(residuals**2, axis=1)
+    cnt_i = np.bincount(problem.obs_image[used_final], minlength=k)
+    rms_i = np.sqrt(
+        np.bincount(problem.obs_image[used_final], weights=v2[used_final], minlength=k)
+        / np.maximum(2 * cnt_i, 1)
+    )
+    cnt_p = np.bincount(problem.obs_point[used_final], minlength=n)
+    rms_p = np.sqrt(
+        np.bincount(problem.obs_point[used_final], weights=v2[used_final], minlength=n)
+        / np.maximum(2 * cnt_p, 1)
+    )
+    timings["total"] = time.perf_counter() - t_start
+    cov_e = stats.cov_e
+    cov_p = stats.cov_p
+    return BundleResult(
+        position=readonly(st.C),
+        angles=readonly(st.ang),
+        points=readonly(points),
+        residuals_mm=readonly(residuals),
+        used=used_final,
+        normalized_residuals=readonly(wn),
+        redundancy_numbers=readonly(rn),
+        control_residuals_m=readonly(ctrl_res),
+        check_intersected=check_ok,
+        sigma0=float(stats.sigma0),
+        redundancy=int(stats.redundancy),
+        n_equations=int(stats.n_equations),
+        n_unknowns=int(stats.n_unknowns),
+        iterations=total_iterations,
+        converged=converged,
+        cost=float(stats.cost),
+        datum=datum,
+        covariance_exterior=None if cov_e is None else readonly(cov_e),
+        covariance_points=None if cov_p is None else readonly(cov_p),
+        rms_image_mm=readonly(rms_i),
+        rms_point_mm=readonly(rms_p),
+        rejections=tuple(rejections),
+        timings=timings,
+        warnings=tuple(warnings),
+    )
+
+
+@dataclass
+class _Stats:
+    sigma0: float
+    redundancy: int
+    n_equations: int
+    n_unknowns: int
+    cost: float
+    v_mm: FloatArray
+    w: FloatArray
+    r: FloatArray
+    w_ctrl: FloatArray
+    v_ctrl: FloatArray
+    cov_e: FloatArray | None = None
+    cov_p: FloatArray | None = None
+    qcc: FloatArray | None = None
+
+
+def _check_point_covariance(
+    problem: BundleProblem,
+    st: _State,
+    sel: IntArray,
+    local: IntArray,
+    X: FloatArray,
+    Qcc: FloatArray,
+    sigma0: float,
+) -> FloatArray:
+    """Covariance of intersected check points with the adjusted images' own uncertainty.
+
+    ``X = X(l, e)`` solves the intersection normal equations ``N_p dX = A_p' l``, so
+    ``dX/de_i = -N_p^-1 sum_(o in i) A_p,o' A_e,o`` and, with the check observations
+    independent of the adjustment, ``Q_X = N_p^-1 + sum_(i, i') G_i Qcc_(i i') G_i'^T``
+    (propagation of variances; Förstner & Wrobel, "Photogrammetric computer vision", 2016,
+    sec. 2.7). Scaled by the adjustment's sigma0^2.
+    """
+    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
+    dR = np.ascontiguousarray(
+        np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
+    )
+    cam = problem.image_camera
+    oi = problem.obs_image[sel]
+    A = _kernels_stats.design_rows(
+        np.ascontiguousarray(problem.obs_sigma_mm[sel]),
+        oi,
+        local,
+        st.C,
+        R,
+        dR,
+        np.ascontiguousarray(problem.focal_mm[cam]),
+        np.ascontiguousarray(X),
+    )
+    Ae, Ap = A[:, :, :6], A[:, :, 6:]
+    out = np.empty((X.shape[0], 3, 3))
+    for j in range(X.shape[0]):
+        rows = np.flatnonzero(local == j)
+        Np = np.einsum("oki,okj->ij", Ap[rows], Ap[rows])
+        Npi = np.linalg.inv(Np)
+        images = np.unique(oi[rows])
+        G = np.stack(
+            [
+                -Npi @ np.einsum("oki,okj->ij", Ap[rows][oi[rows] == i], Ae[rows][oi[rows] == i])
+                for i in images
+            ]
+        )  # (t, 3, 6)
+        idx = (6 * images[:, None] + np.arange(6)[None, :]).ravel()
+        Gm = np.concatenate(list(G), axis=1)  # (3, 6t)
+        out[j] = sigma0**2 * (Npi + Gm @ Qcc[np.ix_(idx, idx)] @ Gm.T)
+    return out
+
+
+def _statistics(
+    problem: BundleProblem,
+    st: _State,
+    s: _Structure,
+    d: _Data,
+    lin: _Linear,
+    solver: _Solver,
+    o: AdjustmentOptions,
+    datum: str,
+    n_fixed: int,
+    timings: dict[str, float],
+) -> _Stats:
+    """sigma0, redundancy, residuals, covariances and normalised residuals at the solution."""
+    t0 = time.perf_counter()
+    k, n = problem.n_images, problem.n_points
+    m_used = len(s.order)
+    n_ctrl_eq = int(np.isfinite(d.ctrl_sig).sum())
+    n_eq = 2 * m_used + n_ctrl_eq + 3 * len(d.gnss_idx) + 3 * len(d.imu_idx)
+    active_points = np.zeros(n, dtype=bool)
+    active_points[s.op] = True
+    n_unknowns = 6 * k - n_fixed + 3 * int(active_points.sum())
+    defect = 7 if datum == "inner constraints" else 0
+    redundancy = n_eq - n_unknowns + defect
+    if redundancy <= 0:
+        raise DegenerateConfiguration(
+            f"no redundancy: {n_eq} observation equations for {n_unknowns - defect} unknowns"
+        )
+    lres = lin.lres
+    vpv = float(np.sum(lin.wt[:, None] * lres**2))
+    lc, lg, la = _prior_terms(st, d)
+    vpv += float(np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
+    sigma0 = float(np.sqrt(vpv / redundancy))
+    v_mm = lres * d.sig
+    out = _Stats(
+        sigma0=sigma0,
+        redundancy=redundancy,
+        n_equations=n_eq,
+        n_unknowns=n_unknowns,
+        cost=vpv,
+        v_mm=v_mm,
+        w=np.zeros_like(lres),
+        r=np.zeros_like(lres),
+        w_ctrl=np.zeros((len(d.ctrl_idx), 3)),
+        v_ctrl=np.where(np.isfinite(d.ctrl_sig), st.X[d.ctrl_idx] - d.ctrl_xyz, 0.0),
+    )
+    need_q = o.compute_covariance or o.blunder_detection
+    if not need_q:
+        return out
+    Vinv, data, _ = solver.reduced(lin, 0.0)
+    N = scipy.sparse.csc_matrix((data, s.csc_indices, s.csc_indptr), shape=(6 * k, 6 * k))
+    M = N.toarray()
+    if datum == "inner constraints":
+        G, H = _nullspace(st)
+        M += G @ G.T
+    try:
+        c, low = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
+        Qcc = scipy.linalg.cho_solve((c, low), np.eye(6 * k), check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        raise DegenerateConfiguration("reduced camera system is singular at the solution") from exc
+    if datum == "inner constraints":
+        # Covariance under the inner constraints G'dx = 0 (Koch, "Parameter estimation and
+        # hypothesis testing in linear models", sec. 3.4): (N + GG')^-1 - H (H'GG'H)^-1 H'.
+        HG = H.T @ G
+        Qcc -= H @ np.linalg.solve(HG @ HG.T, H.T)
+    Qcc[solver.fixed_mask, :] = 0.0
+    Qcc[:, solver.fixed_mask] = 0.0
+    Qcc = np.ascontiguousarray(Qcc)
+    Qpp = _kernels.point_covariances(lin.W, Vinv, Qcc, s.ptr, s.oi)
+    if o.compute_covariance:
+        idx = np.arange(k)[:, None] * 6 + np.arange(6)[None, :]
+        out.cov_e = sigma0**2 * Qcc[idx[:, :, None], idx[:, None, :]]
+        cov_p = np.zeros((n, 3, 3))
+        cov_p[active_points] = sigma0**2 * Qpp[active_points]
+        out.cov_p = cov_p
+        out.qcc = Qcc
+    timings["covariance"] = timings.get("covariance", 0.0) + time.perf_counter() - t0
+    if o.blunder_detection:
+        t1 = time.perf_counter()
+        A = _kernels_stats.design_rows(d.sig, s.oi, s.op, st.C, lin.R, lin.d_rot, d.f, st.X)
+        aqa = _kernels_stats.observation_cofactors(A, lin.W, Vinv, Qpp, Qcc, s.ptr, s.oi, lin.wt)
+        r = np.clip(1.0 - aqa, 1e-12, 1.0)
+        w = np.sqrt(lin.wt)[:, None] * lres / (sigma0 * np.sqrt(r))
+        out.r = r
+        out.w = np.where(r > 1e-6, w, 0.0)
+        # Control: whitened residual (given - X)/sigma, r = 1 - Qpp_cc / sigma^2.
+        qd = np.diagonal(Qpp[d.ctrl_idx], axis1=1, axis2=2)
+        fin = np.isfinite(d.ctrl_sig)
+        rc = np.where(fin, 1.0 - qd / np.where(fin, d.ctrl_sig, 1.0) ** 2, 0.0)
+        out.w_ctrl = np.where(rc > 1e-6, lc / (sigma0 * np.sqrt(np.maximum(rc, 1e-12))), 0.0)
+        timings["snooping"] = timings.get("snooping", 0.0) + time.perf_counter() - t1
+    return out
+
+
+def _snoop(
+    problem: BundleProblem,
+    s: _Structure,
+    d: _Data,
+    stats: _Stats,
+    o: AdjustmentOptions,
+    n_rejected: int,
+) -> list[Rejection]:
+    """Rejections of this round: the largest normalised residual above the critical value,
+    and others above it that share neither image nor point with one already taken."""
+    w, wc, v_mm = stats.w, stats.w_ctrl, stats.v_mm
+    n_tests = w.size + int(np.isfinite(d.ctrl_sig).sum())
+    crit = o.critical_value
+    if crit is None:
+        crit = max(3.29, float(-ndtri(o.alpha / (2 * max(n_tests, 1)))))
+    wi = np.abs(w).max(axis=1) if w.size else np.zeros(0)
+    wcm = np.abs(wc).max(axis=1) if wc.size else np.zeros(0)
+    best_img = float(wi.max(initial=0.0))
+    best_ctrl = float(wcm.max(initial=0.0))
+    if max(best_img, best_ctrl) <= crit:
+        return []
+    if best_ctrl > best_img:
+        c = int(np.argmax(wcm))
+        j = int(d.ctrl_idx[c])
+        return [
+            Rejection(
+                kind="control",
+                observation=j,
+                image=None,
+                point=problem.point_names[j],
+                normalized_residual=best_ctrl,
+                residual=tuple(float(x) for x in stats.v_ctrl[c]),
+            )
+        ]
+    out: list[Rejection] = []
+    taken_i: set[int] = set()
+    taken_p: set[int] = set()
+    for a in np.argsort(-wi):
+        if wi[a] <= crit or n_rejected + len(out) >= o.max_rejections:
+            break
+        i, j = int(s.oi[a]), int(s.op[a])
+        if i in taken_i or j in taken_p:
+            continue
+        if out and wi[a] < 0.5 * best_img:
+            break  # much smaller ones may be smearing of the large ones: test them again
+        taken_i.add(i)
+        taken_p.add(j)
+        out.append(
+            Rejection(
+                kind="image",
+                observation=int(s.order[a]),
+                image=problem.image_names[i],
+                point=problem.point_names[j],
+                normalized_residual=float(wi[a]),
+                residual=(float(v_mm[a, 0]), float(v_mm[a, 1])),
+            )
+        )
+    return out
+
+
+def with_options(options: AdjustmentOptions, **changes: object) -> AdjustmentOptions:
+    """A copy of ``options`` with some fields changed (validated by the dataclass)."""
+    return replace(options, **changes)  # type: ignore[arg-type]
