@@ -22,8 +22,10 @@ def test_photogrammetry_imports_no_heavy_packages() -> None:
     """Importing the core must not pull in pycolmap, pyproj, cv2, web or database packages."""
     code = (
         "import sys, importlib, pkgutil, service.photogrammetry as p\n"
-        "for m in pkgutil.iter_modules(p.__path__): importlib.import_module(p.__name__+'.'+m.name)\n"
-        "bad = [n for n in ('pycolmap','pyproj','cv2','fastapi','sqlalchemy') if n in sys.modules]\n"
+        "for m in pkgutil.walk_packages(p.__path__, p.__name__ + '.'):\n"
+        "    importlib.import_module(m.name)\n"
+        "heavy = ('pycolmap', 'pyproj', 'cv2', 'fastapi', 'sqlalchemy')\n"
+        "bad = [n for n in heavy if n in sys.modules]\n"
         "print(bad); raise SystemExit(1 if bad else 0)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

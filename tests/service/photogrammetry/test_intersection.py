@@ -38,7 +38,7 @@ def test_noise_free_is_exact() -> None:
 
 def test_against_opencv_two_views() -> None:
     rng = np.random.default_rng(2)
-    C, R, X, pi, ii, xy = _block(rng, 200, images=2)
+    C, R, _X, pi, ii, xy = _block(rng, 200, images=2)
     xy = xy + rng.normal(0, 0.004, xy.shape)
     res = intersect(image_mm=xy, point_index=pi, image_index=ii, position=C, rotation=R, focal_mm=F)
     Ps = []
@@ -85,7 +85,7 @@ def test_statistics_are_honest() -> None:
 
 def test_errors_name_the_point() -> None:
     rng = np.random.default_rng(4)
-    C, R, X, pi, ii, xy = _block(rng, 5)
+    C, R, _X, pi, ii, xy = _block(rng, 5)
     keep = ~((pi == 3) & (ii > 0))  # point 3 only in image 0
     with pytest.raises(TooFewPoints, match="point 3"):
         intersect(
