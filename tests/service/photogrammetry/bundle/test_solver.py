@@ -1,0 +1,244 @@
+"""Bundle block adjustment on seeded synthetic blocks with known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
+from service.photogrammetry.bundle.solver import AdjustmentOptions, BundleResult, adjust
+from service.photogrammetry.errors import DegenerateConfiguration, TooFewPoints
+from service.photogrammetry.similarity3d import fit_similarity3d
+from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+
+NO_SNOOP = AdjustmentOptions(blunder_detection=False)
+
+
+def _eo_z(result: BundleResult, block: SyntheticBlock) -> np.ndarray:
+    assert result.covariance_exterior is not None
+    sd = np.sqrt(np.diagonal(result.covariance_exterior, axis1=1, axis2=2))
+    d_ang = np.angle(np.exp(1j * (result.angles - block.true_angles)))
+    return np.column_stack([result.position - block.true_position, d_ang]) / sd
+
+
+def test_monte_carlo_statistics_are_honest() -> None:
+    """50 seeded 2 x 4 film blocks (3 um noise, 10 control, 10 check points).
+
+    sigma0 within 0.9-1.1; >= 99 % of the exterior orientation elements within 3 reported
+    sigmas of the truth; check point RMSE / predicted precision within 0.8-1.25 per axis.
+    """
+    sigma0, z, err2, var = [], [], [], []
+    for seed in range(50):
+        block = simulate_block(rng_seed=seed, strips=2, images_per_strip=4, check_points=10)
+        p = block.problem
+        r = adjust(p, NO_SNOOP)
+        assert r.converged
+        assert r.datum == "control"
+        sigma0.append(r.sigma0)
+        z.append(_eo_z(r, block))
+        chk = p.point_role == PointRole.CHECK
+        assert r.check_intersected[chk].all()
+        assert r.covariance_points is not None
+        err2.append((r.points[chk] - block.true_points[chk]) ** 2)
+        var.append(np.diagonal(r.covariance_points[chk], axis1=1, axis2=2))
+    s0 = np.array(sigma0)
+    assert np.all((s0 > 0.9) & (s0 < 1.1)), s0
+    zz = np.concatenate(z)
+    assert np.mean(np.abs(zz) < 3) >= 0.99
+    assert 0.85 < zz.std() < 1.15
+    ratio = np.sqrt(np.concatenate(err2).mean(axis=0) / np.concatenate(var).mean(axis=0))
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
+def test_accuracy_on_a_film_block() -> None:
+    """PITFALLS.md: a correct adjustment of a 2 x 4 film block reaches check points near
+    0.35 GSD and projection centres near 0.5 GSD (here with 3 um = 0.25 px noise)."""
+    block = simulate_block(rng_seed=11, strips=2, images_per_strip=4, check_points=20)
+    r = adjust(block.problem)
+    chk = block.problem.point_role == PointRole.CHECK
+    rmse = np.sqrt(np.mean(r.control_residuals_m[chk] ** 2, axis=0)) / block.gsd_m
+    centre = np.median(np.linalg.norm(r.position - block.true_position, axis=1)) / block.gsd_m
+    assert np.all(rmse[:2] < 0.6), rmse
+    assert rmse[2] < 1.0, rmse
+    assert centre < 1.0, centre
+
+
+def test_image_blunder_is_found_named_and_removed() -> None:
+    clean = simulate_block(rng_seed=5, strips=2, images_per_strip=4, check_points=5)
+    dirty = simulate_block(
+        rng_seed=5,
+        strips=2,
+        images_per_strip=4,
+        check_points=5,
+        image_blunders=1,
+        image_blunder_sigmas=20.0,
+    )
+    assert dirty.blunder_obs.size == 1
+    r = adjust(dirty.problem)
+    rejected = [x.observation for x in r.rejections if x.kind == "image"]
+    assert rejected == [int(dirty.blunder_obs[0])]
+    rej = r.rejections[0]
+    assert rej.normalized_residual > 10
+    assert rej.image == dirty.problem.image_names[dirty.problem.obs_image[rejected[0]]]
+    ref = adjust(clean.problem)
+    assert ref.rejections == ()
+    assert r.covariance_exterior is not None
+    sd = np.sqrt(np.diagonal(r.covariance_exterior, axis1=1, axis2=2))
+    diff = np.column_stack([r.position - ref.position, r.angles - ref.angles])
+    assert np.all(np.abs(diff) < sd)  # equal to the blunder-free solution within precision
+
+
+def test_control_blunder_is_found_named_and_removed() -> None:
+    block = simulate_block(
+        rng_seed=7,
+        strips=2,
+        images_per_strip=4,
+        check_points=5,
+        control_blunders=1,
+        control_blunder_m=1.0,
+    )
+    bad = int(block.control_blunder_point[0])
+    r = adjust(block.problem)
+    ctrl = [x for x in r.rejections if x.kind == "control"]
+    assert [x.point for x in ctrl] == [block.problem.point_names[bad]]
+    assert any(block.problem.point_names[bad] in w for w in r.warnings)
+    clean = adjust(
+        simulate_block(rng_seed=7, strips=2, images_per_strip=4, check_points=5).problem,
+        NO_SNOOP,
+    )
+    assert r.covariance_exterior is not None
+    sd = np.sqrt(np.diagonal(r.covariance_exterior, axis1=1, axis2=2))
+    assert np.all(np.abs(r.position - clean.position) < 3 * sd[:, :3])
+
+
+def test_free_network_uses_inner_constraints_and_says_so() -> None:
+    block = simulate_block(rng_seed=3, strips=2, images_per_strip=4, control="none")
+    r = adjust(block.problem, NO_SNOOP)
+    assert r.datum == "inner constraints"
+    assert any("free network" in w for w in r.warnings)
+    # Up to a similarity the free network is the truth.
+    fit = fit_similarity3d(source=r.position, target=block.true_position)
+    assert np.sqrt(np.mean(fit.residuals**2)) < 0.5
+    # The redundancy counts the 7-parameter datum defect.
+    p = block.problem
+    n_eq = 2 * p.n_observations
+    assert r.redundancy == n_eq - (6 * p.n_images + 3 * p.n_points) + 7
+    assert 0.9 < r.sigma0 < 1.1
+
+
+def test_gnss_alone_fixes_the_datum() -> None:
+    block = simulate_block(
+        rng_seed=4, strips=2, images_per_strip=4, control="none", gnss_sigma_m=0.05
+    )
+    r = adjust(block.problem, NO_SNOOP)
+    assert r.datum == "gnss"
+    err = np.linalg.norm(r.position - block.true_position, axis=1)
+    assert np.median(err) < 0.2
+
+
+def test_control_on_a_line_is_degenerate() -> None:
+    block = simulate_block(rng_seed=2, strips=1, images_per_strip=5, control=3)
+    p = block.problem
+    ctrl = np.flatnonzero(p.point_role == PointRole.CONTROL)
+    # Move the given coordinates of all control points onto one line (along X).
+    given = p.control_xyz.copy()
+    t = np.linspace(0, 1, ctrl.size)
+    given[ctrl] = given[ctrl[0]] + t[:, None] * (given[ctrl[-1]] - given[ctrl[0]])
+    bad = _with(p, control_xyz=given)
+    with pytest.raises(DegenerateConfiguration, match="datum"):
+        adjust(bad, NO_SNOOP)
+
+
+def test_image_with_too_few_observations_is_named() -> None:
+    p = simulate_block(rng_seed=6, strips=1, images_per_strip=4, control=6).problem
+    keep = np.flatnonzero(p.obs_image != 3)
+    keep = np.concatenate([keep, np.flatnonzero(p.obs_image == 3)[:2]])
+    bad = _subset(p, keep)
+    with pytest.raises(TooFewPoints, match=f"'{p.image_names[3]}' \\(2\\)"):
+        adjust(bad, NO_SNOOP)
+
+
+def test_two_blocks_without_common_points_are_named() -> None:
+    p = simulate_block(rng_seed=8, strips=1, images_per_strip=6, control=8).problem
+    # Drop every observation linking images 0-2 with images 3-5.
+    left = np.isin(p.obs_image, [0, 1, 2])
+    pts_left = np.unique(p.obs_point[left])
+    pts_right = np.unique(p.obs_point[~left])
+    shared = np.intersect1d(pts_left, pts_right)
+    keep = np.flatnonzero(~(np.isin(p.obs_point, shared) & ~left))
+    bad = _subset(p, keep)
+    with pytest.raises(DegenerateConfiguration, match="2 parts"):
+        adjust(bad, NO_SNOOP)
+
+
+def test_converges_from_a_poor_start() -> None:
+    block = simulate_block(
+        rng_seed=9,
+        strips=3,
+        images_per_strip=5,
+        initial_position_sigma_m=20.0,
+        initial_angle_sigma_deg=2.0,
+        initial_point_sigma_m=20.0,
+    )
+    r = adjust(block.problem, NO_SNOOP)
+    assert r.converged
+    assert 0.9 < r.sigma0 < 1.1
+    assert np.median(np.linalg.norm(r.position - block.true_position, axis=1)) < 0.2
+
+
+def test_noise_free_block_recovers_the_truth() -> None:
+    block = simulate_block(
+        rng_seed=10,
+        strips=2,
+        images_per_strip=4,
+        image_noise=False,
+        control_noise=False,
+        exterior_noise=False,
+    )
+    r = adjust(block.problem, NO_SNOOP)
+    assert_allclose(r.position, block.true_position, atol=1e-6)
+    assert_allclose(r.angles, block.true_angles, atol=1e-9)
+    assert r.sigma0 < 1e-5
+
+
+# -- helpers -----------------------------------------------------------------------------------
+
+
+def _with(p, **changes):  # type: ignore[no-untyped-def]
+    fields = dict(
+        image_camera=p.image_camera,
+        position=p.position,
+        angles=p.angles,
+        focal_mm=p.focal_mm,
+        principal_point_mm=p.principal_point_mm,
+        points=p.points,
+        point_role=p.point_role,
+        obs_image=p.obs_image,
+        obs_point=p.obs_point,
+        obs_mm=p.obs_mm,
+        obs_sigma_mm=p.obs_sigma_mm,
+        control_xyz=p.control_xyz,
+        control_sigma_m=p.control_sigma_m,
+        gnss_image=p.gnss_image,
+        gnss_xyz=p.gnss_xyz,
+        gnss_sigma_m=p.gnss_sigma_m,
+        imu_image=p.imu_image,
+        imu_angles=p.imu_angles,
+        imu_sigma_rad=p.imu_sigma_rad,
+        image_names=p.image_names,
+        point_names=p.point_names,
+    )
+    fields.update(changes)
+    return problem_from_arrays(**fields)
+
+
+def _subset(p, keep):  # type: ignore[no-untyped-def]
+    keep = np.sort(keep)
+    return _with(
+        p,
+        obs_image=p.obs_image[keep],
+        obs_point=p.obs_point[keep],
+        obs_mm=p.obs_mm[keep],
+        obs_sigma_mm=p.obs_sigma_mm[keep],
+    )
