@@ -30,25 +30,28 @@ def linearize(
     pp: FloatArray,
     X: FloatArray,
     want_jacobian: bool,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:
+    o0: int,
+    o1: int,
+    lres: FloatArray,
+    W: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int]:
     """Whitened residuals ``l = (obs - proj) / sigma`` and the normal-equation blocks.
 
-    ``wt`` is the robust (IRLS) weight of each observation. Returns ``(l (m, 2), U (k, 6, 6),
-    V (n, 3, 3), W (m, 6, 3), gc (k, 6), gp (n, 3), behind)`` with ``behind`` the index of the
-    first observation behind its camera or -1. Without ``want_jacobian`` only ``l`` is filled.
+    Works on observations ``o0:o1`` (a range of whole points, so that threads can share the
+    work), writing ``lres (m, 2)`` and ``W (m, 6, 3)`` in that range and returning its own
+    ``U (k, 6, 6), V (n, 3, 3), gc (k, 6), gp (n, 3)`` sums and ``behind``, the index of the
+    first observation behind its camera or -1. ``wt`` is the robust (IRLS) weight of each
+    observation. Without ``want_jacobian`` only ``lres`` is written.
     """
-    m = obs.shape[0]
     k = C.shape[0]
     n = X.shape[0]
-    lres = np.zeros((m, 2))
     U = np.zeros((k, 6, 6)) if want_jacobian else np.zeros((0, 6, 6))
     V = np.zeros((n, 3, 3)) if want_jacobian else np.zeros((0, 3, 3))
-    W = np.zeros((m, 6, 3)) if want_jacobian else np.zeros((0, 6, 3))
     gc = np.zeros((k, 6)) if want_jacobian else np.zeros((0, 6))
     gp = np.zeros((n, 3)) if want_jacobian else np.zeros((0, 3))
     behind = -1
     A = np.empty((2, 9))
-    for o in range(m):
+    for o in range(o0, o1):
         i = oi[o]
         j = op[o]
         d0 = X[j, 0] - C[i, 0]
@@ -105,7 +108,7 @@ def linearize(
             for r in range(3):
                 for c in range(r):
                     V[j, r, c] = V[j, c, r]
-    return lres, U, V, W, gc, gp, behind
+    return U, V, gc, gp, behind
 
 
 @njit(cache=True, nogil=True)
@@ -172,18 +175,26 @@ def schur(
     pair_block: np.ndarray,
     diag_block: np.ndarray,
     n_blocks: int,
+    j0: int,
+    j1: int,
+    cnt0: int,
+    with_u: bool,
 ) -> tuple[FloatArray, FloatArray]:
-    """Reduced camera system ``S = U - W V^-1 W^T`` (upper blocks) and ``b = gc - W V^-1 gp``."""
+    """Reduced camera system ``S = U - W V^-1 W^T`` (upper blocks) and ``b = gc - W V^-1 gp``.
+
+    Sums over points ``j0:j1`` only (``cnt0`` is the index of their first observation pair),
+    so that threads can each form a part; ``U`` and ``gc`` enter when ``with_u``.
+    """
     k = U.shape[0]
-    n = ptr.shape[0] - 1
     S = np.zeros((n_blocks, 6, 6))
-    b = gc.copy()
-    for i in range(k):
-        S[diag_block[i]] += U[i]
+    b = gc.copy() if with_u else np.zeros_like(gc)
+    if with_u:
+        for i in range(k):
+            S[diag_block[i]] += U[i]
     Y = np.empty((6, 3))
     T = np.empty((6, 6))
-    cnt = 0
-    for j in range(n):
+    cnt = cnt0
+    for j in range(j0, j1):
         for a in range(ptr[j], ptr[j + 1]):
             ia = oi[a]
             # Y = W_a V_j^-1

@@ -21,9 +21,12 @@ adjusted again until none exceeds the critical value.
 
 from __future__ import annotations
 
+import itertools
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 import scipy.linalg
@@ -43,9 +46,15 @@ from .problem import BundleProblem, PointRole
 __all__ = ["AdjustmentOptions", "BundleResult", "Rejection", "adjust"]
 
 IntArray = NDArray[np.int64]
+_T = TypeVar("_T")
 
 #: Above this many images the reduced camera system is solved by sparse LU, below it dense.
-DENSE_LIMIT_IMAGES = 400
+DENSE_LIMIT_IMAGES = 50
+
+_SINGULAR = (
+    "reduced camera system is singular: the datum is not fixed or a part of the block is not "
+    "connected"
+)
 _DEBUG = False
 
 
@@ -75,6 +84,15 @@ class AdjustmentOptions:
     compute_covariance
         Compute the covariance of every image and point (a dense inverse of the reduced
         camera system: about (6k)^2 * 8 bytes).
+    num_threads
+        Threads that form the normal equations and the Schur complement (numba kernels
+        without the GIL, each over its own range of points).
+    linear_solver, pcg_tolerance, pcg_max_iterations
+        How each step solves the reduced camera system: ``"dense"`` Cholesky, ``"banded"``
+        Cholesky after a reverse Cuthill-McKee ordering, ``"sparse_lu"`` (SuperLU), or
+        ``"pcg"`` (conjugate gradients with a block-Jacobi preconditioner, for very large
+        blocks). ``"auto"``: dense up to 50 images, above that banded when the ordered
+        band is at most a sixth of the system, else sparse LU.
     """
 
     max_iterations: int = 100
@@ -91,6 +109,10 @@ class AdjustmentOptions:
     fixed_images: tuple[int, ...] = ()
     fixed_parameters: tuple[tuple[int, int], ...] = ()
     compute_covariance: bool = True
+    linear_solver: Literal["auto", "dense", "banded", "sparse_lu", "pcg"] = "auto"
+    num_threads: int = 2
+    pcg_tolerance: float = 1e-12
+    pcg_max_iterations: int = 2000
 
 
 @dataclass(frozen=True)
@@ -144,6 +166,9 @@ class BundleResult:
         Observations removed by data snooping, in order.
     timings
         Seconds per phase.
+    cost_history
+        ``(seconds, cost)`` after each accepted step of the last adjustment round (seconds
+        from the start of that round's iterations).
     warnings
         Flagged conditions (free network, images left with few observations, ...).
     """
@@ -172,6 +197,7 @@ class BundleResult:
     rejections: tuple[Rejection, ...]
     timings: dict[str, float] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    cost_history: tuple[tuple[float, float], ...] = ()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -193,9 +219,12 @@ class _Structure:
     csc_indices: NDArray[np.int32]
     csc_indptr: NDArray[np.int32]
     csc_diag: IntArray  # position of each diagonal entry in the CSC data
+    chunks: list[tuple[int, int, int, int, int]]  # (j0, j1, o0, o1, first pair) per thread
 
 
-def _structure(oi: IntArray, op: IntArray, n: int, k: int, used: IntArray) -> _Structure:
+def _structure(
+    oi: IntArray, op: IntArray, n: int, k: int, used: IntArray, threads: int = 1
+) -> _Structure:
     sel = used[np.argsort(op[used], kind="stable")]
     oi_s = np.ascontiguousarray(oi[sel])
     op_s = np.ascontiguousarray(op[sel])
@@ -224,6 +253,17 @@ def _structure(oi: IntArray, op: IntArray, n: int, k: int, used: IntArray) -> _S
     indptr = np.zeros(6 * k + 1, dtype=np.int32)
     np.cumsum(np.bincount(colsorted, minlength=6 * k), out=indptr[1:])
     diag = np.flatnonzero(indices == colsorted)
+    # Split the points into `threads` ranges of about equal observation pairs.
+    t = np.diff(ptr)
+    pair_ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(t * (t + 1) // 2, out=pair_ptr[1:])
+    cuts = np.searchsorted(pair_ptr, np.linspace(0, pair_ptr[-1], max(threads, 1) + 1))
+    cuts[0], cuts[-1] = 0, n
+    chunks = [
+        (int(a), int(b), int(ptr[a]), int(ptr[b]), int(pair_ptr[a]))
+        for a, b in itertools.pairwise(cuts)
+        if b > a
+    ]
     return _Structure(
         order=sel,
         oi=oi_s,
@@ -238,6 +278,7 @@ def _structure(oi: IntArray, op: IntArray, n: int, k: int, used: IntArray) -> _S
         csc_indices=indices,
         csc_indptr=indptr,
         csc_diag=diag,
+        chunks=chunks,
     )
 
 
@@ -301,12 +342,70 @@ def _prior_terms(st: _State, d: _Data) -> tuple[FloatArray, FloatArray, FloatArr
     return lc, lg, la
 
 
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=8, thread_name_prefix="aerotri-bundle")
+    return _POOL
+
+
+def _map(fn: Callable[..., _T], chunks: list[tuple[int, int, int, int, int]]) -> list[_T]:
+    """Run the (nogil) kernel wrapper ``fn`` on each chunk, in threads when more than one."""
+    if len(chunks) == 1:
+        return [fn(*chunks[0])]
+    return list(_pool().map(lambda c: fn(*c), chunks))
+
+
+def _residuals(
+    st: _State,
+    s: _Structure,
+    d: _Data,
+    R: FloatArray,
+    dR: FloatArray,
+    wt: FloatArray,
+    jacobian: bool,
+) -> tuple[FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray, FloatArray], int]:
+    """Whitened residuals, W blocks and the summed U, V, gc, gp over all threads' chunks."""
+    m = len(d.obs)
+    lres = np.zeros((m, 2))
+    W = np.zeros((m, 6, 3)) if jacobian else np.zeros((0, 6, 3))
+
+    def run(j0: int, j1: int, o0: int, o1: int, _c: int) -> tuple[object, ...]:
+        out: tuple[object, ...] = _kernels.linearize(
+            d.obs,
+            d.sig,
+            wt,
+            s.oi,
+            s.op,
+            st.C,
+            R,
+            dR,
+            d.f,
+            d.pp,
+            st.X,
+            jacobian,
+            o0,
+            o1,
+            lres,
+            W,
+        )
+        return out
+
+    parts = _map(run, s.chunks)
+    behind = [int(p[4]) for p in parts if int(p[4]) >= 0]  # type: ignore[call-overload]
+    sums = tuple(
+        sum(np.asarray(p[i]) for p in parts[1:]) + np.asarray(parts[0][i]) for i in range(4)
+    )
+    return lres, W, sums, min(behind) if behind else -1  # type: ignore[return-value]
+
+
 def _cost(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> float:
     R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
     dR = np.zeros((len(R), 3, 3, 3))
-    lres, *_rest, behind = _kernels.linearize(
-        d.obs, d.sig, np.ones(len(d.obs)), s.oi, s.op, st.C, R, dR, d.f, d.pp, st.X, False
-    )
+    lres, _, _, behind = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
     if behind >= 0:
         return np.inf
     _, rho = _robust_weights(lres, options)
@@ -333,13 +432,13 @@ def _linearize(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) 
     dR = np.ascontiguousarray(
         np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
     )
-    lres0, *_r, behind = _kernels.linearize(
-        d.obs, d.sig, np.ones(len(d.obs)), s.oi, s.op, st.C, R, dR, d.f, d.pp, st.X, False
-    )
-    wt, rho = _robust_weights(lres0, options)
-    lres, U, V, W, gc, gp, behind = _kernels.linearize(
-        d.obs, d.sig, wt, s.oi, s.op, st.C, R, dR, d.f, d.pp, st.X, True
-    )
+    if options.robust == "none":
+        wt = np.ones(len(d.obs))
+    else:
+        lres0, _, _, _ = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
+        wt, _ = _robust_weights(lres0, options)
+    lres, W, (U, V, gc, gp), behind = _residuals(st, s, d, R, dR, wt, True)
+    _, rho = _robust_weights(lres, options)
     if behind >= 0:
         raise DegenerateConfiguration(
             f"observation {int(s.order[behind])}: point lies behind its image during adjustment"
@@ -455,6 +554,7 @@ class _Solver:
         self.fixed_entries = np.flatnonzero(fixed_mask[rows] | fixed_mask[cols])
         self.fixed_diag = s.csc_diag[fixed_mask[rows[s.csc_diag]]]
         self.fixed_mask = fixed_mask
+        self.chosen: str = "choose"
 
     def reduced(self, lin: _Linear, lam: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Damped ``V^-1``, the reduced system's CSC data and its right-hand side."""
@@ -468,18 +568,29 @@ class _Solver:
         Vinv, bad = _kernels.invert_sym3(V)
         if bad >= 0:
             raise DegenerateConfiguration(f"point {bad}: not determined (rays parallel or too few)")
-        S, b = _kernels.schur(
-            U,
-            lin.W,
-            Vinv,
-            lin.gc,
-            lin.gp,
-            self.s.ptr,
-            self.s.oi,
-            self.s.pair_block,
-            self.s.diag_block,
-            self.s.n_blocks,
-        )
+
+        def part(j0: int, j1: int, _o0: int, _o1: int, c0: int) -> tuple[FloatArray, FloatArray]:
+            out: tuple[FloatArray, FloatArray] = _kernels.schur(
+                U,
+                lin.W,
+                Vinv,
+                lin.gc,
+                lin.gp,
+                self.s.ptr,
+                self.s.oi,
+                self.s.pair_block,
+                self.s.diag_block,
+                self.s.n_blocks,
+                j0,
+                j1,
+                c0,
+                j0 == 0,
+            )
+            return out
+
+        parts = _map(part, self.s.chunks)
+        S = parts[0][0] + sum(p[0] for p in parts[1:])
+        b = parts[0][1] + sum(p[1] for p in parts[1:])
         data = S.reshape(-1)[self.s.csc_src]
         data[self.fixed_entries] = 0.0
         data[self.fixed_diag] = 1.0
@@ -487,22 +598,49 @@ class _Solver:
         rhs[self.fixed_mask] = 0.0
         return Vinv, data, rhs
 
-    def solve(self, data: FloatArray, rhs: FloatArray, G: FloatArray | None) -> FloatArray:
+    def _band_layout(self) -> None:
+        """Block-level reverse Cuthill-McKee ordering and the banded layout of its lower part.
+
+        Strip-wise blocks have a narrow band after RCM (Cuthill & McKee 1969, reversed as in
+        George & Liu, "Computer solution of large sparse positive definite systems", 1981);
+        LAPACK's banded Cholesky (dpbtrf) then beats a general sparse LU.
+        """
+        s, k = self.s, self.k
+        B = scipy.sparse.coo_matrix(
+            (np.ones(len(s.block_i)), (s.block_i, s.block_k)), shape=(k, k)
+        ).tocsr()
+        B = (B + B.T).tocsr()
+        order = scipy.sparse.csgraph.reverse_cuthill_mckee(B, symmetric_mode=True)
+        P = (6 * order[:, None] + np.arange(6)[None, :]).ravel()
+        inv = np.empty_like(P)
+        inv[P] = np.arange(P.size)
+        rows = inv[s.csc_indices]
+        cols = inv[np.repeat(np.arange(6 * k), np.diff(s.csc_indptr))]
+        lower = np.flatnonzero(rows >= cols)
+        bw = int((rows[lower] - cols[lower]).max())
+        self.band_perm = P
+        self.band_width = bw
+        self.band_src = lower
+        self.band_pos = (rows[lower] - cols[lower]) * (6 * k) + cols[lower]
+
+    def _solve_banded(self, data: FloatArray, rhs: FloatArray) -> FloatArray:
+        n = 6 * self.k
+        ab = np.zeros((self.band_width + 1) * n)
+        ab[self.band_pos] = data[self.band_src]
+        try:
+            c = scipy.linalg.cholesky_banded(
+                ab.reshape(self.band_width + 1, n), lower=True, check_finite=False
+            )
+        except np.linalg.LinAlgError as exc:
+            raise DegenerateConfiguration(_SINGULAR) from exc
+        y = scipy.linalg.cho_solve_banded((c, True), rhs[self.band_perm], check_finite=False)
+        x = np.empty(n)
+        x[self.band_perm] = y
+        return x
+
+    def _solve_lu(self, data: FloatArray, rhs: FloatArray) -> FloatArray:
         n = 6 * self.k
         S = scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
-        if self.k <= DENSE_LIMIT_IMAGES or G is not None:
-            M = S.toarray()
-            if G is not None:
-                M += G @ G.T
-            try:
-                cf = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
-            except np.linalg.LinAlgError as exc:
-                raise DegenerateConfiguration(
-                    "reduced camera system is singular: the datum is not fixed or a part of "
-                    "the block is not connected"
-                ) from exc
-            x: FloatArray = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
-            return x
         try:
             lu = scipy.sparse.linalg.splu(
                 S,
@@ -511,18 +649,73 @@ class _Solver:
                 options={"SymmetricMode": True},
             )
         except RuntimeError as exc:
-            raise DegenerateConfiguration(
-                "reduced camera system is singular: the datum is not fixed or a part of the "
-                "block is not connected"
-            ) from exc
-        x = lu.solve(rhs)
+            raise DegenerateConfiguration(_SINGULAR) from exc
+        x: FloatArray = lu.solve(rhs)
         return x
+
+    def _solve_pcg(self, data: FloatArray, rhs: FloatArray) -> FloatArray:
+        """Conjugate gradients preconditioned by the inverse 6 x 6 diagonal blocks."""
+        n = 6 * self.k
+        S = scipy.sparse.csr_matrix(
+            scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
+        )
+        diag = np.stack([S[6 * i : 6 * i + 6, 6 * i : 6 * i + 6].toarray() for i in range(self.k)])
+        Dinv = np.linalg.inv(diag)
+        M = scipy.sparse.linalg.LinearOperator(
+            (n, n),
+            matvec=lambda v: np.einsum("kij,kj->ki", Dinv, v.reshape(self.k, 6)).ravel(),
+            dtype=np.float64,
+        )
+        x, info = scipy.sparse.linalg.cg(
+            S, rhs, M=M, rtol=self.options.pcg_tolerance, maxiter=self.options.pcg_max_iterations
+        )
+        if info != 0:
+            raise NoConvergence(
+                f"conjugate gradients: no convergence in {self.options.pcg_max_iterations} "
+                "iterations on the reduced camera system"
+            )
+        out: FloatArray = x
+        return out
+
+    def solve(self, data: FloatArray, rhs: FloatArray, G: FloatArray | None) -> FloatArray:
+        """Solve the (damped) reduced camera system, by the method chosen for this block."""
+        method: str = self.options.linear_solver
+        if method == "auto":
+            method = "dense" if self.k <= DENSE_LIMIT_IMAGES or G is not None else self.chosen
+        if method == "dense" or G is not None:
+            n = 6 * self.k
+            S = scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
+            M = S.toarray()
+            if G is not None:
+                M += G @ G.T
+            try:
+                cf = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
+            except np.linalg.LinAlgError as exc:
+                raise DegenerateConfiguration(_SINGULAR) from exc
+            x: FloatArray = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
+            return x
+        if method == "pcg":
+            return self._solve_pcg(data, rhs)
+        if method == "banded":
+            if not hasattr(self, "band_perm"):
+                self._band_layout()
+            return self._solve_banded(data, rhs)
+        if method == "sparse_lu":
+            return self._solve_lu(data, rhs)
+        # "choose": banded Cholesky when the RCM band is narrow (strip-wise blocks: its cost
+        # n bw^2 is then below SuperLU's on this machine), else sparse LU.
+        self._band_layout()
+        n = 6 * self.k
+        self.chosen = "banded" if self.band_width <= max(60, n // 6) else "sparse_lu"
+        return self.solve(data, rhs, G)
 
     def run(self, st: _State) -> tuple[_State, _Linear, int, bool]:
         o = self.options
         lam = o.initial_damping
         nu = 2.0
+        t_run = time.perf_counter()
         lin = _linearize(st, self.s, self.d, o)
+        self.history: list[tuple[float, float]] = [(time.perf_counter() - t_run, lin.cost)]
         it = 0
         converged = False
         while it < o.max_iterations:
@@ -548,6 +741,7 @@ class _Solver:
                 st = new
                 old_cost = lin.cost
                 lin = _linearize(st, self.s, self.d, o)
+                self.history.append((time.perf_counter() - t_run, lin.cost))
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
                 small_cost = abs(old_cost - lin.cost) <= o.function_tolerance * max(
@@ -647,7 +841,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         used = np.flatnonzero(used_mask)
         _check_geometry(problem, used)
         t0 = time.perf_counter()
-        s = _structure(problem.obs_image, problem.obs_point, n, k, used)
+        s = _structure(problem.obs_image, problem.obs_point, n, k, used, o.num_threads)
         timings["structure"] = timings.get("structure", 0.0) + time.perf_counter() - t0
         ctrl_idx = np.flatnonzero(np.isfinite(ctrl_sig_all).any(axis=1))
         d = _Data(
@@ -805,6 +999,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         rejections=tuple(rejections),
         timings=timings,
         warnings=tuple(warnings),
+        cost_history=tuple(solver.history),
     )
 
 

@@ -1,0 +1,197 @@
+"""Benchmark: fiducial detection on a 15000 x 15000 scan against decoding the scan once.
+
+A synthetic 8-bit scan of the LMK 15 layout (seed, 8 marks at about +-110 mm; scan rotation
+0.3 deg, film shrinkage 0.9995 / 0.9990, offset) is rendered band by band into a ``.npy`` file
+(never held whole in memory) and written once more as a TIFF with OpenCV (its default LZW
+compression, and uncompressed). Each measurement runs in a fresh subprocess so that its peak
+resident memory (``ru_maxrss``) is its own:
+
+- baseline: ``cv2.imread`` of the TIFF, the whole image decoded once;
+- ours: ``detect_fiducials`` on a ``numpy.memmap`` of the ``.npy`` (through
+  ``ArrayWindowReader``), which reads only the windows where the marks must lie, with the pixel
+  size given and with it estimated from the image.
+
+Printed: the median wall time of each (``--runs``), detection time as a ratio to the decode
+time (goal <= 0.5), and peak memory as a ratio to the decoded image size (goal < 1.5). Both
+files sit in the page cache (just written), so the decode baseline is CPU-bound, as is ours.
+
+Run: ``.venv/bin/python bench/interior.py [--size 15000] [--runs 3]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+LMK = {
+    "1": (110.033, 0.011),
+    "2": (-109.968, 0.024),
+    "3": (0.030, 110.017),
+    "4": (0.043, -109.998),
+    "5": (110.036, 109.998),
+    "6": (-109.958, -109.981),
+    "7": (-109.969, 110.022),
+    "8": (110.039, -109.998),
+}
+EXTENT_MM = 250.0
+
+
+def _maxrss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: kB
+
+
+def build(folder: Path, size: int) -> tuple[Path, Path, Path, float, np.ndarray]:
+    """Render the scan into ``scan.npy`` by bands; write ``scan_lzw.tif`` and ``scan_raw.tif``."""
+    import cv2
+
+    from service.photogrammetry.interior import FiducialMark
+    from service.photogrammetry.synthetic_scan import render_film_scan, scan_geometry
+
+    pixel = EXTENT_MM / size
+    shape = (size, size)
+    P = scan_geometry(
+        shape=shape,
+        pixel_size_mm=pixel,
+        rotation_deg=0.3,
+        scale=(0.9995, 0.999),
+        offset_mm=(1.3, -0.8),
+    )
+    npy = folder / "scan.npy"
+    out = np.lib.format.open_memmap(npy, mode="w+", dtype=np.uint8, shape=shape)
+    mark = FiducialMark(kind="dot", diameter_mm=1.2)
+    band = 1000
+    for r0 in range(0, size, band):
+        r1 = min(size, r0 + band)
+        out[r0:r1] = render_film_scan(
+            shape=shape,
+            pixel_from_film=P,
+            fiducials_mm=LMK,
+            mark=mark,
+            polarity="dark",
+            window=(r0, r1, 0, size),
+            noise_dn=3.0,
+            seed=1,
+        )
+    out.flush()
+    del out
+    img = np.load(npy, mmap_mode="r")
+    lzw, raw = folder / "scan_lzw.tif", folder / "scan_raw.tif"
+    cv2.imwrite(str(lzw), np.ascontiguousarray(img))  # OpenCV's default: LZW
+    cv2.imwrite(str(raw), np.ascontiguousarray(img), [cv2.IMWRITE_TIFF_COMPRESSION, 1])
+    return npy, lzw, raw, pixel, P
+
+
+def child(mode: str, path: str, runs: int, pixel: float | None) -> None:
+    """One measurement in this (fresh) process; prints JSON."""
+    import cv2
+
+    from service.photogrammetry.interior import ArrayWindowReader, FiducialMark, detect_fiducials
+
+    base = _maxrss_bytes()
+    times = []
+    result: dict[str, object] = {}
+    for _ in range(runs):
+        if mode == "decode":
+            t0 = time.perf_counter()
+            img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+            times.append(time.perf_counter() - t0)
+            result["shape"] = list(img.shape)
+            del img
+        else:
+            mm = np.load(path, mmap_mode="r")
+            t0 = time.perf_counter()
+            det = detect_fiducials(
+                ArrayWindowReader(mm),
+                fiducials_mm=LMK,
+                pixel_size_mm=pixel,
+                mark=FiducialMark(kind="dot", diameter_mm=1.2),
+            )
+            times.append(time.perf_counter() - t0)
+            result["marks"] = {k: list(v) for k, v in det.items()}
+            result["pixels_read"] = det.pixels_read
+            result["pixel_size_mm"] = det.pixel_size_mm
+            del mm
+    result.update(times=times, base_rss=base, peak_rss=_maxrss_bytes())
+    print(json.dumps(result))
+
+
+def _run(mode: str, path: Path, runs: int, pixel: float | None) -> dict[str, object]:
+    cmd = [sys.executable, __file__, "--child", mode, "--path", str(path), "--runs", str(runs)]
+    if pixel is not None:
+        cmd += ["--pixel", repr(pixel)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    res: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=15000)
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--child", choices=["decode", "detect"])
+    ap.add_argument("--path")
+    ap.add_argument("--pixel", type=float)
+    args = ap.parse_args()
+    if args.child:
+        child(args.child, args.path, args.runs, args.pixel)
+        return
+    with tempfile.TemporaryDirectory(prefix="aerotri-bench-") as tmp:
+        t0 = time.perf_counter()
+        npy, lzw, raw, pixel, P = build(Path(tmp), args.size)
+        decoded = args.size * args.size
+        print(
+            f"scan {args.size} x {args.size} px uint8 ({decoded / 1e6:.0f} MB decoded), "
+            f"{pixel * 1000:.2f} um/px, built in {time.perf_counter() - t0:.1f} s; "
+            f"TIFF LZW {lzw.stat().st_size / 1e6:.0f} MB, raw {raw.stat().st_size / 1e6:.0f} MB"
+        )
+        truth = {k: (P @ [*v, 1.0])[:2] for k, v in LMK.items()}
+        base = {
+            name: _run("decode", path, args.runs, None)
+            for name, path in (("cv2.imread TIFF LZW", lzw), ("cv2.imread TIFF raw", raw))
+        }
+        ours = {
+            name: _run("detect", npy, args.runs, px)
+            for name, px in (
+                ("detect, pixel size given", pixel),
+                ("detect, pixel size estimated", None),
+            )
+        }
+        for name, r in {**base, **ours}.items():
+            t = statistics.median(r["times"])  # type: ignore[arg-type]
+            peak = int(r["peak_rss"])  # type: ignore[call-overload]
+            print(
+                f"{name:30s} {t * 1000:8.1f} ms   peak RSS {peak / 1e6:6.0f} MB "
+                f"({peak / decoded:.2f} x decoded; interpreter and imports "
+                f"{int(r['base_rss']) / 1e6:.0f} MB)"
+            )  # type: ignore[call-overload]
+        for name, r in ours.items():
+            marks = r["marks"]
+            err = np.array([np.subtract(marks[k], truth[k]) for k in marks])  # type: ignore[index]
+            rms = float(np.sqrt(np.mean(err**2)))
+            print(
+                f"{name}: {len(marks)} marks, RMS error {rms:.3f} px, "  # type: ignore[arg-type]
+                f"read {int(r['pixels_read']) / decoded * 100:.1f} % of the pixels"
+            )  # type: ignore[call-overload]
+        t_det = {n: statistics.median(r["times"]) for n, r in ours.items()}  # type: ignore[arg-type]
+        for bname, b in base.items():
+            tb = statistics.median(b["times"])  # type: ignore[arg-type]
+            for oname, td in t_det.items():
+                print(f"ratio time  {oname} / {bname}: {td / tb:.3f} (goal <= 0.5)")
+        for oname, r in ours.items():
+            print(
+                f"ratio memory {oname} peak / decoded image: "
+                f"{int(r['peak_rss']) / decoded:.2f} (goal < 1.5)"
+            )  # type: ignore[call-overload]
+
+
+if __name__ == "__main__":
+    main()
