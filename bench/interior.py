@@ -45,8 +45,20 @@ LMK = {
 EXTENT_MM = 250.0
 
 
-def _maxrss_bytes() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: kB
+def _peak_rss_bytes() -> int:
+    """Peak resident memory of this process image: ``VmHWM`` of /proc/self/status (Linux).
+
+    ``ru_maxrss`` is not used: it keeps the high-water mark of the parent from before
+    ``exec`` (the parent holds the scan while writing the TIFFs).
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def build(folder: Path, size: int) -> tuple[Path, Path, Path, float, np.ndarray]:
@@ -92,11 +104,16 @@ def build(folder: Path, size: int) -> tuple[Path, Path, Path, float, np.ndarray]
 
 def child(mode: str, path: str, runs: int, pixel: float | None) -> None:
     """One measurement in this (fresh) process; prints JSON."""
-    import cv2
+    if mode == "decode":
+        import cv2
+    else:
+        from service.photogrammetry.interior import (
+            ArrayWindowReader,
+            FiducialMark,
+            detect_fiducials,
+        )
 
-    from service.photogrammetry.interior import ArrayWindowReader, FiducialMark, detect_fiducials
-
-    base = _maxrss_bytes()
+    base = _peak_rss_bytes()
     times = []
     result: dict[str, object] = {}
     for _ in range(runs):
@@ -120,7 +137,7 @@ def child(mode: str, path: str, runs: int, pixel: float | None) -> None:
             result["pixels_read"] = det.pixels_read
             result["pixel_size_mm"] = det.pixel_size_mm
             del mm
-    result.update(times=times, base_rss=base, peak_rss=_maxrss_bytes())
+    result.update(times=times, base_rss=base, peak_rss=_peak_rss_bytes())
     print(json.dumps(result))
 
 

@@ -1,0 +1,1855 @@
+"""Fiducial marks and the per-image interior orientation (vnitřní orientace) of scanned film.
+
+A film scan's pixel coordinates mean nothing until the fiducial marks (rámové značky) are found
+and the 2D transform from the scan to the calibrated fiducial frame is fitted for that image
+(CONVENTIONS.md, "Coordinate systems": pixel to image coordinates, film camera; the seed's
+"Snímkové souřadnice"). This module does the three steps of that and the digital-camera
+equivalent:
+
+1. :func:`detect_fiducials` finds the marks in a scan to sub-pixel, reading only windows of
+   the image (a :class:`WindowReader`), so that a 15000 x 15000 scan is never decoded whole.
+2. :func:`fit_interior` fits the transform pixel -> image mm (affine by default) with the
+   residual of every mark and names the marks it rejects.
+3. :class:`InteriorOrientation` maps pixels to ideal image coordinates (transform, then the
+   distortion correction about the principal point PPA) and back, vectorised, for film and
+   digital cameras; :func:`feature_mask` hides the marks and the film border from feature
+   extraction.
+
+Pixel convention (CONVENTIONS.md): ``(col, row)``, col right, row down, the centre of the
+top-left pixel at ``(0.5, 0.5)`` as in COLMAP. Image frame: ``x'`` right, ``y'`` up, in mm, the
+frame in which the calibration protocol gives the fiducial coordinates (its origin the fiducial
+centre); the PPA ``(x0, y0)`` is given in that frame.
+
+Detection (what is supported)
+-----------------------------
+The film frame is assumed roughly centred in the scan: its centre within ``max_offset_mm`` of
+the scan centre, rotated by at most ``max_rotation_deg`` from one of the four scan rotations
+0, 90, 180, 270 deg (``scan_rotation_deg``; ``None`` tries all four and refuses when the
+layout cannot tell them apart), not mirrored (a film scanned emulsion down must be flipped by
+the caller). The pixel size is either given or bracketed from the image size: the scan must
+contain the fiducial layout and extend at most ``max_border_mm`` beyond it on each side. Marks
+are point-symmetric (dots, crosses, rings with a central dot), dark on bright or bright on
+dark, on a locally uniform surround, at least ~4 px across. Grey or colour (averaged), 8 or
+16 bit, or float data.
+
+The method per mark (a loop over marks, each reading its own window):
+
+- coarse: the window where the mark must lie given the priors is read block-averaged by an
+  integer factor ``k`` (the mark ~10 px across), and correlated with synthetic templates of
+  the mark and its uniform surround (two diameters square), at sizes 10 % apart across the
+  pixel-size bracket (zero-mean normalised cross-correlation, Lewis 1995, "Fast normalized
+  cross-correlation", with running sums for the local statistics); the best peaks (of either
+  sign when the polarity is ``"auto"``) are candidates;
+- appearance: the marks of one camera look alike, so candidates scoring more than
+  ``score_spread`` below the best candidate of the scan are dropped as image texture;
+- consistency: the candidates of all marks are matched to the layout by a two-point similarity
+  hypothesis and consensus (RANSAC, Fischler & Bolles 1981, evaluated exhaustively over the
+  pairs), which must agree with the priors on scale, rotation and offset; marks without a
+  consistent candidate are searched again in a small window around their predicted position.
+  Two or three consistent marks can be chance agreement of texture peaks (the priors leave
+  room for that), so then each must also score ``min_score_few``; a single mark cannot be
+  verified at all and is reported missing;
+- fine: the centre of point symmetry, ``I(c + d) = I(c - d)`` for all offsets ``d`` within a
+  disc about the mark, solved by Gauss-Newton on a cubic-spline interpolation of the pixels
+  with a linear background term, first on the block-averaged patch then at full resolution
+  (the symmetry criterion of e.g. Luhmann et al., "Close-Range Photogrammetry and 3D Imaging",
+  2nd ed., sec. 5.4.2, template-free, so it is unbiased for any point-symmetric mark and does
+  not depend on the template's size being right);
+- a final similarity fit rejects marks off by more than ``tolerance_mm``.
+
+A mark that is not found is left out of the result, never guessed, and
+:attr:`FiducialDetection.missing` says why.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, cast, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import fft as _fft
+from scipy import ndimage
+
+from ._validate import FloatArray, as_float_array, as_points, positive_scalar, readonly
+from .distortion import DistortionModel
+from .errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
+from .transforms2d import MIN_POINTS, Transform2D, Transform2DFit, TransformKind, fit_transform2d
+
+__all__ = [
+    "ArrayWindowReader",
+    "FiducialDetection",
+    "FiducialMark",
+    "InteriorFit",
+    "InteriorOrientation",
+    "MarkDiagnostics",
+    "MarkKind",
+    "Polarity",
+    "WindowReader",
+    "as_window_reader",
+    "detect_fiducials",
+    "feature_mask",
+    "fit_interior",
+]
+
+MarkKind = Literal["dot", "cross", "ring_dot"]
+Polarity = Literal["dark", "bright", "auto"]
+
+#: ``(x, y)`` -> ``(x, -y)``: pixel (col, row) to a right-handed frame (col, -row), so that the
+#: congruent and similarity kinds, which cannot reflect, map pixels to image mm (y up).
+_FLIP = np.diag([1.0, -1.0, 1.0])
+_KINDS: tuple[MarkKind, ...] = ("dot", "cross", "ring_dot")
+#: Pixels held at once while block-averaging a window (a band of rows at a time).
+_BAND_PIXELS = 1 << 22
+
+
+# ============================================================================ image access
+
+
+@runtime_checkable
+class WindowReader(Protocol):
+    """An image that can read a window without decoding the rest.
+
+    ``shape`` is ``(rows, cols)`` or ``(rows, cols, channels)``; ``read(row0, row1, col0, col1)``
+    returns the pixels ``[row0:row1, col0:col1]`` (``0 <= row0 < row1 <= rows``, likewise for
+    the columns) as an array of shape ``(row1 - row0, col1 - col0[, channels])``. The pipeline
+    provides one over TIFF tiles or strips; :class:`ArrayWindowReader` wraps an array or a
+    ``numpy.memmap``.
+    """
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Image shape, ``(rows, cols)`` or ``(rows, cols, channels)``."""
+        ...
+
+    def read(self, row0: int, row1: int, col0: int, col1: int) -> NDArray[Any]:
+        """The pixels ``[row0:row1, col0:col1]``."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class ArrayWindowReader:
+    """:class:`WindowReader` over an in-memory array or a ``numpy.memmap`` (windows are views).
+
+    Raises
+    ------
+    ShapeMismatch
+        Not a 2D (grey) or 3D (colour) numeric array.
+    """
+
+    array: NDArray[Any]
+
+    def __post_init__(self) -> None:
+        a = self.array
+        if not isinstance(a, np.ndarray) or a.ndim not in (2, 3):
+            raise ShapeMismatch(
+                f"image: expected a 2D or 3D array, got {getattr(a, 'shape', type(a).__name__)}"
+            )
+        if a.dtype.kind not in "uif" or a.size == 0:
+            raise ShapeMismatch(f"image: expected a non-empty numeric array, got dtype {a.dtype}")
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Shape of the wrapped array."""
+        return tuple(int(s) for s in self.array.shape)
+
+    def read(self, row0: int, row1: int, col0: int, col1: int) -> NDArray[Any]:
+        """A view of ``array[row0:row1, col0:col1]``."""
+        return self.array[row0:row1, col0:col1]
+
+
+def as_window_reader(image: object) -> WindowReader:
+    """Return ``image`` as a :class:`WindowReader` (arrays and memmaps are wrapped).
+
+    Raises
+    ------
+    ShapeMismatch
+        Neither an array nor an object with ``shape`` and ``read``.
+    """
+    if isinstance(image, np.ndarray):
+        return ArrayWindowReader(image)
+    if isinstance(image, WindowReader):
+        shape = tuple(image.shape)
+        if len(shape) not in (2, 3) or min(shape[:2]) < 1:
+            raise ShapeMismatch(f"image: reader shape must be (rows, cols[, channels]), {shape}")
+        return image
+    raise ShapeMismatch(
+        f"image: expected a numpy array or an object with shape and read(row0, row1, col0, col1),"
+        f" got {type(image).__name__}"
+    )
+
+
+class _CountingReader:
+    """Wraps a reader, checks each window and counts the pixels read."""
+
+    def __init__(self, reader: WindowReader) -> None:
+        self.reader = reader
+        self.rows, self.cols = (int(s) for s in reader.shape[:2])
+        self.pixels_read = 0
+
+    def gray(self, r0: int, r1: int, c0: int, c1: int) -> NDArray[Any]:
+        """The window as a 2D array (channels averaged), in its own dtype when grey."""
+        a = np.asarray(self.reader.read(r0, r1, c0, c1))
+        want = (r1 - r0, c1 - c0)
+        if a.shape[:2] != want or a.ndim not in (2, 3):
+            raise ShapeMismatch(
+                f"image: read({r0}, {r1}, {c0}, {c1}) returned shape {a.shape}, expected {want}"
+            )
+        if a.dtype.kind not in "uif":
+            raise ShapeMismatch(f"image: read() returned dtype {a.dtype}, expected numeric")
+        self.pixels_read += want[0] * want[1]
+        if a.ndim == 3:
+            a = a.mean(axis=2, dtype=np.float32)
+        return a
+
+    def decimated(self, r0: int, r1: int, c0: int, c1: int, k: int) -> FloatArray:
+        """Block means ``k x k`` of the window (cropped to whole blocks), read band by band."""
+        nb, nc = (r1 - r0) // k, (c1 - c0) // k
+        out = np.empty((nb, nc))
+        band = max(1, _BAND_PIXELS // max(1, (c1 - c0) * k))
+        for b0 in range(0, nb, band):
+            b1 = min(nb, b0 + band)
+            a = self.gray(r0 + b0 * k, r0 + b1 * k, c0, c0 + nc * k)
+            if k == 1:
+                out[b0:b1] = a
+                continue
+            acc: type[np.generic] = np.float64
+            if a.dtype == np.uint8 and k * k * 255 < 1 << 16:
+                acc = np.uint16
+            elif a.dtype in (np.uint8, np.uint16) and k * k * 65535 < 1 << 32:
+                acc = np.uint32
+            rows = a.reshape(b1 - b0, k, nc * k).sum(axis=1, dtype=acc)
+            out[b0:b1] = rows.reshape(b1 - b0, nc, k).sum(axis=2, dtype=np.float64) / (k * k)
+        return out
+
+
+# ============================================================================ marks
+
+
+@dataclass(frozen=True, kw_only=True)
+class FiducialMark:
+    """Shape of a fiducial mark, in film mm.
+
+    Attributes
+    ----------
+    kind : {'dot', 'cross', 'ring_dot'}
+        A filled disc; a cross of two bars along x' and y'; a ring with a central dot.
+    diameter_mm : float
+        Disc diameter, the cross's length from arm end to arm end, the ring's outer diameter.
+    line_width_mm : float, optional
+        Width of the cross's bars (default ``diameter / 6``) or of the ring (``diameter / 10``).
+    dot_diameter_mm : float, optional
+        Diameter of the ring's central dot (default ``0.3 * diameter``).
+    polarity : {'dark', 'bright', 'auto'}
+        Dark mark on a bright surround, bright on dark, or either.
+    """
+
+    kind: MarkKind = "dot"
+    diameter_mm: float = 1.0
+    line_width_mm: float | None = None
+    dot_diameter_mm: float | None = None
+    polarity: Polarity = "auto"
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ShapeMismatch(f"mark.kind: expected one of {_KINDS}, got {self.kind!r}")
+        if self.polarity not in ("dark", "bright", "auto"):
+            raise ShapeMismatch(f"mark.polarity: expected dark, bright or auto, {self.polarity!r}")
+        d = positive_scalar("mark.diameter_mm", self.diameter_mm)
+        object.__setattr__(self, "diameter_mm", d)
+        lw = self.line_width_mm
+        lw = (d / 6 if self.kind == "cross" else d / 10) if lw is None else lw
+        lw = positive_scalar("mark.line_width_mm", lw)
+        dd = positive_scalar(
+            "mark.dot_diameter_mm",
+            0.3 * d if self.dot_diameter_mm is None else self.dot_diameter_mm,
+        )
+        if lw >= d / 2:
+            raise ShapeMismatch(f"mark.line_width_mm: {lw} must be below half the diameter {d}")
+        if self.kind == "ring_dot" and dd / 2 >= d / 2 - lw:
+            raise ShapeMismatch(
+                f"mark.dot_diameter_mm: the dot ({dd} mm) must fit inside the ring "
+                f"(inner diameter {d - 2 * lw} mm)"
+            )
+        object.__setattr__(self, "line_width_mm", lw)
+        object.__setattr__(self, "dot_diameter_mm", dd)
+
+    def coverage(self, dx: ArrayLike, dy: ArrayLike) -> NDArray[np.bool_]:
+        """True where the offsets ``(dx, dy)`` (mm, film frame) from the centre are on the mark."""
+        x = np.asarray(dx, dtype=np.float64)
+        y = np.asarray(dy, dtype=np.float64)
+        h = self.diameter_mm / 2
+        w = float(self.line_width_mm or 0.0) / 2
+        if self.kind == "dot":
+            out: NDArray[np.bool_] = x * x + y * y <= h * h
+            return out
+        if self.kind == "cross":
+            ax, ay = np.abs(x), np.abs(y)
+            out = ((ax <= h) & (ay <= w)) | ((ay <= h) & (ax <= w))
+            return out
+        r2 = x * x + y * y
+        rd = float(self.dot_diameter_mm or 0.0) / 2
+        out = ((r2 <= h * h) & (r2 >= (h - 2 * w) ** 2)) | (r2 <= rd * rd)
+        return out
+
+    def template(self, pixel_mm: float, *, span: float = 2.0, supersample: int = 4) -> FloatArray:
+        """Anti-aliased image of the mark (coverage 0..1) on a square grid of ``pixel_mm``.
+
+        The grid spans ``span`` diameters (odd size), so that the mark's uniform surround is
+        part of the template; the mark's centre is the centre pixel.
+        """
+        t = max(2, math.ceil(span * self.diameter_mm / pixel_mm / 2))
+        s = supersample
+        sub = (np.arange(s) + 0.5) / s - 0.5
+        u = (np.arange(-t, t + 1)[:, None] + sub[None, :]).ravel() * pixel_mm
+        cov = self.coverage(u[None, :], u[:, None]).astype(np.float64)
+        n = 2 * t + 1
+        tmpl: FloatArray = cov.reshape(n, s, n, s).mean(axis=(1, 3))
+        return tmpl
+
+
+def _default_marks(mark: FiducialMark | Sequence[FiducialMark] | None) -> tuple[FiducialMark, ...]:
+    if mark is None:
+        return tuple(FiducialMark(kind=k) for k in _KINDS)
+    if isinstance(mark, FiducialMark):
+        return (mark,)
+    marks = tuple(mark)
+    if not marks or not all(isinstance(m, FiducialMark) for m in marks):
+        raise ShapeMismatch("mark: expected a FiducialMark or a non-empty sequence of them")
+    return marks
+
+
+def _layout(fiducials_mm: object) -> tuple[tuple[str, ...], FloatArray]:
+    """Names and ``(n, 2)`` coordinates of a fiducial layout ``{id: (x, y)}``."""
+    if not isinstance(fiducials_mm, Mapping) or not fiducials_mm:
+        raise ShapeMismatch("fiducials_mm: expected a non-empty mapping {mark id: (x, y)} in mm")
+    names = tuple(str(k) for k in fiducials_mm)
+    if len(set(names)) != len(names):
+        raise ShapeMismatch("fiducials_mm: mark ids are not distinct as strings")
+    xy = as_points("fiducials_mm", cast(ArrayLike, [fiducials_mm[k] for k in fiducials_mm]), 2)
+    return names, xy
+
+
+# ============================================================================ numerics
+
+
+class _Correlator:
+    """Zero-mean normalised cross-correlation of one image with many templates (Lewis 1995,
+    "Fast normalized cross-correlation"; OpenCV's TM_CCOEFF_NORMED), 'valid' part.
+
+    The image's FFT and its running sums (float64, of the image less its mean, so that the
+    local variance does not cancel catastrophically) are computed once for all templates up
+    to ``max_size`` pixels square.
+    """
+
+    def __init__(self, image: FloatArray, max_size: int) -> None:
+        self.shape = image.shape
+        img = image - image.mean()
+        self.fshape = tuple(_fft.next_fast_len(s + max_size - 1, real=True) for s in image.shape)
+        self.spectrum = _fft.rfft2(img, self.fshape)
+        self.c1 = self._integral(img)
+        self.c2 = self._integral(img * img)
+        self.flat_var = (1e-6 * float(np.max(np.abs(img)))) ** 2 if img.size else 0.0
+
+    @staticmethod
+    def _integral(a: FloatArray) -> FloatArray:
+        c = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
+        np.cumsum(np.cumsum(a, axis=0), axis=1, out=c[1:, 1:])
+        return c
+
+    @staticmethod
+    def _box(c: FloatArray, h: int, w: int) -> FloatArray:
+        out: FloatArray = c[h:, w:] - c[:-h, w:] - c[h:, :-w] + c[:-h, :-w]
+        return out
+
+    def ncc(self, template: FloatArray) -> FloatArray:
+        """``out[i, j]``: the template's top-left corner at ``image[i, j]``; flat windows
+        (no variance) score 0."""
+        th, tw = template.shape
+        H, W = self.shape
+        t = template - template.mean()
+        tn = float(np.sqrt(np.sum(t * t)))
+        n = th * tw
+        corr = _fft.irfft2(self.spectrum * _fft.rfft2(t[::-1, ::-1], self.fshape), self.fshape)
+        corr = corr[th - 1 : H, tw - 1 : W]
+        s1 = self._box(self.c1, th, tw)
+        var = np.maximum(self._box(self.c2, th, tw) - s1 * s1 / n, 0.0)
+        flat = var <= self.flat_var * n + 1e-300
+        out: FloatArray = np.where(flat, 0.0, corr / (np.sqrt(np.where(flat, 1.0, var)) * tn))
+        return np.clip(out, -1.0, 1.0)
+
+
+def _peaks(score: FloatArray, threshold: float, radius: int, count: int) -> FloatArray:
+    """Up to ``count`` local maxima ``>= threshold``: rows ``(row, col, value)`` with a
+    sub-pixel (parabola) position, best first."""
+    if score.size == 0:
+        return np.zeros((0, 3))
+    size = 2 * radius + 1
+    mx = ndimage.maximum_filter(score, size=size, mode="constant", cval=-np.inf)
+    cand = np.argwhere((score >= mx) & (score >= threshold))
+    if cand.size == 0:
+        return np.zeros((0, 3))
+    val = score[cand[:, 0], cand[:, 1]]
+    order = np.argsort(-val, kind="stable")[:count]
+    cand, val = cand[order], val[order]
+    pad = np.pad(score, 1, mode="edge")
+    r, c = cand[:, 0] + 1, cand[:, 1] + 1
+    offs = []
+    for left, mid, right in (
+        (pad[r - 1, c], pad[r, c], pad[r + 1, c]),
+        (pad[r, c - 1], pad[r, c], pad[r, c + 1]),
+    ):
+        den = left - 2 * mid + right
+        offs.append(
+            np.where(
+                den < 0, np.clip(0.5 * (left - right) / np.where(den < 0, den, -1), -0.5, 0.5), 0.0
+            )
+        )
+    return np.column_stack([cand[:, 0] + offs[0], cand[:, 1] + offs[1], val])
+
+
+class _RefineFailed(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class _Centre:
+    xy: FloatArray  # (2,) continuous (col, row) in the patch
+    cov: FloatArray  # (2, 2) px^2
+    symmetry: float
+    iterations: int
+
+
+def _symmetry_centre(
+    patch: FloatArray, start: FloatArray, radius: float, max_shift: float, step: float
+) -> _Centre:
+    """Centre of point symmetry of ``patch`` near ``start`` (continuous (col, row) coordinates).
+
+    Minimises ``sum_d (I(c + d) - I(c - d) - 2 g . d)^2`` over the centre ``c`` and a linear
+    background gradient ``g``, for offsets ``d`` on a grid of spacing ``step`` in the half
+    disc of ``radius``, with ``I`` the cubic spline through the pixels (Unser 1999, "Splines:
+    a perfect fit for signal and image processing"). Gauss-Newton with step halving; the
+    derivatives by ``c`` are central differences of the spline.
+    """
+    H, W = patch.shape
+    coef = ndimage.spline_filter(patch, order=3, mode="mirror")
+    n = int(radius // step)
+    g = np.arange(-n, n + 1) * step
+    dx, dy = np.meshgrid(g, g)
+    keep = (dx * dx + dy * dy <= radius * radius) & ((dy > 0) | ((dy == 0) & (dx > 0)))
+    d = np.column_stack([dx[keep], dy[keep]])
+    nd = d.shape[0]
+    if nd < 8:
+        raise _RefineFailed("the mark is too small to refine (fewer than 8 samples)")
+    h = 0.05
+    # Offsets of the 10 sample sets: c + d, c - d, then each of them shifted by +-h in x, y.
+    shifts = np.array([[0, 0], [h, 0], [-h, 0], [0, h], [0, -h]], dtype=np.float64)
+
+    def sample(pts: FloatArray) -> FloatArray:
+        if pts[:, 0].min() < 1.0 or pts[:, 1].min() < 1.0:
+            raise _RefineFailed("the mark lies too close to the edge of the scan")
+        if pts[:, 0].max() > W - 1 or pts[:, 1].max() > H - 1:
+            raise _RefineFailed("the mark lies too close to the edge of the scan")
+        out: FloatArray = ndimage.map_coordinates(
+            coef, [pts[:, 1] - 0.5, pts[:, 0] - 0.5], order=3, prefilter=False, mode="mirror"
+        )
+        return out
+
+    def values(c: FloatArray) -> tuple[FloatArray, FloatArray]:
+        v = sample(np.concatenate([c + d, c - d]))
+        return v[:nd], v[nd:]
+
+    def residual(ip: FloatArray, im: FloatArray, grad: FloatArray) -> FloatArray:
+        r: FloatArray = ip - im - 2 * d @ grad
+        return r
+
+    c = np.asarray(start, dtype=np.float64).copy()
+    grad = np.zeros(2)
+    ip, im = values(c)
+    r = residual(ip, im, grad)
+    cost = float(r @ r)
+    it = 0
+    J = np.zeros((nd, 4))
+    J[:, 2:] = -2 * d
+    converged = False
+    for it in range(1, 31):  # noqa: B007
+        pts = np.concatenate([(c + d)[None] + shifts[1:, None], (c - d)[None] + shifts[1:, None]])
+        v = sample(pts.reshape(-1, 2)).reshape(8, nd)
+        J[:, 0] = (v[0] - v[1] - v[4] + v[5]) / (2 * h)
+        J[:, 1] = (v[2] - v[3] - v[6] + v[7]) / (2 * h)
+        N = J.T @ J
+        try:
+            delta = -np.linalg.solve(N, J.T @ r)
+        except np.linalg.LinAlgError as exc:
+            raise _RefineFailed("the patch has no structure to locate (singular normals)") from exc
+        t = 1.0
+        for _ in range(20):
+            cn, gn = c + t * delta[:2], grad + t * delta[2:]
+            ipn, imn = values(cn)
+            rn = residual(ipn, imn, gn)
+            cn_cost = float(rn @ rn)
+            if cn_cost <= cost * (1 + 1e-12) + 1e-300:
+                break
+            t *= 0.5
+        else:
+            converged = True  # no descent step: at the minimum within rounding
+            break
+        c, grad, r, cost, ip, im = cn, gn, rn, cn_cost, ipn, imn
+        if np.linalg.norm(c - start) > max_shift:
+            raise _RefineFailed(
+                f"the symmetry centre moved {np.linalg.norm(c - start):.1f} px from the "
+                f"correlation peak (more than {max_shift:.1f} px)"
+            )
+        if float(np.abs(t * delta[:2]).max()) < 1e-4:
+            converged = True
+            break
+    if not converged:
+        raise _RefineFailed("the symmetry centre did not converge in 30 iterations")
+    allv = np.concatenate([ip, im])
+    spread = float(np.sum((allv - allv.mean()) ** 2))
+    symmetry = 1.0 - cost / spread if spread > 0 else 0.0
+    dof = max(1, nd - 4)
+    try:
+        Q = np.linalg.inv(J.T @ J)[:2, :2]
+    except np.linalg.LinAlgError:
+        Q = np.full((2, 2), np.inf)
+    cov = Q * cost / dof
+    return _Centre(xy=c, cov=cov, symmetry=symmetry, iterations=it)
+
+
+def _refine(
+    cr: _CountingReader, xy: FloatArray, diameter_px: float, k: int
+) -> tuple[FloatArray, FloatArray, float]:
+    """Sub-pixel centre (full-resolution (col, row)), its covariance and symmetry score."""
+    rho = 0.65 * diameter_px + 1.0
+    half = math.ceil(rho + 6 * k + 7)
+    ci, ri = math.floor(xy[0]), math.floor(xy[1])
+    r0, r1 = max(0, ri - half), min(cr.rows, ri + half + 1)
+    c0, c1 = max(0, ci - half), min(cr.cols, ci + half + 1)
+    if r1 - r0 < 8 or c1 - c0 < 8:
+        raise _RefineFailed("the mark lies too close to the edge of the scan")
+    patch = np.asarray(cr.gray(r0, r1, c0, c1), dtype=np.float64)
+    origin = np.array([c0, r0], dtype=np.float64)
+    start = xy - origin
+    if k >= 2:
+        ph, pw = (patch.shape[0] // k) * k, (patch.shape[1] // k) * k
+        dec = patch[:ph, :pw].reshape(ph // k, k, pw // k, k).mean(axis=(1, 3))
+        coarse = _symmetry_centre(dec, start / k, rho / k, max_shift=3.0, step=1.0)
+        start = coarse.xy * k
+    max_shift = max(2.0, 1.5 * k, 0.2 * diameter_px)
+    fine = _symmetry_centre(patch, start, rho, max_shift=max_shift, step=max(1.0, rho / 28))
+    return fine.xy + origin, fine.cov, fine.symmetry
+
+
+# ============================================================================ detection
+
+
+@dataclass(frozen=True, kw_only=True)
+class MarkDiagnostics:
+    """What the detector found, or did not, for one mark.
+
+    Attributes
+    ----------
+    mark : str
+        The mark's id.
+    found : bool
+    reason : str
+        Why the mark is missing ("" when found).
+    window : (row0, row1, col0, col1) or None
+        The search window (full-resolution pixels), None when it lies outside the scan.
+    score : float or None
+        Normalised cross-correlation of the best candidate with its template, signed so that
+        the expected polarity is positive.
+    kind, polarity : str or None
+        Template kind and polarity of the accepted (or best) candidate.
+    sigma_px : (float, float) or None
+        Standard deviation of the centre (col, row) from the symmetry fit (px).
+    symmetry : float or None
+        ``1 - sum r^2 / sum (I - mean I)^2`` of the symmetry fit (1 = perfectly symmetric).
+    residual_mm : float or None
+        Distance from the layout's similarity fit over all found marks (mm).
+    """
+
+    mark: str
+    found: bool
+    reason: str = ""
+    window: tuple[int, int, int, int] | None = None
+    score: float | None = None
+    kind: MarkKind | None = None
+    polarity: Literal["dark", "bright"] | None = None
+    sigma_px: tuple[float, float] | None = None
+    symmetry: float | None = None
+    residual_mm: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class FiducialDetection(Mapping[str, tuple[float, float]]):
+    """Detected fiducial marks: a read-only mapping ``{mark id: (col, row)}`` with diagnostics.
+
+    Only found marks are keys (COLMAP pixel convention, sub-pixel). A missing mark is a key of
+    :attr:`missing` with the reason.
+
+    Attributes
+    ----------
+    marks : mapping str -> (col, row)
+    missing : mapping str -> str
+        Every mark of the layout that was not found, with why.
+    diagnostics : tuple of MarkDiagnostics
+        One per mark of the layout, in layout order.
+    pixel_size_mm : float or None
+        Mean pixel size (mm) of the similarity fit of the found marks (None with < 2 marks).
+    scan_rotation_deg : int
+        The scan rotation (0, 90, 180, 270) the marks were found under.
+    similarity : Transform2D or None
+        Similarity ``(col, -row) -> (x', y')`` of the found marks (None with < 2).
+    pixels_read : int
+        Full-resolution pixels read from the image (windows may be read more than once).
+    image_shape : (rows, cols)
+    """
+
+    marks: Mapping[str, tuple[float, float]]
+    missing: Mapping[str, str]
+    diagnostics: tuple[MarkDiagnostics, ...]
+    pixel_size_mm: float | None
+    scan_rotation_deg: int
+    similarity: Transform2D | None
+    pixels_read: int
+    image_shape: tuple[int, int]
+
+    def __getitem__(self, key: str) -> tuple[float, float]:
+        return self.marks[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.marks)
+
+    def __len__(self) -> int:
+        return len(self.marks)
+
+    def describe_missing(self) -> str:
+        """``"4: <reason>; 7: <reason>"`` (empty when nothing is missing)."""
+        return "; ".join(f"{k}: {v}" for k, v in self.missing.items())
+
+
+@dataclass(frozen=True)
+class _Priors:
+    p_lo: float
+    p_hi: float
+    rotation: float  # scan rotation (rad)
+    max_rotation: float  # rad
+    max_offset_mm: float
+    tolerance_mm: float
+    diameter_mm: float
+    k: int
+
+
+def _pixel_size_range(
+    shape: tuple[int, int],
+    layout: FloatArray,
+    rotation_deg: int,
+    diameter_mm: float,
+    pixel_size_mm: float | None,
+    max_border_mm: float,
+) -> tuple[float, float]:
+    if pixel_size_mm is not None:
+        p = positive_scalar("pixel_size_mm", pixel_size_mm)
+        return p, p
+    rows, cols = shape
+    ext = layout.max(axis=0) - layout.min(axis=0)
+    ex, ey = (ext[1], ext[0]) if rotation_deg % 180 else (ext[0], ext[1])
+    lows = ((ex + diameter_mm) / cols, (ey + diameter_mm) / rows)
+    highs = ((ex + 2 * max_border_mm) / cols, (ey + 2 * max_border_mm) / rows)
+    lo, hi = max(lows), min(highs)
+    if lo > hi:  # a very unequal border: fall back to the hull of both brackets
+        lo, hi = min(lows), max(highs)
+    return float(lo), float(hi)
+
+
+def _windows(
+    shape: tuple[int, int], w: NDArray[np.complex128], pr: _Priors
+) -> list[tuple[int, int, int, int] | None]:
+    """Search window ``(row0, row1, col0, col1)`` of each mark (None when outside the scan)."""
+    rows, cols = shape
+    zc = complex(cols / 2, -rows / 2)
+    th = pr.rotation + np.linspace(-pr.max_rotation, pr.max_rotation, 9)
+    s = 1.0 / np.array([pr.p_lo, 0.5 * (pr.p_lo + pr.p_hi), pr.p_hi])
+    a = (s[:, None] * np.exp(1j * th)[None, :]).ravel()
+    z = zc + a[None, :] * w[:, None]  # (marks, hypotheses)
+    pad = (pr.max_offset_mm + 0.7 * pr.diameter_mm) / pr.p_lo + 2 * pr.k + 2
+    c_lo, c_hi = z.real.min(axis=1) - pad, z.real.max(axis=1) + pad
+    r_lo, r_hi = (-z.imag).min(axis=1) - pad, (-z.imag).max(axis=1) + pad
+    out: list[tuple[int, int, int, int] | None] = []
+    for i in range(w.shape[0]):
+        r0, r1 = max(0, int(r_lo[i])), min(rows, (math.ceil(r_hi[i])))
+        c0, c1 = max(0, int(c_lo[i])), min(cols, (math.ceil(c_hi[i])))
+        out.append((r0, r1, c0, c1) if r1 - r0 >= 4 * pr.k and c1 - c0 >= 4 * pr.k else None)
+    return out
+
+
+@dataclass(frozen=True)
+class _Search:
+    xy: FloatArray  # (n, 2) full-res (col, row)
+    score: FloatArray  # (n,)
+    spec: NDArray[np.intp]  # (n,) index into the mark specs
+    sign: NDArray[np.intp]  # (n,) +1 bright, -1 dark
+    best: float  # best score in the window (also below the threshold)
+
+
+def _search(
+    cr: _CountingReader,
+    window: tuple[int, int, int, int],
+    k: int,
+    pixel_mm: tuple[float, float],
+    specs: tuple[FiducialMark, ...],
+    min_score: float,
+    count: int,
+) -> _Search:
+    """Candidates of a mark in a window: NCC peaks of the templates at decimation ``k``.
+
+    ``pixel_mm`` brackets the pixel size: templates are made at sizes 10 % apart across it.
+    The correlation maps of all templates and signs are aligned on the template centre and
+    their maximum is searched for peaks once.
+    """
+    r0, r1, c0, c1 = window
+    img = cr.decimated(r0, r1, c0, c1, k)
+    lo, hi = pixel_mm
+    steps = max(1, math.ceil(math.log(hi / lo) / math.log(1.1)) + 1) if hi > 1.05 * lo else 1
+    sizes = np.geomspace(lo, hi, steps) if steps > 1 else np.array([math.sqrt(lo * hi)])
+    best_map = np.full(img.shape, -np.inf)
+    spec_map = np.zeros(img.shape, dtype=np.intp)
+    sign_map = np.ones(img.shape, dtype=np.intp)
+    templates = [
+        (j, spec, spec.template(float(q) * k)) for j, spec in enumerate(specs) for q in sizes
+    ]
+    templates = [tp for tp in templates if tp[2].shape[0] <= min(img.shape)]
+    corr = _Correlator(img, max((tp[2].shape[0] for tp in templates), default=1))
+    for j, spec, tmpl in templates:
+        t = tmpl.shape[0] // 2
+        ncc = corr.ncc(tmpl)
+        if spec.polarity == "auto":
+            sign = np.where(ncc >= 0, 1, -1)
+            val = np.abs(ncc)
+        else:
+            sgn = 1 if spec.polarity == "bright" else -1
+            sign = np.full(ncc.shape, sgn, dtype=np.intp)
+            val = sgn * ncc
+        view = (slice(t, img.shape[0] - t), slice(t, img.shape[1] - t))
+        bm, sm, gm = best_map[view], spec_map[view], sign_map[view]
+        better = val > bm
+        bm[better] = val[better]
+        sm[better] = j
+        gm[better] = sign[better]
+    finite = np.isfinite(best_map)
+    best = float(best_map[finite].max()) if np.any(finite) else 0.0
+    if best < min_score:
+        e = np.zeros(0, dtype=np.intp)
+        return _Search(np.zeros((0, 2)), np.zeros(0), e, e, max(best, 0.0))
+    sep = 0.5 * max(s.diameter_mm for s in specs) / hi / k
+    pk = _peaks(np.where(finite, best_map, -1.0), min_score, max(1, int(sep)), count)
+    ri, ci = np.rint(pk[:, 0]).astype(np.intp), np.rint(pk[:, 1]).astype(np.intp)
+    xy = np.column_stack([c0 + k * (pk[:, 1] + 0.5), r0 + k * (pk[:, 0] + 0.5)])
+    return _Search(xy, pk[:, 2], spec_map[ri, ci], sign_map[ri, ci], best)
+
+
+def _consensus(
+    cand_mark: NDArray[np.intp],
+    cand_z: NDArray[np.complex128],
+    cand_score: FloatArray,
+    w: NDArray[np.complex128],
+    zc: complex,
+    pr: _Priors,
+) -> tuple[complex, complex] | None:
+    """Best similarity ``z = a w + b`` from two candidates of different marks (most marks
+    with a candidate within tolerance, then the highest sum of scores), within the priors."""
+    i, j = np.triu_indices(cand_z.shape[0], k=1)
+    sel = cand_mark[i] != cand_mark[j]
+    i, j = i[sel], j[sel]
+    if i.size == 0:
+        return None
+    a = (cand_z[j] - cand_z[i]) / (w[cand_mark[j]] - w[cand_mark[i]])
+    b = cand_z[i] - a * w[cand_mark[i]]
+    s = np.abs(a)
+    dth = np.angle(a * np.exp(-1j * pr.rotation))
+    ok = (
+        (s >= 0.97 / pr.p_hi)
+        & (s <= 1.03 / pr.p_lo)
+        & (np.abs(dth) <= pr.max_rotation + math.radians(0.5))
+        & (np.abs(b - zc) <= 1.5 * (pr.max_offset_mm + pr.tolerance_mm) * s + 4 * pr.k)
+    )
+    a, b, s = a[ok], b[ok], s[ok]
+    if a.size == 0:
+        return None
+    pred = a[:, None] * w[None, cand_mark] + b[:, None]  # (hyp, candidates)
+    inl = np.abs(cand_z[None, :] - pred) <= pr.tolerance_mm * s[:, None]
+    # Per hypothesis and mark: the best inlier score (marks counted once).
+    order = np.argsort(cand_mark, kind="stable")
+    marks_sorted = cand_mark[order]
+    starts = np.flatnonzero(np.r_[True, marks_sorted[1:] != marks_sorted[:-1]])
+    S = np.where(inl[:, order], cand_score[order][None, :], -np.inf)
+    per_mark = np.maximum.reduceat(S, starts, axis=1)
+    count = np.sum(np.isfinite(per_mark), axis=1)
+    total = np.sum(np.where(np.isfinite(per_mark), per_mark, 0.0), axis=1)
+    best = int(np.lexsort((-total, -count))[0])
+    return complex(a[best]), complex(b[best])
+
+
+def _to_z(xy: FloatArray) -> NDArray[np.complex128]:
+    z: NDArray[np.complex128] = xy[..., 0] - 1j * xy[..., 1]
+    return z
+
+
+@dataclass
+class _Found:
+    xy: FloatArray
+    cov: FloatArray
+    symmetry: float
+    score: float
+    spec: int
+    sign: int
+
+
+def _detect_rotation(
+    cr: _CountingReader,
+    names: tuple[str, ...],
+    layout: FloatArray,
+    specs: tuple[FiducialMark, ...],
+    rotation_deg: int,
+    pixel_size_mm: float | None,
+    max_rotation_deg: float,
+    max_offset_mm: float,
+    max_border_mm: float,
+    min_score: float,
+    min_symmetry: float,
+    tolerance_mm: float,
+    candidates: int,
+    score_spread: float,
+    min_score_few: float,
+) -> FiducialDetection:
+    shape = (cr.rows, cr.cols)
+    diameter = max(s.diameter_mm for s in specs)
+    p_lo, p_hi = _pixel_size_range(
+        shape, layout, rotation_deg, diameter, pixel_size_mm, max_border_mm
+    )
+    p_mid = 0.5 * (p_lo + p_hi)
+    k = max(1, int(diameter / p_mid / 10))
+    pr = _Priors(
+        p_lo,
+        p_hi,
+        math.radians(rotation_deg),
+        math.radians(max_rotation_deg),
+        max_offset_mm,
+        tolerance_mm,
+        diameter,
+        k,
+    )
+    w = layout[:, 0] + 1j * layout[:, 1]
+    zc = complex(cr.cols / 2, -cr.rows / 2)
+    windows = _windows(shape, w, pr)
+    reasons: dict[int, str] = {}
+    searches: dict[int, _Search] = {}
+    for m, win in enumerate(windows):
+        if win is None:
+            reasons[m] = "its search window lies outside the scan"
+            continue
+        searches[m] = _search(cr, win, k, (p_lo, p_hi), specs, min_score, candidates)
+        if searches[m].score.size == 0:
+            reasons[m] = (
+                f"no mark-like peak in its window (best correlation {searches[m].best:.2f} "
+                f"below min_score {min_score:g})"
+            )
+    cm = np.concatenate(
+        [np.full(s.score.size, m, dtype=np.intp) for m, s in searches.items()]
+        + [np.zeros(0, np.intp)]
+    )
+    cxy = np.concatenate([s.xy for s in searches.values()] + [np.zeros((0, 2))])
+    csc = np.concatenate([s.score for s in searches.values()] + [np.zeros(0)])
+    cid = np.concatenate(
+        [np.arange(s.score.size, dtype=np.intp) for s in searches.values()] + [np.zeros(0, np.intp)]
+    )
+    # The marks of one camera look alike: candidates much weaker than the best one in the scan
+    # are image texture, not marks.
+    pool_min = max(min_score, float(csc.max()) - score_spread) if csc.size else min_score
+    keep = csc >= pool_min
+    for m, srch in searches.items():
+        if m not in reasons and not np.any(keep[cm == m]):
+            reasons[m] = (
+                f"its best candidate (correlation {float(srch.score.max()):.2f}) is much weaker "
+                f"than the best mark of the scan ({float(csc.max()):.2f}; score_spread "
+                f"{score_spread:g})"
+            )
+    cm, cxy, csc, cid = cm[keep], cxy[keep], csc[keep], cid[keep]
+    hyp = _consensus(cm, _to_z(cxy), csc, w, zc, pr) if cm.size else None
+    found: dict[int, _Found] = {}
+    if hyp is None:
+        for m in searches:
+            if m not in reasons:
+                reasons[m] = (
+                    "candidates found, but no two marks agree with the layout and the priors "
+                    "(scale, rotation, offset), so none can be verified"
+                )
+    else:
+        a, b = hyp
+        pred = a * w + b
+        tol_px = tolerance_mm * abs(a)
+        d = np.abs(_to_z(cxy) - pred[cm])
+        for m, srch in searches.items():
+            if m in reasons:
+                continue
+            mine = np.flatnonzero((cm == m) & (d <= tol_px))
+            if mine.size == 0:
+                near = float(d[cm == m].min()) / abs(a)
+                reasons[m] = (
+                    f"no candidate agrees with the layout (the nearest is {near:.2f} mm from "
+                    f"the predicted position, tolerance {tolerance_mm:g} mm)"
+                )
+                continue
+            c = mine[np.argmax(csc[mine])]
+            j = int(cid[c])
+            _accept(
+                cr,
+                m,
+                srch.xy[j],
+                float(srch.score[j]),
+                int(srch.spec[j]),
+                int(srch.sign[j]),
+                specs,
+                1.0 / abs(a),
+                k,
+                min_symmetry,
+                found,
+                reasons,
+            )
+    sim = _check_similarity(names, layout, found, reasons, tolerance_mm)
+    if sim is not None:
+        # Second chance for marks not found above: a small window about the prediction.
+        for m in range(len(names)):
+            if m in found or windows[m] is None:
+                continue
+            pz = sim.inverse().apply(layout[m : m + 1])[0]
+            pxy = np.array([pz[0], -pz[1]])
+            p_fit = sim.transform.scale
+            half = (tolerance_mm + 0.7 * diameter) / p_fit + 2 * k + 2
+            r0, r1 = max(0, int(pxy[1] - half)), min(cr.rows, (math.ceil(pxy[1] + half)))
+            c0, c1 = max(0, int(pxy[0] - half)), min(cr.cols, (math.ceil(pxy[0] + half)))
+            if r1 - r0 < 4 * k or c1 - c0 < 4 * k:
+                continue
+            srch = _search(cr, (r0, r1, c0, c1), k, (p_lo, p_hi), specs, pool_min, 1)
+            if srch.score.size == 0:
+                continue
+            trial: dict[int, _Found] = {}
+            trial_reasons: dict[int, str] = {}
+            _accept(
+                cr,
+                m,
+                srch.xy[0],
+                float(srch.score[0]),
+                int(srch.spec[0]),
+                int(srch.sign[0]),
+                specs,
+                p_fit,
+                k,
+                min_symmetry,
+                trial,
+                trial_reasons,
+            )
+            if m in trial:
+                v = layout[m] - sim.apply(np.array([[trial[m].xy[0], -trial[m].xy[1]]]))[0]
+                if float(np.hypot(*v)) <= tolerance_mm:
+                    found[m] = trial[m]
+                    reasons.pop(m, None)
+        sim = _check_similarity(names, layout, found, reasons, tolerance_mm)
+    if 2 <= len(found) < 4:
+        # Two or three marks agreeing with the layout can be chance agreement of texture peaks
+        # (the priors leave that room); they must each look like a mark.
+        weak = [m for m, f in found.items() if f.score < min_score_few]
+        agree = len(found)
+        for m in weak:
+            reasons[m] = (
+                f"only {agree} marks agree with the layout, too few to rule out chance "
+                f"agreement of image texture, and this one's correlation {found[m].score:.2f} "
+                f"is below min_score_few {min_score_few:g}"
+            )
+            del found[m]
+        if weak:
+            sim = _check_similarity(names, layout, found, reasons, tolerance_mm)
+    return _result(
+        names, layout, windows, searches, found, reasons, sim, rotation_deg, specs, cr, shape
+    )
+
+
+def _accept(
+    cr: _CountingReader,
+    m: int,
+    xy: FloatArray,
+    score: float,
+    spec: int,
+    sign: int,
+    specs: tuple[FiducialMark, ...],
+    pixel_mm: float,
+    k: int,
+    min_symmetry: float,
+    found: dict[int, _Found],
+    reasons: dict[int, str],
+) -> None:
+    """Refine a candidate and record it as found, or record why not."""
+    try:
+        pos, cov, sym = _refine(cr, xy, specs[spec].diameter_mm / pixel_mm, k)
+    except _RefineFailed as exc:
+        reasons[m] = f"sub-pixel refinement failed: {exc}"
+        return
+    if sym < min_symmetry:
+        reasons[m] = f"the candidate is not point-symmetric (symmetry {sym:.2f} < {min_symmetry:g})"
+        return
+    found[m] = _Found(pos, cov, sym, score, spec, sign)
+
+
+def _check_similarity(
+    names: tuple[str, ...],
+    layout: FloatArray,
+    found: dict[int, _Found],
+    reasons: dict[int, str],
+    tolerance_mm: float,
+) -> Transform2DFit | None:
+    """Similarity (col, -row) -> mm of the found marks; drop marks beyond the tolerance,
+    the largest first, while at least three remain."""
+    while len(found) >= 2:
+        idx = sorted(found)
+        src = np.array([[found[m].xy[0], -found[m].xy[1]] for m in idx])
+        fit = fit_transform2d("similarity", source=src, target=layout[idx])
+        v = np.hypot(fit.residuals[:, 0], fit.residuals[:, 1])
+        worst = int(np.argmax(v))
+        if v[worst] <= tolerance_mm or len(found) < 3:
+            return fit
+        m = idx[worst]
+        reasons[m] = (
+            f"{v[worst]:.2f} mm off the similarity fit of the other marks (tolerance "
+            f"{tolerance_mm:g} mm)"
+        )
+        del found[m]
+    return None
+
+
+def _result(
+    names: tuple[str, ...],
+    layout: FloatArray,
+    windows: list[tuple[int, int, int, int] | None],
+    searches: dict[int, _Search],
+    found: dict[int, _Found],
+    reasons: dict[int, str],
+    sim: Transform2DFit | None,
+    rotation_deg: int,
+    specs: tuple[FiducialMark, ...],
+    cr: _CountingReader,
+    shape: tuple[int, int],
+) -> FiducialDetection:
+    if sim is None and len(found) == 1:
+        (m,) = found
+        reasons[m] = (
+            f"a candidate was found (correlation {found[m].score:.2f}), but no second mark to "
+            "verify it against the layout"
+        )
+        found.clear()
+    diags = []
+    marks: dict[str, tuple[float, float]] = {}
+    missing: dict[str, str] = {}
+    for m, name in enumerate(names):
+        if m in found:
+            f = found[m]
+            marks[name] = (float(f.xy[0]), float(f.xy[1]))
+            res = None
+            if sim is not None:
+                v = layout[m] - sim.apply(np.array([[f.xy[0], -f.xy[1]]]))[0]
+                res = float(np.hypot(*v))
+            sd = np.sqrt(np.abs(np.diag(f.cov)))
+            diags.append(
+                MarkDiagnostics(
+                    mark=name,
+                    found=True,
+                    window=windows[m],
+                    score=f.score,
+                    kind=specs[f.spec].kind,
+                    polarity="bright" if f.sign > 0 else "dark",
+                    sigma_px=(float(sd[0]), float(sd[1])),
+                    symmetry=f.symmetry,
+                    residual_mm=res,
+                )
+            )
+        else:
+            reason = reasons.get(m, "not found")
+            missing[name] = reason
+            srch = searches.get(m)
+            best = float(srch.score[0]) if srch is not None and srch.score.size else None
+            diags.append(
+                MarkDiagnostics(
+                    mark=name, found=False, reason=reason, window=windows[m], score=best
+                )
+            )
+    return FiducialDetection(
+        marks=marks,
+        missing=missing,
+        diagnostics=tuple(diags),
+        pixel_size_mm=None if sim is None else sim.transform.scale,
+        scan_rotation_deg=rotation_deg,
+        similarity=None if sim is None else sim.transform,
+        pixels_read=cr.pixels_read,
+        image_shape=shape,
+    )
+
+
+def detect_fiducials(
+    image: object,
+    *,
+    fiducials_mm: Mapping[str, ArrayLike] | Mapping[int, ArrayLike],
+    pixel_size_mm: float | None = None,
+    mark: FiducialMark | Sequence[FiducialMark] | None = None,
+    scan_rotation_deg: int | None = 0,
+    max_rotation_deg: float = 3.0,
+    max_offset_mm: float = 5.0,
+    max_border_mm: float = 25.0,
+    min_score: float = 0.5,
+    min_symmetry: float = 0.5,
+    tolerance_mm: float = 0.5,
+    candidates: int = 5,
+    score_spread: float = 0.2,
+    min_score_few: float = 0.8,
+) -> FiducialDetection:
+    """Find the fiducial marks of a film scan to sub-pixel, reading only windows of it.
+
+    Parameters
+    ----------
+    image : array (rows, cols[, channels]) or WindowReader
+        The scan; arrays and ``numpy.memmap`` are wrapped in :class:`ArrayWindowReader`. Any
+        numeric dtype (8 or 16 bit, float); colour channels are averaged.
+    fiducials_mm : mapping id -> (x, y)
+        The calibrated fiducial coordinates (image frame, mm), e.g.
+        ``CameraCalibration.fiducials_mm``.
+    pixel_size_mm : float, optional
+        Scan pixel size (mm); bracketed from the image size when omitted (module docstring).
+    mark : FiducialMark or sequence of them, optional
+        Expected mark shapes; the default tries a dot, a cross and a ring with a dot, each of
+        1 mm, either polarity. Giving the camera's own mark is faster and more selective.
+    scan_rotation_deg : {0, 90, 180, 270} or None
+        Counter-clockwise rotation of the film in the scan (0: x' to the right, y' up). None
+        tries all four; see Raises.
+    max_rotation_deg, max_offset_mm : float
+        Priors: the film's rotation from ``scan_rotation_deg`` and the offset of its centre
+        from the scan centre.
+    max_border_mm : float
+        Largest margin of the scan beyond the fiducial layout per side (scale bracket when
+        ``pixel_size_mm`` is None).
+    min_score : float
+        Smallest normalised cross-correlation of a candidate.
+    min_symmetry : float
+        Smallest point-symmetry score of a refined mark (see :class:`MarkDiagnostics`).
+    tolerance_mm : float
+        Largest distance of a mark from the similarity fit of the others (gross errors only; the
+        interior orientation's own test is :func:`fit_interior`'s).
+    candidates : int
+        Candidates kept per mark for the consistency test.
+    score_spread : float
+        Candidates scoring more than this below the best candidate of the scan are taken for
+        image texture (the marks of one camera look alike).
+    min_score_few : float
+        When only two or three marks agree with the layout (chance agreement of texture peaks
+        cannot be ruled out by geometry alone), each must score at least this.
+
+    Returns
+    -------
+    FiducialDetection
+        A mapping ``{id: (col, row)}`` of the marks found, with ``missing`` (why each other mark
+        is missing) and per-mark diagnostics.
+
+    Raises
+    ------
+    ShapeMismatch
+        Bad image, layout or options (named).
+    DegenerateConfiguration
+        ``scan_rotation_deg=None`` and two scan rotations explain the marks equally well (a
+        layout symmetric under that rotation): the caller must say how the film was scanned.
+
+    Notes
+    -----
+    Method and sources: module docstring. Missing marks are never guessed: a blank scan
+    returns an empty mapping; :func:`fit_interior` then raises :class:`TooFewPoints` naming
+    what was found.
+    """
+    cr = _CountingReader(as_window_reader(image))
+    if cr.rows < 16 or cr.cols < 16:
+        raise ShapeMismatch(f"image: {cr.rows} x {cr.cols} px is too small to hold a film frame")
+    names, layout = _layout(fiducials_mm)
+    if len(names) < 2:
+        raise TooFewPoints(f"fiducials_mm: {len(names)} mark given, at least 2 needed")
+    specs = _default_marks(mark)
+    for nm, val in (
+        ("max_rotation_deg", max_rotation_deg),
+        ("max_offset_mm", max_offset_mm),
+        ("max_border_mm", max_border_mm),
+        ("tolerance_mm", tolerance_mm),
+    ):
+        v = float(as_float_array(nm, val))
+        if v < 0:
+            raise ShapeMismatch(f"{nm}: must be >= 0, got {v}")
+    for nm, val in (
+        ("min_score", min_score),
+        ("min_score_few", min_score_few),
+        ("min_symmetry", min_symmetry),
+        ("score_spread", score_spread),
+    ):
+        if not 0 < val <= 1:
+            raise ShapeMismatch(f"{nm}: must be in (0, 1], got {val}")
+    if candidates < 1:
+        raise ShapeMismatch(f"candidates: must be >= 1, got {candidates}")
+    if scan_rotation_deg is not None and scan_rotation_deg not in (0, 90, 180, 270):
+        raise ShapeMismatch(
+            f"scan_rotation_deg: expected 0, 90, 180, 270 or None, got {scan_rotation_deg!r}"
+        )
+    rotations = (0, 90, 180, 270) if scan_rotation_deg is None else (int(scan_rotation_deg),)
+    args = (
+        max_rotation_deg,
+        max_offset_mm,
+        max_border_mm,
+        min_score,
+        min_symmetry,
+        tolerance_mm,
+        candidates,
+        score_spread,
+        min_score_few,
+    )
+    results = [
+        _detect_rotation(cr, names, layout, specs, rot, pixel_size_mm, *args) for rot in rotations
+    ]
+    if len(results) == 1:
+        return results[0]
+    return _choose_rotation(results, layout, names)
+
+
+def _choose_rotation(
+    results: list[FiducialDetection], layout: FloatArray, names: tuple[str, ...]
+) -> FiducialDetection:
+    """The scan rotation whose marks fit the layout best: most marks, then the smallest RMS of
+    an affine fit; refuses when the best two are not clearly apart (RMS ratio < 3)."""
+
+    def rms(r: FiducialDetection) -> float:
+        if len(r) < 4:
+            return math.inf
+        idx = [names.index(k) for k in r]
+        src = np.array([[c, -rr] for c, rr in r.values()])
+        fit = fit_transform2d("affine", source=src, target=layout[idx])
+        return float(np.sqrt(np.mean(fit.residuals**2)))
+
+    n = [len(r) for r in results]
+    top = [r for r in results if len(r) == max(n)]
+    if max(n) == 0 or len(top) == 1:
+        return top[0]
+    ranked = sorted(top, key=rms)
+    r0, r1 = rms(ranked[0]), rms(ranked[1])
+    if not (r0 * 3 < r1):
+        raise DegenerateConfiguration(
+            f"scan_rotation_deg: rotations {ranked[0].scan_rotation_deg} and "
+            f"{ranked[1].scan_rotation_deg} deg both find {max(n)} marks (affine RMS "
+            f"{r0 * 1000:.1f} and {r1 * 1000:.1f} um); the layout cannot tell them apart, "
+            "pass scan_rotation_deg"
+        )
+    return ranked[0]
+
+
+# ============================================================================ interior fit
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class InteriorFit:
+    """The fitted pixel -> image mm transform of one scan, with every mark's residual.
+
+    Attributes
+    ----------
+    kind : {'similarity', 'affine', 'projective', 'congruent'}
+    names : tuple of str
+        The measured marks, in layout order; the rows of the arrays below.
+    used, rejected : tuple of str
+        Marks in the final fit, and marks rejected (in the order they were rejected).
+    missing : mapping str -> str
+        Marks of the layout without a measurement (with the detector's reason, if known).
+    marks_px : (n, 2)
+        Measured (col, row).
+    fiducials_mm : (n, 2)
+        Calibrated (x', y').
+    residuals_mm : (n, 2)
+        ``fiducial - transform(mark)`` (mm) against the final fit, rejected marks included.
+    residuals_px : (n, 2)
+        ``mark - transform^-1(fiducial)`` (px), the same discrepancy in the scan.
+    normalized : (n,)
+        ``sqrt(v' Q_vv^-1 v) / sigma`` per mark (Baarda's data snooping, Mikhail et al.,
+        "Introduction to Modern Photogrammetry", App. B; ``sigma`` the a-priori ``sigma_mm``
+        or else sigma0); for rejected marks the prediction error over its standard deviation
+        ``sigma^2 (I + J Q J')``. Zero where the fit has no redundancy.
+    film_from_pixel : (3, 3)
+        Homogeneous matrix (col, row, 1) -> (x', y', w) (mm).
+    fit : Transform2DFit
+        The final least-squares fit, from ``(col, -row)`` (pixels turned right-handed, so that
+        the similarity and congruent kinds apply) to mm, with its covariance.
+    sigma0_mm : float or None
+        A-posteriori sigma0 of the final fit (mm), None without redundancy.
+    dof : int
+    rms_mm, rms_px : float
+        RMS of the residual vectors of the used marks (mm, px).
+    warnings : tuple of str
+        E.g. marks beyond the threshold that the redundancy did not allow to reject.
+    """
+
+    kind: TransformKind
+    names: tuple[str, ...]
+    used: tuple[str, ...]
+    rejected: tuple[str, ...]
+    missing: Mapping[str, str]
+    marks_px: FloatArray
+    fiducials_mm: FloatArray
+    residuals_mm: FloatArray
+    residuals_px: FloatArray
+    normalized: FloatArray
+    film_from_pixel: FloatArray
+    fit: Transform2DFit
+    sigma0_mm: float | None
+    dof: int
+    rms_mm: float
+    rms_px: float
+    warnings: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready report: transform, parameters, and every mark's residual in mm and px."""
+        marks = {}
+        for i, name in enumerate(self.names):
+            marks[name] = {
+                "px": [float(v) for v in self.marks_px[i]],
+                "mm": [float(v) for v in self.fiducials_mm[i]],
+                "residual_mm": [float(v) for v in self.residuals_mm[i]],
+                "residual_px": [float(v) for v in self.residuals_px[i]],
+                "normalized": float(self.normalized[i]),
+                "status": "rejected" if name in self.rejected else "used",
+            }
+        return {
+            "kind": self.kind,
+            "film_from_pixel": [[float(v) for v in row] for row in self.film_from_pixel],
+            "params_source": "(col, -row)",
+            "params": {
+                n: float(v) for n, v in zip(self.fit.param_names, self.fit.params, strict=True)
+            },
+            "param_std": {
+                n: float(v) for n, v in zip(self.fit.param_names, self.fit.param_std, strict=True)
+            },
+            "sigma0_mm": self.sigma0_mm,
+            "dof": self.dof,
+            "rms_mm": self.rms_mm,
+            "rms_px": self.rms_px,
+            "marks": marks,
+            "rejected": list(self.rejected),
+            "missing": dict(self.missing),
+            "warnings": list(self.warnings),
+        }
+
+
+def _flip(px: FloatArray) -> FloatArray:
+    out: FloatArray = px * np.array([1.0, -1.0])
+    return out
+
+
+def _param_jacobian(t: Transform2D, src: FloatArray, cofactor: FloatArray) -> FloatArray:
+    """``d apply(src) / d params`` (n, 2, u) by central differences, steps 1e-4 of each
+    parameter's cofactor standard deviation (exact for the linear kinds)."""
+    u = t.params.size
+    step = 1e-4 * np.sqrt(np.abs(np.diag(cofactor)))
+    step = np.where(step > 0, step, 1e-9 * np.maximum(np.abs(t.params), 1.0))
+    J = np.empty((src.shape[0], 2, u))
+    for k in range(u):  # a loop over the (at most 8) parameters
+        e = np.zeros(u)
+        e[k] = step[k]
+        hi = Transform2D(kind=t.kind, params=t.params + e).apply(src)
+        lo = Transform2D(kind=t.kind, params=t.params - e).apply(src)
+        J[:, :, k] = (hi - lo) / (2 * step[k])
+    return J
+
+
+def _quad(v: FloatArray, C: FloatArray) -> FloatArray:
+    """``sqrt(v_i' C_i^+ v_i)`` for (n, 2) vectors and (n, 2, 2) matrices."""
+    Ci = np.linalg.pinv(C, hermitian=True)
+    q = np.einsum("ni,nij,nj->n", v, Ci, v)
+    out: FloatArray = np.sqrt(np.maximum(q, 0.0))
+    return out
+
+
+def fit_interior(
+    *,
+    marks_px: Mapping[str, ArrayLike],
+    fiducials_mm: Mapping[str, ArrayLike] | Mapping[int, ArrayLike],
+    kind: TransformKind = "affine",
+    threshold_mm: float | None = 0.010,
+    k_sigma: float | None = None,
+    sigma_mm: float | None = None,
+) -> InteriorFit:
+    """Fit the pixel -> image mm transform of one scan from its fiducial marks.
+
+    Least squares (transforms2d, CONVENTIONS.md "Transforms": affine by default for scanned
+    film) from the measured pixels to the calibrated fiducial coordinates, then iterative
+    rejection (data snooping, Baarda 1968; Mikhail et al., "Introduction to Modern
+    Photogrammetry", App. B): while a mark's residual exceeds ``threshold_mm`` (or its
+    normalised residual exceeds ``k_sigma``), the mark with the largest normalised residual is
+    rejected and the fit repeated, as long as the remaining marks are at least one more than
+    the kind's minimum (otherwise the fit is kept and :attr:`InteriorFit.warnings` names the
+    marks over the threshold).
+
+    Parameters
+    ----------
+    marks_px : mapping id -> (col, row)
+        Measured marks (COLMAP convention), e.g. a :class:`FiducialDetection` or the marks a
+        user gave.
+    fiducials_mm : mapping id -> (x, y)
+        The calibrated layout (mm).
+    kind : {'affine', 'similarity', 'projective', 'congruent'}
+    threshold_mm : float or None
+        Largest accepted residual (length of the residual vector, mm); None: no mm test.
+    k_sigma : float or None
+        Largest accepted normalised residual; None: no sigma test.
+    sigma_mm : float, optional
+        A-priori standard deviation of a fiducial coordinate for the sigma test (default: the
+        fit's sigma0).
+
+    Returns
+    -------
+    InteriorFit
+
+    Raises
+    ------
+    TooFewPoints
+        Fewer measured marks than the kind needs (3 affine, 2 similarity, 4 projective); the
+        message lists the marks found and, from a detection, why the others are missing.
+    ShapeMismatch
+        A mark id that is not in the layout, a bad coordinate, an unknown kind.
+    DegenerateConfiguration
+        Marks on one line (affine, projective) or coincident, named.
+    """
+    names_all, layout = _layout(fiducials_mm)
+    if kind not in MIN_POINTS:
+        raise ShapeMismatch(
+            f"kind: unknown transform kind {kind!r}; expected one of {tuple(MIN_POINTS)}"
+        )
+    if not isinstance(marks_px, Mapping):
+        raise ShapeMismatch("marks_px: expected a mapping {mark id: (col, row)}")
+    given = {str(k): v for k, v in marks_px.items()}
+    unknown = [k for k in given if k not in names_all]
+    if unknown:
+        raise ShapeMismatch(
+            f"marks_px: mark(s) {', '.join(unknown)} not in the fiducial layout "
+            f"({', '.join(names_all)})"
+        )
+    for nm, val in (("threshold_mm", threshold_mm), ("k_sigma", k_sigma), ("sigma_mm", sigma_mm)):
+        if val is not None:
+            positive_scalar(nm, val)
+    detected_missing = dict(marks_px.missing) if isinstance(marks_px, FiducialDetection) else {}
+    names = tuple(n for n in names_all if n in given)
+    missing = {n: detected_missing.get(n, "not measured") for n in names_all if n not in given}
+    minimum = MIN_POINTS[kind]
+    if len(names) < minimum:
+        found = ", ".join(names) if names else "none"
+        why = "; ".join(f"{k}: {v}" for k, v in missing.items())
+        raise TooFewPoints(
+            f"marks_px: {len(names)} of {len(names_all)} fiducial marks found ({found}); a {kind} "
+            f"interior orientation needs at least {minimum}. Missing: {why}"
+        )
+    px = as_points("marks_px", cast(ArrayLike, [given[n] for n in names]), 2)
+    mm = layout[[names_all.index(n) for n in names]]
+    active = np.ones(len(names), dtype=bool)
+    rejected: list[str] = []
+    warnings: list[str] = []
+    while True:
+        idx = np.flatnonzero(active)
+        try:
+            fit = fit_transform2d(kind, source=_flip(px[idx]), target=mm[idx])
+        except (DegenerateConfiguration, TooFewPoints) as exc:
+            which = ", ".join(names[i] for i in idx)
+            raise type(exc)(f"marks_px (marks {which}): {exc}") from exc
+        J = _param_jacobian(fit.transform, _flip(px), fit.cofactor)
+        JQJ = np.einsum("nik,kl,njl->nij", J, fit.cofactor, J)
+        v_all = mm - fit.apply(_flip(px))
+        sigma = sigma_mm if sigma_mm is not None else fit.sigma0
+        norm = np.zeros(len(names))
+        if sigma is not None and sigma > 0:
+            eye = np.eye(2)[None]
+            Qvv = eye - JQJ  # used marks: residual cofactor
+            Qpred = eye + JQJ  # rejected marks: prediction-error cofactor
+            norm = np.where(active, _quad(v_all, Qvv), _quad(v_all, Qpred)) / sigma
+        length = np.hypot(v_all[:, 0], v_all[:, 1])
+        exceed = np.zeros(len(names), dtype=bool)
+        if threshold_mm is not None:
+            exceed |= length > threshold_mm
+        if k_sigma is not None and sigma is not None:
+            exceed |= norm > k_sigma
+        exceed &= active
+        if not exceed.any() or fit.dof == 0:
+            if fit.dof == 0:
+                warnings.append(
+                    f"no redundancy: {len(idx)} marks determine the {kind} transform exactly, "
+                    "so no mark can be checked"
+                )
+            break
+        if idx.size - 1 < minimum + 1:
+            bad = ", ".join(names[i] for i in np.flatnonzero(exceed))
+            warnings.append(
+                f"mark(s) {bad} exceed the threshold, but with {idx.size} marks a {kind} fit "
+                "cannot tell which is wrong; none rejected"
+            )
+            break
+        # Largest normalised residual first (the plain length when there is no sigma).
+        rank = np.where(exceed, norm if np.any(norm > 0) else length, -np.inf)
+        worst = int(np.argmax(rank))
+        active[worst] = False
+        rejected.append(names[worst])
+    used = tuple(names[i] for i in np.flatnonzero(active))
+    M = fit.matrix @ _FLIP
+    inv = fit.inverse().apply(mm)
+    res_px = px - _flip(inv)
+    a = active
+    return InteriorFit(
+        kind=kind,
+        names=names,
+        used=used,
+        rejected=tuple(rejected),
+        missing=missing,
+        marks_px=readonly(px),
+        fiducials_mm=readonly(mm),
+        residuals_mm=readonly(v_all),
+        residuals_px=readonly(res_px),
+        normalized=readonly(norm),
+        film_from_pixel=readonly(M),
+        fit=fit,
+        sigma0_mm=fit.sigma0,
+        dof=fit.dof,
+        rms_mm=float(np.sqrt(np.mean(np.sum(v_all[a] ** 2, axis=1)))),
+        rms_px=float(np.sqrt(np.mean(np.sum(res_px[a] ** 2, axis=1)))),
+        warnings=tuple(warnings),
+    )
+
+
+# ============================================================================ orientation
+
+
+def _apply_h(M: FloatArray, xy: FloatArray) -> FloatArray:
+    w = xy @ M[2, :2] + M[2, 2]
+    out: FloatArray = (xy @ M[:2, :2].T + M[:2, 2]) / w[:, None]
+    return out
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class InteriorOrientation:
+    """Pixel <-> ideal image coordinates of one image (film scan or digital camera).
+
+    ``pixel_to_ideal_mm``: pixel (col, row) -> image frame (x', y') by ``film_from_pixel``
+    (the fiducial transform for film, CONVENTIONS.md "Coordinate systems"; for a digital camera
+    ``x' = (col - w/2) p``, ``y' = (h/2 - row) p``), then the distortion correction about the
+    PPA: ``ideal = PPA + to_ideal(x' - PPA)`` (CONVENTIONS.md "Interior orientation"). The result
+    is in the image frame (origin the fiducial centre, or the sensor centre), the frame in which
+    collinearity takes ``x0, y0`` (:mod:`.collinearity`). ``ideal_mm_to_pixel`` is the inverse.
+
+    Attributes
+    ----------
+    camera_kind : {'film', 'digital'}
+    transform_kind : str
+        'affine', 'similarity', 'projective', 'congruent' (film) or 'digital'.
+    film_from_pixel : (3, 3)
+        Homogeneous (col, row, 1) -> image mm.
+    principal_point_mm : (x0, y0)
+    distortion : DistortionModel or None
+        The camera's distortion (None: no correction).
+    image_size : (width, height) or None
+        Pixels, when known.
+    """
+
+    camera_kind: Literal["film", "digital"]
+    transform_kind: str
+    film_from_pixel: FloatArray
+    principal_point_mm: tuple[float, float] = (0.0, 0.0)
+    distortion: DistortionModel | None = None
+    image_size: tuple[int, int] | None = None
+    pixel_from_film: FloatArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.camera_kind not in ("film", "digital"):
+            raise ShapeMismatch(f"camera_kind: expected film or digital, got {self.camera_kind!r}")
+        M = as_float_array("film_from_pixel", self.film_from_pixel)
+        if M.shape != (3, 3):
+            raise ShapeMismatch(f"film_from_pixel: expected shape (3, 3), got {M.shape}")
+        if abs(np.linalg.det(M)) <= 1e-14 * float(np.max(np.abs(M))) ** 3:
+            raise DegenerateConfiguration("film_from_pixel: the transform is singular")
+        pp = as_float_array("principal_point_mm", self.principal_point_mm)
+        if pp.shape != (2,):
+            raise ShapeMismatch(f"principal_point_mm: expected (x0, y0), got shape {pp.shape}")
+        if self.distortion is not None and not (
+            callable(getattr(self.distortion, "to_ideal", None))
+            and callable(getattr(self.distortion, "to_measured", None))
+        ):
+            raise ShapeMismatch("distortion: expected an object with to_ideal and to_measured")
+        if self.image_size is not None:
+            w, h = (int(v) for v in self.image_size)
+            if w < 1 or h < 1:
+                raise ShapeMismatch(
+                    f"image_size: expected positive (width, height), {self.image_size}"
+                )
+            object.__setattr__(self, "image_size", (w, h))
+        object.__setattr__(self, "film_from_pixel", readonly(M))
+        object.__setattr__(
+            self, "pixel_from_film", readonly(np.asarray(np.linalg.inv(M), dtype=np.float64))
+        )
+        object.__setattr__(self, "principal_point_mm", (float(pp[0]), float(pp[1])))
+
+    # -------------------------------------------------------------------- constructors
+
+    @classmethod
+    def from_fit(
+        cls,
+        fit: InteriorFit,
+        *,
+        principal_point_mm: ArrayLike = (0.0, 0.0),
+        distortion: DistortionModel | None = None,
+        image_size: tuple[int, int] | None = None,
+    ) -> InteriorOrientation:
+        """A film scan's interior orientation from its :func:`fit_interior` result."""
+        pp = as_float_array("principal_point_mm", principal_point_mm)
+        return cls(
+            camera_kind="film",
+            transform_kind=fit.kind,
+            film_from_pixel=fit.film_from_pixel,
+            principal_point_mm=(float(pp[0]), float(pp[1])),
+            distortion=distortion,
+            image_size=image_size,
+        )
+
+    @classmethod
+    def digital(
+        cls,
+        *,
+        width: int,
+        height: int,
+        pixel_size_mm: float,
+        principal_point_mm: ArrayLike = (0.0, 0.0),
+        distortion: DistortionModel | None = None,
+    ) -> InteriorOrientation:
+        """A digital camera: ``x' = (col - w/2) p``, ``y' = (h/2 - row) p`` (CONVENTIONS.md)."""
+        p = positive_scalar("pixel_size_mm", pixel_size_mm)
+        w = int(positive_scalar("width", width))
+        h = int(positive_scalar("height", height))
+        M = np.array([[p, 0.0, -w * p / 2], [0.0, -p, h * p / 2], [0.0, 0.0, 1.0]])
+        pp = as_float_array("principal_point_mm", principal_point_mm)
+        return cls(
+            camera_kind="digital",
+            transform_kind="digital",
+            film_from_pixel=M,
+            principal_point_mm=(float(pp[0]), float(pp[1])),
+            distortion=distortion,
+            image_size=(w, h),
+        )
+
+    # -------------------------------------------------------------------- maps
+
+    @property
+    def mm_per_pixel(self) -> float:
+        """Mean scale ``sqrt(|det A|)`` of the transform (mm per px), at the image centre for a
+        projective one."""
+        M = self.film_from_pixel
+        if self.image_size is not None:
+            c = np.array([self.image_size[0] / 2, self.image_size[1] / 2, 1.0])
+        else:
+            c = np.array([0.0, 0.0, 1.0])
+        w = float(M[2] @ c)
+        f = (M[:2] @ c) / w
+        A = (M[:2, :2] - np.outer(f, M[2, :2])) / w
+        return float(np.sqrt(abs(np.linalg.det(A))))
+
+    def pixel_to_film_mm(self, pixels: ArrayLike) -> FloatArray:
+        """Pixels (n, 2) -> image frame mm (n, 2), without the distortion correction."""
+        return _apply_h(self.film_from_pixel, as_points("pixels", pixels, 2))
+
+    def film_mm_to_pixel(self, image_mm: ArrayLike) -> FloatArray:
+        """Image frame mm (n, 2) -> pixels (n, 2), without distortion."""
+        return _apply_h(self.pixel_from_film, as_points("image_mm", image_mm, 2))
+
+    def pixel_to_ideal_mm(self, pixels: ArrayLike) -> FloatArray:
+        """Pixels (n, 2) -> ideal (distortion-free) image coordinates (n, 2), mm."""
+        film = self.pixel_to_film_mm(pixels)
+        if self.distortion is None:
+            return film
+        pp = np.asarray(self.principal_point_mm)
+        out: FloatArray = pp + np.asarray(self.distortion.to_ideal(film - pp), dtype=np.float64)
+        return out
+
+    def ideal_mm_to_pixel(self, image_mm: ArrayLike) -> FloatArray:
+        """Ideal image coordinates (n, 2), mm -> pixels (n, 2)."""
+        ideal = as_points("image_mm", image_mm, 2)
+        if self.distortion is not None:
+            pp = np.asarray(self.principal_point_mm)
+            ideal = pp + np.asarray(self.distortion.to_measured(ideal - pp), dtype=np.float64)
+        return _apply_h(self.pixel_from_film, ideal)
+
+    # -------------------------------------------------------------------- storage
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (the distortion is the camera's and is stored with the camera)."""
+        return {
+            "camera_kind": self.camera_kind,
+            "transform_kind": self.transform_kind,
+            "film_from_pixel": [[float(v) for v in row] for row in self.film_from_pixel],
+            "principal_point_mm": list(self.principal_point_mm),
+            "image_size": None if self.image_size is None else list(self.image_size),
+        }
+
+    @classmethod
+    def from_dict(
+        cls, data: Mapping[str, Any], *, distortion: DistortionModel | None = None
+    ) -> InteriorOrientation:
+        """Inverse of :meth:`to_dict`; ``distortion`` re-attaches the camera's model."""
+        if not isinstance(data, Mapping):
+            raise ShapeMismatch("data: expected a mapping from InteriorOrientation.to_dict()")
+        keys = {
+            "camera_kind",
+            "transform_kind",
+            "film_from_pixel",
+            "principal_point_mm",
+            "image_size",
+        }
+        if set(data) != keys:
+            raise ShapeMismatch(
+                f"data: expected keys {sorted(keys)}, got {sorted(str(k) for k in data)}"
+            )
+        size = data["image_size"]
+        return cls(
+            camera_kind=data["camera_kind"],
+            transform_kind=str(data["transform_kind"]),
+            film_from_pixel=np.asarray(data["film_from_pixel"], dtype=np.float64),
+            principal_point_mm=tuple(data["principal_point_mm"]),
+            distortion=distortion,
+            image_size=None if size is None else (int(size[0]), int(size[1])),
+        )
+
+
+# ============================================================================ mask
+
+
+def _convex_hull(xy: FloatArray) -> FloatArray:
+    """Counter-clockwise convex hull (Andrew's monotone chain, 1979)."""
+    pts = sorted({(float(x), float(y)) for x, y in xy})
+    if len(pts) < 3:
+        return np.array(pts)
+
+    def half(seq: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        out: list[tuple[float, float]] = []
+        for p in seq:
+            while len(out) >= 2:
+                (ax, ay), (bx, by) = out[-2], out[-1]
+                if (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax) > 0:
+                    break
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(pts), half(pts[::-1])
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def feature_mask(
+    *,
+    interior: InteriorOrientation,
+    fiducials_mm: Mapping[str, ArrayLike] | Mapping[int, ArrayLike] | None = None,
+    image_shape: tuple[int, int] | None = None,
+    downscale: int = 1,
+    fiducial_radius_mm: float = 3.0,
+    margin_mm: float = 2.0,
+    area_mm: ArrayLike | None = None,
+) -> NDArray[np.uint8]:
+    """Mask for feature extraction: 255 where features may be taken, 0 where to ignore.
+
+    Hidden: a disc of ``fiducial_radius_mm`` about every fiducial, and everything outside the
+    usable area (the film border, the data strip): the convex polygon ``area_mm`` (image frame,
+    mm), by default the convex hull of the fiducials, shrunk by ``margin_mm`` (negative values
+    grow it). Each mask pixel is tested at its centre, mapped to the image frame by
+    ``interior.pixel_to_film_mm`` (no distortion: the format is a film-frame shape).
+
+    Parameters
+    ----------
+    interior : InteriorOrientation
+    fiducials_mm : mapping id -> (x, y), optional
+        The layout (None for a digital camera: no fiducial discs, and the area is ``area_mm``
+        or the whole image).
+    image_shape : (rows, cols), optional
+        Full-resolution size; default ``interior.image_size`` (width, height) turned around.
+    downscale : int
+        The mask has ``ceil(rows / downscale) x ceil(cols / downscale)`` pixels, mask pixel
+        ``(i, j)`` standing for full-resolution pixel centre ``((j + 0.5) d, (i + 0.5) d)``.
+
+    Returns
+    -------
+    uint8 array
+
+    Raises
+    ------
+    ShapeMismatch
+        No image size, bad downscale, a polygon with fewer than 3 corners.
+    DegenerateConfiguration
+        The shrunk area is empty.
+    """
+    if image_shape is None:
+        if interior.image_size is None:
+            raise ShapeMismatch("image_shape: not given and interior.image_size is unknown")
+        image_shape = (interior.image_size[1], interior.image_size[0])
+    rows, cols = (int(v) for v in image_shape)
+    if rows < 1 or cols < 1:
+        raise ShapeMismatch(f"image_shape: expected positive (rows, cols), got {image_shape}")
+    if int(downscale) != downscale or downscale < 1:
+        raise ShapeMismatch(f"downscale: expected an integer >= 1, got {downscale}")
+    d = int(downscale)
+    radius = float(as_float_array("fiducial_radius_mm", fiducial_radius_mm))
+    margin = float(as_float_array("margin_mm", margin_mm))
+    fid = _layout(fiducials_mm)[1] if fiducials_mm is not None else np.zeros((0, 2))
+    if area_mm is not None:
+        poly = _convex_hull(as_points("area_mm", area_mm, 2, minimum=3))
+    elif fid.shape[0] >= 3:
+        poly = _convex_hull(fid)
+    else:
+        poly = np.zeros((0, 2))
+    if poly.shape[0] and poly.shape[0] < 3:
+        raise ShapeMismatch("area_mm: the polygon has fewer than 3 distinct corners")
+    # Half-planes n . x <= c of the counter-clockwise polygon, shifted inwards by the margin.
+    if poly.shape[0]:
+        e = np.roll(poly, -1, axis=0) - poly
+        n = np.column_stack([e[:, 1], -e[:, 0]])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        c = np.einsum("ij,ij->i", n, poly) - margin
+        centre = poly.mean(axis=0)
+        if np.any(n @ centre > c) and not _any_inside(n, c, poly):
+            raise DegenerateConfiguration(
+                f"margin_mm: the usable area is empty after shrinking by {margin} mm"
+            )
+    mr, mc = -(-rows // d), -(-cols // d)
+    out = np.empty((mr, mc), dtype=np.uint8)
+    xs = (np.arange(mc) + 0.5) * d
+    chunk = max(1, (1 << 20) // mc)
+    for i0 in range(0, mr, chunk):  # bounded memory: a band of mask rows at a time
+        i1 = min(mr, i0 + chunk)
+        ys = (np.arange(i0, i1) + 0.5) * d
+        P = np.column_stack([np.tile(xs, i1 - i0), np.repeat(ys, mc)])
+        xy = interior.pixel_to_film_mm(P)
+        ok = np.ones(P.shape[0], dtype=bool)
+        if poly.shape[0]:
+            ok &= np.all(xy @ n.T <= c, axis=1)
+        if fid.shape[0] and radius > 0:
+            d2 = np.min(
+                (xy[:, None, 0] - fid[None, :, 0]) ** 2 + (xy[:, None, 1] - fid[None, :, 1]) ** 2,
+                axis=1,
+            )
+            ok &= d2 > radius * radius
+        out[i0:i1] = np.where(ok, 255, 0).reshape(i1 - i0, mc)
+    return out
+
+
+def _any_inside(n: FloatArray, c: FloatArray, poly: FloatArray) -> bool:
+    """Whether the half-planes ``n x <= c`` have a common point (checked on a grid)."""
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 101), np.linspace(lo[1], hi[1], 101)), -1)
+    return bool(np.any(np.all(g.reshape(-1, 2) @ n.T <= c, axis=1)))
