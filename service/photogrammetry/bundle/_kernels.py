@@ -15,6 +15,111 @@ from numba import njit
 
 from .._validate import FloatArray
 
+#: Columns of a design row: X0, Y0, Z0, omega, phi, kappa | f, x0, y0, K1, K2, K3, P1, P2 | X, Y, Z
+N_EO = 6
+N_CAL = 8
+N_ROW = N_EO + N_CAL + 3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _design(
+    o: int,
+    i: int,
+    j: int,
+    obs: FloatArray,
+    sig: FloatArray,
+    C: FloatArray,
+    R: FloatArray,
+    dR: FloatArray,
+    cal: FloatArray,
+    r0: FloatArray,
+    X: FloatArray,
+    A: FloatArray,
+    want: bool,
+) -> tuple[float, float, float]:
+    """Whitened residual of observation ``o`` and (``want``) its design row ``A (2, 17)``.
+
+    Computed image point (CONVENTIONS.md collinearity, plus the self-calibration terms of
+    Brown 1971 / Fraser 1997 in radii normalised by ``r0``)::
+
+        xb = -f q1/q3, yb = -f q2/q3,  u = xb/r0, v = yb/r0, p2 = u^2 + v^2
+        rad = K1 p2 + K2 p2^2 + K3 p2^3
+        x = x0 + xb + r0 (u rad + P1 (p2 + 2u^2) + 2 P2 u v)
+        y = y0 + yb + r0 (v rad + P2 (p2 + 2v^2) + 2 P1 u v)
+
+    Derivatives by the exterior orientation and the point pass through ``D = d(x, y)/d(xb, yb)``.
+    Returns ``(l_x, l_y, q3)``.
+    """
+    d0 = X[j, 0] - C[i, 0]
+    d1 = X[j, 1] - C[i, 1]
+    d2 = X[j, 2] - C[i, 2]
+    q0 = R[i, 0, 0] * d0 + R[i, 1, 0] * d1 + R[i, 2, 0] * d2
+    q1 = R[i, 0, 1] * d0 + R[i, 1, 1] * d1 + R[i, 2, 1] * d2
+    q2 = R[i, 0, 2] * d0 + R[i, 1, 2] * d1 + R[i, 2, 2] * d2
+    iq = 1.0 / q2
+    a0 = q0 * iq
+    a1 = q1 * iq
+    f = cal[i, 0]
+    xb = -f * a0
+    yb = -f * a1
+    k1, k2, k3, p1, p2 = cal[i, 3], cal[i, 4], cal[i, 5], cal[i, 6], cal[i, 7]
+    rr = r0[i]
+    u = xb / rr
+    v = yb / rr
+    rho2 = u * u + v * v
+    rad = k1 * rho2 + k2 * rho2 * rho2 + k3 * rho2 * rho2 * rho2
+    dx = rr * (u * rad + p1 * (rho2 + 2 * u * u) + 2 * p2 * u * v)
+    dy = rr * (v * rad + p2 * (rho2 + 2 * v * v) + 2 * p1 * u * v)
+    sx = 1.0 / sig[o, 0]
+    sy = 1.0 / sig[o, 1]
+    lx = (obs[o, 0] - (cal[i, 1] + xb + dx)) * sx
+    ly = (obs[o, 1] - (cal[i, 2] + yb + dy)) * sy
+    if not want:
+        return lx, ly, q2
+    drad = k1 + 2 * k2 * rho2 + 3 * k3 * rho2 * rho2  # d rad / d rho2
+    dru = drad * 2 * u
+    drv = drad * 2 * v
+    D00 = 1.0 + rad + u * dru + 6 * p1 * u + 2 * p2 * v
+    D01 = u * drv + 2 * p1 * v + 2 * p2 * u
+    D10 = v * dru + 2 * p2 * u + 2 * p1 * v
+    D11 = 1.0 + rad + v * drv + 6 * p2 * v + 2 * p1 * u
+    s = -f * iq
+    # Undistorted derivatives of (xb, yb), then through D, whitened.
+    for c in range(3):
+        bx = s * (R[i, c, 0] - a0 * R[i, c, 2])
+        by = s * (R[i, c, 1] - a1 * R[i, c, 2])
+        A[0, 14 + c] = (D00 * bx + D01 * by) * sx
+        A[1, 14 + c] = (D10 * bx + D11 * by) * sy
+        A[0, c] = -A[0, 14 + c]
+        A[1, c] = -A[1, 14 + c]
+    for a in range(3):
+        e0 = dR[i, a, 0, 0] * d0 + dR[i, a, 1, 0] * d1 + dR[i, a, 2, 0] * d2
+        e1 = dR[i, a, 0, 1] * d0 + dR[i, a, 1, 1] * d1 + dR[i, a, 2, 1] * d2
+        e2 = dR[i, a, 0, 2] * d0 + dR[i, a, 1, 2] * d1 + dR[i, a, 2, 2] * d2
+        bx = s * (e0 - a0 * e2)
+        by = s * (e1 - a1 * e2)
+        A[0, 3 + a] = (D00 * bx + D01 * by) * sx
+        A[1, 3 + a] = (D10 * bx + D11 * by) * sy
+    bx = xb / f
+    by = yb / f
+    A[0, 6] = (D00 * bx + D01 * by) * sx
+    A[1, 6] = (D10 * bx + D11 * by) * sy
+    A[0, 7] = sx
+    A[1, 7] = 0.0
+    A[0, 8] = 0.0
+    A[1, 8] = sy
+    A[0, 9] = rr * u * rho2 * sx
+    A[1, 9] = rr * v * rho2 * sy
+    A[0, 10] = rr * u * rho2 * rho2 * sx
+    A[1, 10] = rr * v * rho2 * rho2 * sy
+    A[0, 11] = rr * u * rho2 * rho2 * rho2 * sx
+    A[1, 11] = rr * v * rho2 * rho2 * rho2 * sy
+    A[0, 12] = rr * (rho2 + 2 * u * u) * sx
+    A[1, 12] = rr * 2 * u * v * sy
+    A[0, 13] = rr * 2 * u * v * sx
+    A[1, 13] = rr * (rho2 + 2 * v * v) * sy
+    return lx, ly, q2
+
 
 @njit(cache=True, nogil=True)
 def linearize(
@@ -26,80 +131,73 @@ def linearize(
     C: FloatArray,
     R: FloatArray,
     dR: FloatArray,
-    f: FloatArray,
-    pp: FloatArray,
+    cal: FloatArray,
+    r0: FloatArray,
     X: FloatArray,
     want_jacobian: bool,
+    want_calib: bool,
     o0: int,
     o1: int,
     lres: FloatArray,
     W: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int]:
-    """Whitened residuals ``l = (obs - proj) / sigma`` and the normal-equation blocks.
+    Wq: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:
+    """Whitened residuals ``l = (obs - computed) / sigma`` and the normal-equation blocks.
 
     Works on observations ``o0:o1`` (a range of whole points, so that threads can share the
-    work), writing ``lres (m, 2)`` and ``W (m, 6, 3)`` in that range and returning its own
-    ``U (k, 6, 6), V (n, 3, 3), gc (k, 6), gp (n, 3)`` sums and ``behind``, the index of the
-    first observation behind its camera or -1. ``wt`` is the robust (IRLS) weight of each
-    observation. Without ``want_jacobian`` only ``lres`` is written.
+    work), writing ``lres (m, 2)``, ``W (m, 6, 3)`` and (``want_calib``) ``Wq (m, 8, 3)`` in
+    that range, and returning its own sums ``U (k, 6, 6), V (n, 3, 3), gc (k, 6), gp (n, 3)``,
+    the self-calibration blocks per image ``Uq (k, 6, 8)``, ``Uqq (k, 8, 8)``, ``gq (k, 8)``
+    and ``behind``, the first observation behind its camera or -1. ``wt`` is the robust (IRLS)
+    weight of each observation. ``cal (k, 8)`` holds each image's camera's f, x0, y0, K1, K2,
+    K3, P1, P2 and ``r0 (k,)`` its normalising radius (see :func:`_design`).
     """
     k = C.shape[0]
     n = X.shape[0]
-    U = np.zeros((k, 6, 6)) if want_jacobian else np.zeros((0, 6, 6))
-    V = np.zeros((n, 3, 3)) if want_jacobian else np.zeros((0, 3, 3))
-    gc = np.zeros((k, 6)) if want_jacobian else np.zeros((0, 6))
-    gp = np.zeros((n, 3)) if want_jacobian else np.zeros((0, 3))
+    jac = want_jacobian
+    kc = k if (jac and want_calib) else 0
+    U = np.zeros((k if jac else 0, 6, 6))
+    V = np.zeros((n if jac else 0, 3, 3))
+    gc = np.zeros((k if jac else 0, 6))
+    gp = np.zeros((n if jac else 0, 3))
+    Uq = np.zeros((kc, 6, 8))
+    Uqq = np.zeros((kc, 8, 8))
+    gq = np.zeros((kc, 8))
     behind = -1
-    A = np.empty((2, 9))
+    A = np.zeros((2, N_ROW))
     for o in range(o0, o1):
         i = oi[o]
         j = op[o]
-        d0 = X[j, 0] - C[i, 0]
-        d1 = X[j, 1] - C[i, 1]
-        d2 = X[j, 2] - C[i, 2]
-        q0 = R[i, 0, 0] * d0 + R[i, 1, 0] * d1 + R[i, 2, 0] * d2
-        q1 = R[i, 0, 1] * d0 + R[i, 1, 1] * d1 + R[i, 2, 1] * d2
-        q2 = R[i, 0, 2] * d0 + R[i, 1, 2] * d1 + R[i, 2, 2] * d2
+        l0, l1, q2 = _design(o, i, j, obs, sig, C, R, dR, cal, r0, X, A, jac)
         if q2 >= 0.0 and behind < 0:
             behind = o
-        iq = 1.0 / q2
-        a0 = q0 * iq
-        a1 = q1 * iq
-        fi = f[i]
-        sx = 1.0 / sig[o, 0]
-        sy = 1.0 / sig[o, 1]
-        lres[o, 0] = (obs[o, 0] - (pp[i, 0] - fi * a0)) * sx
-        lres[o, 1] = (obs[o, 1] - (pp[i, 1] - fi * a1)) * sy
-        if not want_jacobian:
+        lres[o, 0] = l0
+        lres[o, 1] = l1
+        if not jac:
             continue
-        s = -fi * iq
-        # d(x, y)/dX (the point): row r of R^T is column r of R.
-        for c in range(3):
-            A[0, 6 + c] = s * (R[i, c, 0] - a0 * R[i, c, 2]) * sx
-            A[1, 6 + c] = s * (R[i, c, 1] - a1 * R[i, c, 2]) * sy
-            A[0, c] = -A[0, 6 + c]
-            A[1, c] = -A[1, 6 + c]
-        # d(x, y)/d(omega, phi, kappa): dq/da = dR_a^T (X - C).
-        for a in range(3):
-            e0 = dR[i, a, 0, 0] * d0 + dR[i, a, 1, 0] * d1 + dR[i, a, 2, 0] * d2
-            e1 = dR[i, a, 0, 1] * d0 + dR[i, a, 1, 1] * d1 + dR[i, a, 2, 1] * d2
-            e2 = dR[i, a, 0, 2] * d0 + dR[i, a, 1, 2] * d1 + dR[i, a, 2, 2] * d2
-            A[0, 3 + a] = s * (e0 - a0 * e2) * sx
-            A[1, 3 + a] = s * (e1 - a1 * e2) * sy
         w = wt[o]
-        l0 = lres[o, 0]
-        l1 = lres[o, 1]
         for r in range(6):
             gc[i, r] += w * (A[0, r] * l0 + A[1, r] * l1)
             for c in range(r, 6):
                 U[i, r, c] += w * (A[0, r] * A[0, c] + A[1, r] * A[1, c])
             for c in range(3):
-                W[o, r, c] = w * (A[0, r] * A[0, 6 + c] + A[1, r] * A[1, 6 + c])
+                W[o, r, c] = w * (A[0, r] * A[0, 14 + c] + A[1, r] * A[1, 14 + c])
         for r in range(3):
-            gp[j, r] += w * (A[0, 6 + r] * l0 + A[1, 6 + r] * l1)
+            gp[j, r] += w * (A[0, 14 + r] * l0 + A[1, 14 + r] * l1)
             for c in range(r, 3):
-                V[j, r, c] += w * (A[0, 6 + r] * A[0, 6 + c] + A[1, 6 + r] * A[1, 6 + c])
-    if want_jacobian:
+                V[j, r, c] += w * (A[0, 14 + r] * A[0, 14 + c] + A[1, 14 + r] * A[1, 14 + c])
+        if want_calib:
+            for r in range(8):
+                ar0 = A[0, 6 + r]
+                ar1 = A[1, 6 + r]
+                gq[i, r] += w * (ar0 * l0 + ar1 * l1)
+                for c in range(8):
+                    Uqq[i, r, c] += w * (ar0 * A[0, 6 + c] + ar1 * A[1, 6 + c])
+                for c in range(6):
+                    Uq[i, c, r] += w * (A[0, c] * ar0 + A[1, c] * ar1)
+                for c in range(3):
+                    Wq[o, r, c] = w * (ar0 * A[0, 14 + c] + ar1 * A[1, 14 + c])
+    if jac:
         for i in range(k):
             for r in range(6):
                 for c in range(r):
@@ -108,7 +206,30 @@ def linearize(
             for r in range(3):
                 for c in range(r):
                     V[j, r, c] = V[j, c, r]
-    return U, V, gc, gp, behind
+    return U, V, gc, gp, Uq, Uqq, gq, behind
+
+
+@njit(cache=True, nogil=True)
+def design_rows(
+    obs: FloatArray,
+    sig: FloatArray,
+    oi: np.ndarray,
+    op: np.ndarray,
+    C: FloatArray,
+    R: FloatArray,
+    dR: FloatArray,
+    cal: FloatArray,
+    r0: FloatArray,
+    X: FloatArray,
+) -> FloatArray:
+    """Whitened design rows ``A_o (m, 2, 17)`` (columns as :data:`N_ROW` documents)."""
+    m = oi.shape[0]
+    out = np.zeros((m, 2, N_ROW))
+    A = np.zeros((2, N_ROW))
+    for o in range(m):
+        _design(o, oi[o], op[o], obs, sig, C, R, dR, cal, r0, X, A, True)
+        out[o] = A
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -228,18 +349,84 @@ def schur(
 
 
 @njit(cache=True, nogil=True)
+def schur_calib(
+    W: FloatArray,
+    Wq: FloatArray,
+    Vinv: FloatArray,
+    gp: FloatArray,
+    ptr: np.ndarray,
+    oi: np.ndarray,
+    cam: np.ndarray,
+    n_cam: int,
+    j0: int,
+    j1: int,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Self-calibration parts of the Schur complement over points ``j0:j1``.
+
+    Returns the terms to subtract: ``Seq (k, n_cam, 6, 8) = sum W_a V^-1 Wq_b^T``,
+    ``Sqq (n_cam, n_cam, 8, 8) = sum Wq_a V^-1 Wq_b^T`` and ``bq (n_cam, 8) = sum Wq V^-1 gp``.
+    """
+    k = cam.shape[0]
+    Seq = np.zeros((k, n_cam, 6, 8))
+    Sqq = np.zeros((n_cam, n_cam, 8, 8))
+    bq = np.zeros((n_cam, 8))
+    Y = np.empty((6, 3))
+    Yq = np.empty((8, 3))
+    for j in range(j0, j1):
+        for a in range(ptr[j], ptr[j + 1]):
+            ia = oi[a]
+            ca = cam[ia]
+            for r in range(6):
+                for c in range(3):
+                    Y[r, c] = (
+                        W[a, r, 0] * Vinv[j, 0, c]
+                        + W[a, r, 1] * Vinv[j, 1, c]
+                        + (W[a, r, 2] * Vinv[j, 2, c])
+                    )
+            for r in range(8):
+                for c in range(3):
+                    Yq[r, c] = (
+                        Wq[a, r, 0] * Vinv[j, 0, c]
+                        + Wq[a, r, 1] * Vinv[j, 1, c]
+                        + (Wq[a, r, 2] * Vinv[j, 2, c])
+                    )
+                bq[ca, r] += Yq[r, 0] * gp[j, 0] + Yq[r, 1] * gp[j, 1] + Yq[r, 2] * gp[j, 2]
+            for bb in range(ptr[j], ptr[j + 1]):
+                cb = cam[oi[bb]]
+                for r in range(6):
+                    for c in range(8):
+                        Seq[ia, cb, r, c] += (
+                            Y[r, 0] * Wq[bb, c, 0] + Y[r, 1] * Wq[bb, c, 1] + Y[r, 2] * Wq[bb, c, 2]
+                        )
+                for r in range(8):
+                    for c in range(8):
+                        Sqq[ca, cb, r, c] += (
+                            Yq[r, 0] * Wq[bb, c, 0]
+                            + Yq[r, 1] * Wq[bb, c, 1]
+                            + Yq[r, 2] * Wq[bb, c, 2]
+                        )
+    return Seq, Sqq, bq
+
+
+@njit(cache=True, nogil=True)
 def back_substitute(
     W: FloatArray,
+    Wq: FloatArray,
     Vinv: FloatArray,
     gp: FloatArray,
     dc: FloatArray,
+    dq: FloatArray,
     ptr: np.ndarray,
     oi: np.ndarray,
 ) -> FloatArray:
-    """Point updates ``dp_j = V_j^-1 (gp_j - sum_a W_a^T dc_(i_a))``."""
+    """Point updates ``dp_j = V_j^-1 (gp_j - sum_a (W_a^T dc_(i_a) + Wq_a^T dq_(i_a)))``.
+
+    ``dq (k, 8)`` is each image's camera's self-calibration update (empty: none).
+    """
     n = ptr.shape[0] - 1
     dp = np.empty((n, 3))
     t = np.empty(3)
+    calib = dq.shape[0] > 0
     for j in range(n):
         for c in range(3):
             t[c] = gp[j, c]
@@ -249,6 +436,9 @@ def back_substitute(
                 s = 0.0
                 for r in range(6):
                     s += W[a, r, c] * dc[i, r]
+                if calib:
+                    for r in range(8):
+                        s += Wq[a, r, c] * dq[i, r]
                 t[c] -= s
         for c in range(3):
             dp[j, c] = Vinv[j, c, 0] * t[0] + Vinv[j, c, 1] * t[1] + Vinv[j, c, 2] * t[2]
@@ -259,17 +449,21 @@ def back_substitute(
 def point_covariances(
     W: FloatArray,
     Vinv: FloatArray,
-    Qcc: FloatArray,
+    Q: FloatArray,
     ptr: np.ndarray,
     oi: np.ndarray,
+    ridx: np.ndarray,
 ) -> FloatArray:
-    """``Q_pp,j = V_j^-1 + V_j^-1 (sum_(a, b) W_a^T Qcc_(i_a i_b) W_b) V_j^-1``.
+    """``Q_pp,j = V_j^-1 + V_j^-1 (sum_(a, b) W_a^T Q_(r_a, r_b) W_b) V_j^-1``.
 
-    ``Qcc`` is the dense inverse of the reduced camera system (6k x 6k); Triggs et al. 2000,
-    sec. 6.1, the covariance of the eliminated parameters.
+    ``Q`` is the dense inverse of the reduced system, ``W (m, R, 3)`` the reduced-parameter x
+    point blocks of each observation and ``ridx (k, R)`` the reduced parameters of each image
+    (its exterior orientation and, with self-calibration, its camera's parameters); Triggs et
+    al. 2000, sec. 6.1, the covariance of the eliminated parameters.
     """
     n = ptr.shape[0] - 1
-    Q = np.empty((n, 3, 3))
+    R = ridx.shape[1]
+    out = np.empty((n, 3, 3))
     M = np.empty((3, 3))
     for j in range(n):
         M[:, :] = 0.0
@@ -280,13 +474,13 @@ def point_covariances(
                 for r in range(3):
                     for c in range(3):
                         s = 0.0
-                        for x in range(6):
+                        for x in range(R):
                             wa = W[a, x, r]
                             if wa == 0.0:
                                 continue
-                            row = 6 * ia + x
-                            for y in range(6):
-                                s += wa * Qcc[row, 6 * ib + y] * W[bb, y, c]
+                            row = ridx[ia, x]
+                            for y in range(R):
+                                s += wa * Q[row, ridx[ib, y]] * W[bb, y, c]
                         M[r, c] += s
-        Q[j] = Vinv[j] + Vinv[j] @ M @ Vinv[j]
-    return Q
+        out[j] = Vinv[j] + Vinv[j] @ M @ Vinv[j]
+    return out

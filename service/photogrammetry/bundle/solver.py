@@ -48,6 +48,16 @@ __all__ = ["AdjustmentOptions", "BundleResult", "Rejection", "adjust"]
 IntArray = NDArray[np.int64]
 _T = TypeVar("_T")
 
+CalibrationGroup = Literal["focal", "principal_point", "radial", "decentring"]
+#: Self-calibration parameters of a camera, in the order of the design rows.
+CALIBRATION_PARAMETERS = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
+_GROUP_COLUMNS: dict[str, tuple[int, ...]] = {
+    "focal": (0,),
+    "principal_point": (1, 2),
+    "radial": (3, 4, 5),
+    "decentring": (6, 7),
+}
+
 #: Above this many images the reduced camera system is solved by sparse LU, below it dense.
 DENSE_LIMIT_IMAGES = 50
 
@@ -84,6 +94,12 @@ class AdjustmentOptions:
     compute_covariance
         Compute the covariance of every image and point (a dense inverse of the reduced
         camera system: about (6k)^2 * 8 bytes).
+    self_calibration
+        Interior orientation estimated per camera, by groups (off by default): ``"focal"``
+        (f), ``"principal_point"`` (x0, y0), ``"radial"`` (K1, K2, K3) and ``"decentring"``
+        (P1, P2) of the model in :func:`._kernels._design` (radii normalised by ``r0``, the
+        largest image radius of the camera's observations). PITFALLS.md: a flat nadir block
+        cannot separate f from the flying height; control hides it at the check points.
     num_threads
         Threads that form the normal equations and the Schur complement (numba kernels
         without the GIL, each over its own range of points).
@@ -111,6 +127,7 @@ class AdjustmentOptions:
     compute_covariance: bool = True
     linear_solver: Literal["auto", "dense", "banded", "sparse_lu", "pcg"] = "auto"
     num_threads: int = 2
+    self_calibration: tuple[CalibrationGroup, ...] = ()
     pcg_tolerance: float = 1e-12
     pcg_max_iterations: int = 2000
 
@@ -166,6 +183,11 @@ class BundleResult:
         Observations removed by data snooping, in order.
     timings
         Seconds per phase.
+    calibration, covariance_calibration, calibration_radius_mm
+        With self-calibration: per camera f, x0, y0 (mm), K1, K2, K3, P1, P2 (mm at the
+        radius ``r0``: the conventional ``k1 = K1 / r0^2``, ``k2 = K2 / r0^4``,
+        ``k3 = K3 / r0^6``, ``p1 = P1 / r0``, ``p2 = P2 / r0``), their covariance (c, 8, 8;
+        zero rows for parameters not estimated) and ``r0`` (mm).
     cost_history
         ``(seconds, cost)`` after each accepted step of the last adjustment round (seconds
         from the start of that round's iterations).
@@ -198,6 +220,9 @@ class BundleResult:
     timings: dict[str, float] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     cost_history: tuple[tuple[float, float], ...] = ()
+    calibration: FloatArray | None = None
+    covariance_calibration: FloatArray | None = None
+    calibration_radius_mm: FloatArray | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -291,6 +316,7 @@ class _State:
     C: FloatArray
     ang: FloatArray
     X: FloatArray
+    cal: FloatArray  # (c, 8): f, x0, y0, K1, K2, K3, P1, P2
 
 
 @dataclass
@@ -299,8 +325,8 @@ class _Data:
 
     obs: FloatArray
     sig: FloatArray
-    f: FloatArray  # per image
-    pp: FloatArray  # per image
+    cam: IntArray  # camera of each image
+    r0: FloatArray  # normalising radius of each image's camera (mm)
     ctrl_idx: IntArray
     ctrl_xyz: FloatArray
     ctrl_sig: FloatArray  # inf where not given
@@ -367,11 +393,14 @@ def _residuals(
     dR: FloatArray,
     wt: FloatArray,
     jacobian: bool,
-) -> tuple[FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray, FloatArray], int]:
-    """Whitened residuals, W blocks and the summed U, V, gc, gp over all threads' chunks."""
+    calib: bool = False,
+) -> tuple[FloatArray, FloatArray, FloatArray, tuple[FloatArray, ...], int]:
+    """Whitened residuals, W (and Wq) blocks and the block sums over all threads' chunks."""
     m = len(d.obs)
     lres = np.zeros((m, 2))
     W = np.zeros((m, 6, 3)) if jacobian else np.zeros((0, 6, 3))
+    Wq = np.zeros((m, 8, 3)) if (jacobian and calib) else np.zeros((0, 8, 3))
+    cal = np.ascontiguousarray(st.cal[d.cam])
 
     def run(j0: int, j1: int, o0: int, o1: int, _c: int) -> tuple[object, ...]:
         out: tuple[object, ...] = _kernels.linearize(
@@ -383,29 +412,31 @@ def _residuals(
             st.C,
             R,
             dR,
-            d.f,
-            d.pp,
+            cal,
+            d.r0,
             st.X,
             jacobian,
+            calib,
             o0,
             o1,
             lres,
             W,
+            Wq,
         )
         return out
 
     parts = _map(run, s.chunks)
-    behind = [int(p[4]) for p in parts if int(p[4]) >= 0]  # type: ignore[call-overload]
+    behind = [int(p[7]) for p in parts if int(p[7]) >= 0]  # type: ignore[call-overload]
     sums = tuple(
-        sum(np.asarray(p[i]) for p in parts[1:]) + np.asarray(parts[0][i]) for i in range(4)
+        sum(np.asarray(p[i]) for p in parts[1:]) + np.asarray(parts[0][i]) for i in range(7)
     )
-    return lres, W, sums, min(behind) if behind else -1  # type: ignore[return-value]
+    return lres, W, Wq, sums, min(behind) if behind else -1
 
 
 def _cost(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> float:
     R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
     dR = np.zeros((len(R), 3, 3, 3))
-    lres, _, _, behind = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
+    lres, _, _, _, behind = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
     if behind >= 0:
         return np.inf
     _, rho = _robust_weights(lres, options)
@@ -425,9 +456,15 @@ class _Linear:
     R: FloatArray
     d_rot: FloatArray
     cost: float
+    Wq: FloatArray
+    Uq: FloatArray
+    Uqq: FloatArray
+    gq: FloatArray
 
 
-def _linearize(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> _Linear:
+def _linearize(
+    st: _State, s: _Structure, d: _Data, options: AdjustmentOptions, calib: bool = False
+) -> _Linear:
     R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
     dR = np.ascontiguousarray(
         np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
@@ -435,9 +472,9 @@ def _linearize(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) 
     if options.robust == "none":
         wt = np.ones(len(d.obs))
     else:
-        lres0, _, _, _ = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
+        lres0, _, _, _, _ = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
         wt, _ = _robust_weights(lres0, options)
-    lres, W, (U, V, gc, gp), behind = _residuals(st, s, d, R, dR, wt, True)
+    lres, W, Wq, (U, V, gc, gp, Uq, Uqq, gq), behind = _residuals(st, s, d, R, dR, wt, True, calib)
     _, rho = _robust_weights(lres, options)
     if behind >= 0:
         raise DegenerateConfiguration(
@@ -458,7 +495,7 @@ def _linearize(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) 
     V[idle] = np.eye(3)
     gp[idle] = 0.0
     cost = float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
-    return _Linear(lres, wt, U, V, W, gc, gp, R, dR, cost)
+    return _Linear(lres, wt, U, V, W, gc, gp, R, dR, cost, Wq, Uq, Uqq, gq)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -540,9 +577,13 @@ class _Solver:
         fixed: IntArray,
         inner: bool,
         k: int,
+        cal_mask: NDArray[np.bool_],
     ) -> None:
         self.s = s
         self.d = d
+        self.cal_mask = cal_mask  # (c, 8) parameters estimated
+        self.calib = bool(cal_mask.any())
+        self.n_cam = int(cal_mask.shape[0])
         self.options = options
         self.fixed = fixed
         self.inner = inner
@@ -556,8 +597,13 @@ class _Solver:
         self.fixed_mask = fixed_mask
         self.chosen: str = "choose"
 
-    def reduced(self, lin: _Linear, lam: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Damped ``V^-1``, the reduced system's CSC data and its right-hand side."""
+    def reduced(
+        self, lin: _Linear, lam: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray]]:
+        """Damped ``V^-1``, the reduced system's CSC data, its right-hand side and, with
+        self-calibration, the bordering blocks ``(S_eq (6k, 8c), S_qq (8c, 8c), b_q (8c,))``
+        (Triggs et al. 2000, sec. 6.1, with the camera parameters kept in the reduced system).
+        """
         U = lin.U.copy()
         V = lin.V.copy()
         if lam > 0:
@@ -596,7 +642,42 @@ class _Solver:
         data[self.fixed_diag] = 1.0
         rhs = b.reshape(-1).copy()
         rhs[self.fixed_mask] = 0.0
-        return Vinv, data, rhs
+        border = self._border(lin, Vinv, lam) if self.calib else (np.zeros((0,)),) * 3
+        return Vinv, data, rhs, border
+
+    def _border(
+        self, lin: _Linear, Vinv: FloatArray, lam: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        k, c = self.k, self.n_cam
+        cam = self.d.cam
+
+        def part(j0: int, j1: int, _o0: int, _o1: int, _c0: int) -> tuple[FloatArray, ...]:
+            out: tuple[FloatArray, ...] = _kernels.schur_calib(
+                lin.W, lin.Wq, Vinv, lin.gp, self.s.ptr, self.s.oi, cam, c, j0, j1
+            )
+            return out
+
+        parts = _map(part, self.s.chunks)
+        Seq4: FloatArray = -np.sum([p[0] for p in parts], axis=0)  # (k, c, 6, 8)
+        Sqq4: FloatArray = -np.sum([p[1] for p in parts], axis=0)  # (c, c, 8, 8)
+        bq: FloatArray = -np.sum([p[2] for p in parts], axis=0)  # (c, 8)
+        Seq4[np.arange(k), cam] += lin.Uq
+        np.add.at(Sqq4, (cam, cam), lin.Uqq)
+        np.add.at(bq, cam, lin.gq)
+        Seq = Seq4.transpose(0, 2, 1, 3).reshape(6 * k, 8 * c)
+        Sqq = Sqq4.transpose(0, 2, 1, 3).reshape(8 * c, 8 * c)
+        bq = bq.reshape(-1)
+        if lam > 0:
+            dq = np.diagonal(Sqq).copy()
+            Sqq[np.diag_indices_from(Sqq)] += lam * np.clip(dq, 1e-6, 1e32)
+        off = ~self.cal_mask.reshape(-1)
+        Seq[:, off] = 0.0
+        Seq[self.fixed_mask, :] = 0.0
+        Sqq[off, :] = 0.0
+        Sqq[:, off] = 0.0
+        Sqq[off, off] = 1.0
+        bq[off] = 0.0
+        return Seq, Sqq, bq
 
     def _band_layout(self) -> None:
         """Block-level reverse Cuthill-McKee ordering and the banded layout of its lower part.
@@ -633,8 +714,10 @@ class _Solver:
             )
         except np.linalg.LinAlgError as exc:
             raise DegenerateConfiguration(_SINGULAR) from exc
-        y = scipy.linalg.cho_solve_banded((c, True), rhs[self.band_perm], check_finite=False)
-        x = np.empty(n)
+        y: FloatArray = scipy.linalg.cho_solve_banded(
+            (c, True), rhs[self.band_perm], check_finite=False
+        )
+        x = np.empty_like(y)
         x[self.band_perm] = y
         return x
 
@@ -678,7 +761,8 @@ class _Solver:
         return out
 
     def solve(self, data: FloatArray, rhs: FloatArray, G: FloatArray | None) -> FloatArray:
-        """Solve the (damped) reduced camera system, by the method chosen for this block."""
+        """Solve the (damped) reduced camera system (``rhs`` a vector or a matrix of columns),
+        by the method chosen for this block."""
         method: str = self.options.linear_solver
         if method == "auto":
             method = "dense" if self.k <= DENSE_LIMIT_IMAGES or G is not None else self.chosen
@@ -695,6 +779,8 @@ class _Solver:
             x: FloatArray = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
             return x
         if method == "pcg":
+            if rhs.ndim == 2:
+                return np.column_stack([self._solve_pcg(data, r) for r in rhs.T])
             return self._solve_pcg(data, rhs)
         if method == "banded":
             if not hasattr(self, "band_perm"):
@@ -714,33 +800,59 @@ class _Solver:
         lam = o.initial_damping
         nu = 2.0
         t_run = time.perf_counter()
-        lin = _linearize(st, self.s, self.d, o)
+        lin = _linearize(st, self.s, self.d, o, self.calib)
         self.history: list[tuple[float, float]] = [(time.perf_counter() - t_run, lin.cost)]
         it = 0
         converged = False
         while it < o.max_iterations:
             it += 1
             G = _nullspace(st)[0] if self.inner else None
-            Vinv, data, rhs = self.reduced(lin, lam)
-            dc = self.solve(data, rhs, G).reshape(self.k, 6)
-            dp = _kernels.back_substitute(lin.W, Vinv, lin.gp, dc, self.s.ptr, self.s.oi)
-            new = _State(st.C + dc[:, :3], st.ang + dc[:, 3:], st.X + dp)
+            Vinv, data, rhs, (Seq, Sqq, bq) = self.reduced(lin, lam)
+            if self.calib:
+                # Bordered system: [S_ee S_eq; S_eq' S_qq] [de; dq] = [b_e; b_q].
+                sol = self.solve(data, np.column_stack([rhs, Seq]), G)
+                xb, Xq = sol[:, 0], sol[:, 1:]
+                T = Sqq - Seq.T @ Xq
+                try:
+                    dq = scipy.linalg.solve(T, bq - Seq.T @ xb, assume_a="pos")
+                except np.linalg.LinAlgError as exc:
+                    raise DegenerateConfiguration(
+                        "self-calibration parameters are not determined by this block"
+                    ) from exc
+                dc = (xb - Xq @ dq).reshape(self.k, 6)
+                dq_cam = dq.reshape(self.n_cam, 8)
+            else:
+                dc = self.solve(data, rhs, G).reshape(self.k, 6)
+                dq_cam = np.zeros((self.n_cam, 8))
+            dq_img = np.ascontiguousarray(dq_cam[self.d.cam]) if self.calib else np.zeros((0, 8))
+            dp = _kernels.back_substitute(
+                lin.W, lin.Wq, Vinv, lin.gp, dc, dq_img, self.s.ptr, self.s.oi
+            )
+            new = _State(st.C + dc[:, :3], st.ang + dc[:, 3:], st.X + dp, st.cal + dq_cam)
             new_cost = _cost(new, self.s, self.d, o)
             # Predicted decrease of the Gauss-Newton model: dx'g + lam dx'D dx.
             Ud = np.clip(np.diagonal(lin.U, axis1=1, axis2=2), 1e-6, 1e32)
             Vd = np.clip(np.diagonal(lin.V, axis1=1, axis2=2), 1e-6, 1e32)
             g_dot = float(np.sum(dc * lin.gc) + np.sum(dp * lin.gp))
             pred = g_dot + lam * float(np.sum(Ud * dc * dc) + np.sum(Vd * dp * dp))
+            if self.calib:
+                gq = np.zeros((self.n_cam, 8))
+                np.add.at(gq, self.d.cam, lin.gq)
+                Dq = np.zeros((self.n_cam, 8))
+                np.add.at(Dq, self.d.cam, np.diagonal(lin.Uqq, axis1=1, axis2=2))
+                Dq = np.clip(Dq, 1e-6, 1e32)
+                mask = self.cal_mask
+                pred += float(np.sum((dq_cam * gq)[mask]) + lam * np.sum((Dq * dq_cam**2)[mask]))
             actual = lin.cost - new_cost
             rho = actual / pred if pred > 0 else -1.0
-            step = float(np.sqrt(np.sum(dc**2) + np.sum(dp**2)))
+            step = float(np.sqrt(np.sum(dc**2) + np.sum(dp**2) + np.sum(dq_cam**2)))
             size = float(np.sqrt(np.sum(st.C**2) + np.sum(st.ang**2) + np.sum(st.X**2)))
             if _DEBUG:
                 print(it, lin.cost, new_cost, rho, lam, step)
             if np.isfinite(new_cost) and rho > 1e-3:
                 st = new
                 old_cost = lin.cost
-                lin = _linearize(st, self.s, self.d, o)
+                lin = _linearize(st, self.s, self.d, o, self.calib)
                 self.history.append((time.perf_counter() - t_run, lin.cost))
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
@@ -831,7 +943,24 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         raise ShapeMismatch("fixed_images/fixed_parameters: image or element out of range")
     fixed_arr = np.asarray(fixed, dtype=np.int64)
 
-    st = _State(problem.position.copy(), problem.angles.copy(), problem.points.copy())
+    n_cam = problem.focal_mm.shape[0]
+    cal0 = np.zeros((n_cam, 8))
+    cal0[:, 0] = problem.focal_mm
+    cal0[:, 1:3] = problem.principal_point_mm
+    cal_mask = np.zeros((n_cam, 8), dtype=bool)
+    for group in o.self_calibration:
+        if group not in _GROUP_COLUMNS:
+            raise ShapeMismatch(
+                f"self_calibration: unknown group {group!r} (expected one of "
+                f"{', '.join(_GROUP_COLUMNS)})"
+            )
+        cal_mask[:, list(_GROUP_COLUMNS[group])] = True
+    obs_cam = problem.image_camera[problem.obs_image]
+    radius = np.hypot(*(problem.obs_mm - problem.principal_point_mm[obs_cam]).T)
+    r0_cam = np.maximum(
+        np.array([radius[obs_cam == c].max(initial=0.0) for c in range(n_cam)]), 1.0
+    )
+    st = _State(problem.position.copy(), problem.angles.copy(), problem.points.copy(), cal0)
     rejections: list[Rejection] = []
     total_iterations = 0
     converged = False
@@ -847,8 +976,8 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         d = _Data(
             obs=np.ascontiguousarray(problem.obs_mm[s.order]),
             sig=np.ascontiguousarray(problem.obs_sigma_mm[s.order]),
-            f=np.ascontiguousarray(problem.focal_mm[problem.image_camera]),
-            pp=np.ascontiguousarray(problem.principal_point_mm[problem.image_camera]),
+            cam=np.ascontiguousarray(problem.image_camera),
+            r0=np.ascontiguousarray(r0_cam[problem.image_camera]),
             ctrl_idx=ctrl_idx,
             ctrl_xyz=problem.control_xyz[ctrl_idx],
             ctrl_sig=ctrl_sig_all[ctrl_idx],
@@ -881,7 +1010,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             raise TooFewPoints(
                 f"points measured in fewer than 2 images (and not full control): {names}"
             )
-        solver = _Solver(s, d, o, fixed_arr, datum == "inner constraints", k)
+        solver = _Solver(s, d, o, fixed_arr, datum == "inner constraints", k, cal_mask)
         t0 = time.perf_counter()
         st, lin, its, converged = solver.run(st)
         timings["iterations"] = timings.get("iterations", 0.0) + time.perf_counter() - t0
@@ -939,8 +1068,8 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
                 image_index=problem.obs_image[sel],
                 position=st.C,
                 rotation=Rk,
-                focal_mm=problem.focal_mm[cam],
-                principal_point_mm=problem.principal_point_mm[cam],
+                focal_mm=st.cal[cam, 0],
+                principal_point_mm=st.cal[cam, 1:3],
                 weights=1.0 / problem.obs_sigma_mm[sel] ** 2,
             )
             points[good] = res.points
@@ -948,7 +1077,15 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             residuals[sel] = res.residuals
             if stats.qcc is not None and stats.cov_p is not None:
                 stats.cov_p[good] = _check_point_covariance(
-                    problem, st, sel, local, res.points, stats.qcc, stats.sigma0
+                    problem,
+                    st,
+                    d,
+                    sel,
+                    local,
+                    res.points,
+                    stats.qcc,
+                    stats.sigma0,
+                    solver.calib,
                 )
         timings["check points"] = time.perf_counter() - t0
     ctrl_res = np.zeros((n, 3))
@@ -1000,6 +1137,11 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         timings=timings,
         warnings=tuple(warnings),
         cost_history=tuple(solver.history),
+        calibration=readonly(st.cal) if solver.calib else None,
+        covariance_calibration=(
+            None if stats.cov_q is None or not solver.calib else readonly(stats.cov_q)
+        ),
+        calibration_radius_mm=readonly(r0_cam) if solver.calib else None,
     )
 
 
@@ -1018,57 +1160,77 @@ class _Stats:
     cov_e: FloatArray | None = None
     cov_p: FloatArray | None = None
     qcc: FloatArray | None = None
+    cov_q: FloatArray | None = None
+
+
+def _reduced_index(k: int, cam: IntArray, calib: bool) -> NDArray[np.int64]:
+    """Indices ``(k, R)`` of each image's reduced parameters: its exterior orientation
+    ``6 i .. 6 i + 5`` and, with self-calibration, its camera's ``6 k + 8 c .. + 7``."""
+    eo = 6 * np.arange(k)[:, None] + np.arange(6)[None, :]
+    if not calib:
+        return np.ascontiguousarray(eo)
+    cal = 6 * k + 8 * cam[:, None] + np.arange(8)[None, :]
+    return np.ascontiguousarray(np.concatenate([eo, cal], axis=1))
+
+
+def _reduced_columns(calib: bool) -> NDArray[np.int64]:
+    """Design-row columns of the reduced parameters followed by the point's."""
+    cols = list(range(6)) + (list(range(6, 14)) if calib else []) + [14, 15, 16]
+    return np.asarray(cols, dtype=np.int64)
 
 
 def _check_point_covariance(
     problem: BundleProblem,
     st: _State,
+    d: _Data,
     sel: IntArray,
     local: IntArray,
     X: FloatArray,
-    Qcc: FloatArray,
+    Q: FloatArray,
     sigma0: float,
+    calib: bool,
 ) -> FloatArray:
     """Covariance of intersected check points with the adjusted images' own uncertainty.
 
     ``X = X(l, e)`` solves the intersection normal equations ``N_p dX = A_p' l``, so
     ``dX/de_i = -N_p^-1 sum_(o in i) A_p,o' A_e,o`` and, with the check observations
-    independent of the adjustment, ``Q_X = N_p^-1 + sum_(i, i') G_i Qcc_(i i') G_i'^T``
+    independent of the adjustment, ``Q_X = N_p^-1 + sum_(i, i') G_i Q_(i i') G_i'^T``
     (propagation of variances; Förstner & Wrobel, "Photogrammetric computer vision", 2016,
-    sec. 2.7). Scaled by the adjustment's sigma0^2.
+    sec. 2.7), ``e_i`` each image's reduced parameters. Scaled by the adjustment's sigma0^2.
     """
     R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
     dR = np.ascontiguousarray(
         np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
     )
-    cam = problem.image_camera
     oi = problem.obs_image[sel]
-    A = _kernels_stats.design_rows(
+    A = _kernels.design_rows(
+        np.ascontiguousarray(problem.obs_mm[sel]),
         np.ascontiguousarray(problem.obs_sigma_mm[sel]),
         oi,
         local,
         st.C,
         R,
         dR,
-        np.ascontiguousarray(problem.focal_mm[cam]),
+        np.ascontiguousarray(st.cal[d.cam]),
+        d.r0,
         np.ascontiguousarray(X),
-    )
-    Ae, Ap = A[:, :, :6], A[:, :, 6:]
+    )[:, :, _reduced_columns(calib)]
+    nr = A.shape[2] - 3
+    Ae, Ap = A[:, :, :nr], A[:, :, nr:]
+    ridx = _reduced_index(problem.n_images, d.cam, calib)
     out = np.empty((X.shape[0], 3, 3))
     for j in range(X.shape[0]):
         rows = np.flatnonzero(local == j)
         Np = np.einsum("oki,okj->ij", Ap[rows], Ap[rows])
         Npi = np.linalg.inv(Np)
         images = np.unique(oi[rows])
-        G = np.stack(
-            [
-                -Npi @ np.einsum("oki,okj->ij", Ap[rows][oi[rows] == i], Ae[rows][oi[rows] == i])
-                for i in images
-            ]
-        )  # (t, 3, 6)
-        idx = (6 * images[:, None] + np.arange(6)[None, :]).ravel()
-        Gm = np.concatenate(list(G), axis=1)  # (3, 6t)
-        out[j] = sigma0**2 * (Npi + Gm @ Qcc[np.ix_(idx, idx)] @ Gm.T)
+        G = [
+            -Npi @ np.einsum("oki,okj->ij", Ap[rows][oi[rows] == i], Ae[rows][oi[rows] == i])
+            for i in images
+        ]
+        idx = ridx[images].ravel()
+        Gm = np.concatenate(G, axis=1)  # (3, R t)
+        out[j] = sigma0**2 * (Npi + Gm @ Q[np.ix_(idx, idx)] @ Gm.T)
     return out
 
 
@@ -1087,12 +1249,14 @@ def _statistics(
     """sigma0, redundancy, residuals, covariances and normalised residuals at the solution."""
     t0 = time.perf_counter()
     k, n = problem.n_images, problem.n_points
+    calib = solver.calib
     m_used = len(s.order)
     n_ctrl_eq = int(np.isfinite(d.ctrl_sig).sum())
     n_eq = 2 * m_used + n_ctrl_eq + 3 * len(d.gnss_idx) + 3 * len(d.imu_idx)
     active_points = np.zeros(n, dtype=bool)
     active_points[s.op] = True
-    n_unknowns = 6 * k - n_fixed + 3 * int(active_points.sum())
+    n_cal = int(solver.cal_mask.sum())
+    n_unknowns = 6 * k - n_fixed + 3 * int(active_points.sum()) + n_cal
     defect = 7 if datum == "inner constraints" else 0
     redundancy = n_eq - n_unknowns + defect
     if redundancy <= 0:
@@ -1120,38 +1284,60 @@ def _statistics(
     need_q = o.compute_covariance or o.blunder_detection
     if not need_q:
         return out
-    Vinv, data, _ = solver.reduced(lin, 0.0)
+    Vinv, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
     N = scipy.sparse.csc_matrix((data, s.csc_indices, s.csc_indptr), shape=(6 * k, 6 * k))
     M = N.toarray()
+    nq = 8 * solver.n_cam if calib else 0
+    if calib:
+        M = np.block([[M, Seq], [Seq.T, Sqq]])
+    G = H = None
     if datum == "inner constraints":
-        G, H = _nullspace(st)
+        G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in _nullspace(st))
         M += G @ G.T
     try:
         c, low = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
-        Qcc = scipy.linalg.cho_solve((c, low), np.eye(6 * k), check_finite=False)
+        Q = scipy.linalg.cho_solve((c, low), np.eye(6 * k + nq), check_finite=False)
     except np.linalg.LinAlgError as exc:
         raise DegenerateConfiguration("reduced camera system is singular at the solution") from exc
-    if datum == "inner constraints":
+    if G is not None and H is not None:
         # Covariance under the inner constraints G'dx = 0 (Koch, "Parameter estimation and
         # hypothesis testing in linear models", sec. 3.4): (N + GG')^-1 - H (H'GG'H)^-1 H'.
         HG = H.T @ G
-        Qcc -= H @ np.linalg.solve(HG @ HG.T, H.T)
-    Qcc[solver.fixed_mask, :] = 0.0
-    Qcc[:, solver.fixed_mask] = 0.0
-    Qcc = np.ascontiguousarray(Qcc)
-    Qpp = _kernels.point_covariances(lin.W, Vinv, Qcc, s.ptr, s.oi)
+        Q -= H @ np.linalg.solve(HG @ HG.T, H.T)
+    held = np.concatenate([solver.fixed_mask, ~solver.cal_mask.reshape(-1)[:nq]])
+    Q[held, :] = 0.0
+    Q[:, held] = 0.0
+    Q = np.ascontiguousarray(Q)
+    ridx = _reduced_index(k, d.cam, calib)
+    Wr = np.ascontiguousarray(np.concatenate([lin.W, lin.Wq], axis=1)) if calib else lin.W
+    Qpp = _kernels.point_covariances(Wr, Vinv, Q, s.ptr, s.oi, ridx)
     if o.compute_covariance:
         idx = np.arange(k)[:, None] * 6 + np.arange(6)[None, :]
-        out.cov_e = sigma0**2 * Qcc[idx[:, :, None], idx[:, None, :]]
+        out.cov_e = sigma0**2 * Q[idx[:, :, None], idx[:, None, :]]
         cov_p = np.zeros((n, 3, 3))
         cov_p[active_points] = sigma0**2 * Qpp[active_points]
         out.cov_p = cov_p
-        out.qcc = Qcc
+        out.qcc = Q
+        if calib:
+            ci = 6 * k + 8 * np.arange(solver.n_cam)[:, None] + np.arange(8)[None, :]
+            out.cov_q = sigma0**2 * Q[ci[:, :, None], ci[:, None, :]]
     timings["covariance"] = timings.get("covariance", 0.0) + time.perf_counter() - t0
     if o.blunder_detection:
         t1 = time.perf_counter()
-        A = _kernels_stats.design_rows(d.sig, s.oi, s.op, st.C, lin.R, lin.d_rot, d.f, st.X)
-        aqa = _kernels_stats.observation_cofactors(A, lin.W, Vinv, Qpp, Qcc, s.ptr, s.oi, lin.wt)
+        A = _kernels.design_rows(
+            d.obs,
+            d.sig,
+            s.oi,
+            s.op,
+            st.C,
+            lin.R,
+            lin.d_rot,
+            np.ascontiguousarray(st.cal[d.cam]),
+            d.r0,
+            st.X,
+        )
+        A = np.ascontiguousarray(A[:, :, _reduced_columns(calib)])
+        aqa = _kernels_stats.observation_cofactors(A, Wr, Vinv, Qpp, Q, s.ptr, s.oi, ridx, lin.wt)
         r = np.clip(1.0 - aqa, 1e-12, 1.0)
         w = np.sqrt(lin.wt)[:, None] * lres / (sigma0 * np.sqrt(r))
         out.r = r

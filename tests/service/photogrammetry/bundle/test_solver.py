@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 
 from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
 from service.photogrammetry.bundle.solver import AdjustmentOptions, BundleResult, adjust
-from service.photogrammetry.errors import DegenerateConfiguration, TooFewPoints
+from service.photogrammetry.errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
 from service.photogrammetry.similarity3d import fit_similarity3d
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 
@@ -263,3 +263,39 @@ def test_linear_solvers_agree(method: str) -> None:
     assert_allclose(other.position, ref.position, atol=1e-6)
     assert_allclose(other.angles, ref.angles, atol=1e-9)
     assert [t for t, _ in other.cost_history] == sorted(t for t, _ in other.cost_history)
+
+
+def test_self_calibration_recovers_focal_length_and_radial_distortion() -> None:
+    """Observations made with f = 152.000 mm and 4 um of radial distortion at the edge; the
+    protocol says 152.200 mm and no distortion. Self-calibration (focal, principal point,
+    radial) recovers f and K1 within 3 reported sigmas (a 3 x 5 block over 300 m of relief,
+    3 deg tilts: the relief separates f from the flying height, PITFALLS.md)."""
+    block = simulate_block(
+        rng_seed=21, strips=3, images_per_strip=5, terrain_relief_m=300, tilt_sigma_deg=3.0
+    )
+    p = block.problem
+    r0 = float(np.hypot(*p.obs_mm.T).max())
+    K1 = 0.004 / r0  # 4 um at the edge
+    u = p.obs_mm / r0
+    obs = p.obs_mm + r0 * u * (K1 * (u**2).sum(axis=1))[:, None]
+    wrong = _with(p, obs_mm=obs, focal_mm=[152.2])
+    plain = adjust(wrong, NO_SNOOP)
+    assert plain.calibration is None
+    groups = ("focal", "principal_point", "radial")
+    r = adjust(wrong, AdjustmentOptions(blunder_detection=False, self_calibration=groups))
+    assert r.converged
+    assert 0.9 < r.sigma0 < 1.1
+    assert r.calibration is not None
+    assert r.covariance_calibration is not None
+    assert r.calibration_radius_mm is not None
+    assert r.calibration_radius_mm[0] == pytest.approx(r0, abs=0.01)  # of the given obs
+    sd = np.sqrt(np.diag(r.covariance_calibration[0]))
+    assert abs(r.calibration[0, 0] - 152.0) < 3 * sd[0]
+    assert sd[0] < 0.1
+    assert abs(r.calibration[0, 3] - K1) < 3 * sd[3]
+    assert np.all(sd[6:] == 0)  # decentring not estimated
+    assert r.n_unknowns == plain.n_unknowns + 6
+    # The principal point was right: it stays within 3 sigma of zero.
+    assert np.all(np.abs(r.calibration[0, 1:3]) < 3 * sd[1:3])
+    with pytest.raises(ShapeMismatch, match="self_calibration"):
+        adjust(wrong, AdjustmentOptions(self_calibration=("bogus",)))  # type: ignore[arg-type]
