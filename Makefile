@@ -28,8 +28,11 @@ pytest: install
 
 test: lint typecheck pytest
 
+# Benchmarks print ratios against named baselines (several minutes; not part of `make test`).
 bench: install
 	$(BIN)/python bench/core.py
+	$(BIN)/python bench/interior.py
+	$(BIN)/python bench/bundle.py --images 50 200 1000 --runs 3
 
 demo:
 	@echo "make demo arrives with issue 6 (the service); see README.md." && exit 1

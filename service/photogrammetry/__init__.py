@@ -1,6 +1,12 @@
-"""aerotri's photogrammetry core: pure numpy/scipy, no storage, no web, no pycolmap.
+"""aerotri's photogrammetry core: pure numpy/scipy (numba for compiled kernels), no storage,
+no web, no pycolmap.
 
-Modules: :mod:`.rotation`, :mod:`.collinearity`, :mod:`.transforms2d`, :mod:`.similarity3d`,
-:mod:`.resection`, :mod:`.intersection`, :mod:`.relative`, and the errors in :mod:`.errors`.
-Conventions are those of CONVENTIONS.md (shared with the project).
+- :mod:`.rotation`, :mod:`.collinearity`: the conventions of CONVENTIONS.md (shared docs).
+- :mod:`.transforms2d`, :mod:`.similarity3d`: plane and spatial transforms by least squares.
+- :mod:`.resection`, :mod:`.intersection`, :mod:`.relative`: orientation methods.
+- :mod:`.calibration`, :mod:`.distortion`, :mod:`.interior`: calibration protocols, lens
+  distortion, fiducial detection and the per-image interior orientation.
+- :mod:`.bundle`: the bundle block adjustment (problem, solver, statistics).
+- :mod:`.simulate`, :mod:`.synthetic_scan`: seeded synthetic blocks and film scans with truth.
+- :mod:`.errors`: the one error tree of the library.
 """

@@ -200,7 +200,7 @@ def test_bad_problems_are_refused_by_name() -> None:
     one = np.ones(p.n_observations, bool)
     one[1:] = p.obs_point[1:] != p.obs_point[0]  # point 0 keeps a single observation
     fields["obs_sigma_mm"] = p.obs_sigma_mm[one]
-    for f in ("obs_image", "obs_point", "obs_mm"):
+    for f in ("obs_image", "obs_point", "obs_mm", "obs_mm_per_px"):
         fields[f] = getattr(p, f)[one]
     with pytest.raises(TooFewPoints, match="point"):
         solve_ceres(problem=problem_from_arrays(**fields))

@@ -62,6 +62,9 @@ class BundleProblem:
         Ideal image coordinates (mm).
     obs_sigma_mm : (m, 2)
         Standard deviations of the image coordinates (mm).
+    obs_mm_per_px : (m,)
+        Size of a pixel of each observation's image in mm (from its interior orientation),
+        to report residuals in pixels; 1 when unknown.
     control_xyz : (n, 3)
         Given coordinates of control and check points (m); zero for tie points.
     control_sigma_m : (n, 3)
@@ -86,6 +89,7 @@ class BundleProblem:
     obs_point: IntArray
     obs_mm: FloatArray
     obs_sigma_mm: FloatArray
+    obs_mm_per_px: FloatArray
     control_xyz: FloatArray
     control_sigma_m: FloatArray
     gnss_image: IntArray
@@ -133,9 +137,15 @@ def _rows(name: str, value: ArrayLike | None, n: int, dim: int, *, default: floa
     if value is None:
         return np.full((n, dim), default)
     arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0 or (arr.ndim == 1 and arr.shape[0] == n and dim > 1):
+    if arr.ndim == 0 or (arr.ndim == 1 and arr.shape[0] == n and (dim > 1 or n != 1)):
         arr = np.repeat(np.broadcast_to(arr, (n,))[:, None], dim, axis=1)
-    arr = np.broadcast_to(arr, (n, dim)) if arr.shape != (n, dim) else arr
+    if arr.shape != (n, dim):
+        try:
+            arr = np.broadcast_to(arr, (n, dim))
+        except ValueError:
+            raise ShapeMismatch(
+                f"{name}: expected a scalar, ({n},) or ({n}, {dim}), got shape {arr.shape}"
+            ) from None
     if np.isnan(arr).any():
         raise NonFiniteInput(f"{name}: NaN at row {int(np.argwhere(np.isnan(arr))[0][0])}")
     return np.array(arr)
@@ -161,6 +171,7 @@ def problem_from_arrays(
     obs_point: ArrayLike,
     obs_mm: ArrayLike,
     obs_sigma_mm: ArrayLike,
+    obs_mm_per_px: ArrayLike | None = None,
     control_xyz: ArrayLike | None = None,
     control_sigma_m: ArrayLike | None = None,
     gnss_image: ArrayLike | None = None,
@@ -209,6 +220,9 @@ def problem_from_arrays(
     osig = _sigmas("obs_sigma_mm", obs_sigma_mm, m, 2, 1.0)
     if not np.all(np.isfinite(osig)):
         raise NonFiniteInput("obs_sigma_mm: must be finite")
+    opx = _sigmas("obs_mm_per_px", obs_mm_per_px, m, 1, 1.0)[:, 0]
+    if not np.all(np.isfinite(opx)):
+        raise NonFiniteInput("obs_mm_per_px: must be finite")
     cxyz = _rows("control_xyz", control_xyz, n, 3, default=0.0)
     if not np.all(np.isfinite(cxyz)):
         raise NonFiniteInput("control_xyz: must be finite")
@@ -244,6 +258,7 @@ def problem_from_arrays(
         obs_point=op,
         obs_mm=readonly(obs),
         obs_sigma_mm=readonly(osig),
+        obs_mm_per_px=readonly(opx),
         control_xyz=readonly(cxyz),
         control_sigma_m=readonly(csig),
         gnss_image=gi,

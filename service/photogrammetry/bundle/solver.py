@@ -30,6 +30,7 @@ from typing import Literal, TypeVar
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
@@ -159,9 +160,9 @@ class BundleResult:
     points : (n, 3)
         Adjusted coordinates of tie and control points; check points: intersected from their
         measurements in the adjusted images (never adjusted), where ``check_intersected``.
-    residuals_mm : (m, 2)
+    residuals_mm, residuals_px : (m, 2)
         Observed minus computed image coordinates of every observation (check points'
-        against their intersected coordinates).
+        against their intersected coordinates), in mm and in pixels of its image.
     used : (m,) bool
         Whether an observation entered the final adjustment (False: rejected or check point).
     normalized_residuals : (m, 2)
@@ -199,6 +200,7 @@ class BundleResult:
     angles: FloatArray
     points: FloatArray
     residuals_mm: FloatArray
+    residuals_px: FloatArray
     used: NDArray[np.bool_]
     normalized_residuals: FloatArray
     redundancy_numbers: FloatArray
@@ -1116,6 +1118,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         angles=readonly(st.ang),
         points=readonly(points),
         residuals_mm=readonly(residuals),
+        residuals_px=readonly(residuals / problem.obs_mm_per_px[:, None]),
         used=used_final,
         normalized_residuals=readonly(wn),
         redundancy_numbers=readonly(rn),
@@ -1294,11 +1297,14 @@ def _statistics(
     if datum == "inner constraints":
         G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in _nullspace(st))
         M += G @ G.T
-    try:
-        c, low = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
-        Q = scipy.linalg.cho_solve((c, low), np.eye(6 * k + nq), check_finite=False)
-    except np.linalg.LinAlgError as exc:
-        raise DegenerateConfiguration("reduced camera system is singular at the solution") from exc
+    # The inverse from the Cholesky factor in place (LAPACK dpotrf + dpotri: n^3 flops, a
+    # third of solving for the identity).
+    L, info = scipy.linalg.lapack.dpotrf(M, lower=True, overwrite_a=True, clean=False)
+    if info == 0:
+        Q, info = scipy.linalg.lapack.dpotri(L, lower=True, overwrite_c=True)
+    if info != 0:
+        raise DegenerateConfiguration("reduced camera system is singular at the solution")
+    Q = np.tril(Q) + np.tril(Q, -1).T
     if G is not None and H is not None:
         # Covariance under the inner constraints G'dx = 0 (Koch, "Parameter estimation and
         # hypothesis testing in linear models", sec. 3.4): (N + GG')^-1 - H (H'GG'H)^-1 H'.

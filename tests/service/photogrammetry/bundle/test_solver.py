@@ -51,6 +51,31 @@ def test_monte_carlo_statistics_are_honest() -> None:
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
 
 
+def test_residuals_in_pixels() -> None:
+    block = simulate_block(rng_seed=12, strips=1, images_per_strip=3, control=6)
+    p = _with(block.problem, obs_mm_per_px=np.full(block.problem.n_observations, 0.012))
+    r = adjust(p, NO_SNOOP)
+    assert_allclose(r.residuals_px, r.residuals_mm / 0.012)
+    assert adjust(block.problem, NO_SNOOP).residuals_px.tolist() == r.residuals_mm.tolist()
+
+
+def test_robust_loss_resists_blunders_without_snooping() -> None:
+    clean = adjust(simulate_block(rng_seed=13, strips=2, images_per_strip=4).problem, NO_SNOOP)
+    dirty = simulate_block(rng_seed=13, strips=2, images_per_strip=4, image_blunders=5)
+    plain = adjust(dirty.problem, NO_SNOOP)
+    assert clean.covariance_exterior is not None
+    sd = np.sqrt(np.diagonal(clean.covariance_exterior, axis1=1, axis2=2))[:, :3]
+    for loss in ("huber", "cauchy"):
+        r = adjust(
+            dirty.problem,
+            AdjustmentOptions(blunder_detection=False, robust=loss, robust_threshold=3.0),
+        )
+        err = np.abs(r.position - clean.position) / sd
+        err_plain = np.abs(plain.position - clean.position) / sd
+        assert err.max() < 0.5 * err_plain.max(), (loss, err.max(), err_plain.max())
+        assert err.max() < 1.0
+
+
 def test_accuracy_on_a_film_block() -> None:
     """PITFALLS.md: a correct adjustment of a 2 x 4 film block reaches check points near
     0.35 GSD and projection centres near 0.5 GSD (here with 3 um = 0.25 px noise)."""
@@ -135,6 +160,22 @@ def test_gnss_alone_fixes_the_datum() -> None:
     assert r.datum == "gnss"
     err = np.linalg.norm(r.position - block.true_position, axis=1)
     assert np.median(err) < 0.2
+
+
+def test_imu_attitudes_enter_with_their_weight() -> None:
+    kw = dict(rng_seed=14, strips=2, images_per_strip=4, control="none", gnss_sigma_m=0.05)
+    without = adjust(simulate_block(**kw).problem, NO_SNOOP)  # type: ignore[arg-type]
+    block = simulate_block(**kw, imu_sigma_deg=0.002)  # type: ignore[arg-type]
+    r = adjust(block.problem, NO_SNOOP)
+    assert 0.85 < r.sigma0 < 1.15
+    assert r.n_equations == without.n_equations + 3 * block.problem.n_images
+    assert r.covariance_exterior is not None
+    assert without.covariance_exterior is not None
+    sd_with = np.sqrt(np.diagonal(r.covariance_exterior, axis1=1, axis2=2))[:, 3:]
+    sd_without = np.sqrt(np.diagonal(without.covariance_exterior, axis1=1, axis2=2))[:, 3:]
+    assert np.all(sd_with < sd_without)  # attitude observations make the angles better
+    z = np.angle(np.exp(1j * (r.angles - block.true_angles))) / sd_with
+    assert np.mean(np.abs(z) < 3) > 0.95
 
 
 def test_control_on_a_line_is_degenerate() -> None:
