@@ -20,10 +20,13 @@ NO_CONVERGENCE = 4
 
 
 @njit(cache=True, nogil=True)
-def _solve_sym3(A: FloatArray, b0: float, b1: float, b2: float, out: FloatArray) -> bool:
+def _solve_sym3(
+    A: FloatArray, b0: float, b1: float, b2: float, out: FloatArray, rel_det: float = 1e-13
+) -> bool:
     """Solve the symmetric 3 x 3 system ``A`` (upper triangle a00 a01 a02 a11 a12 a22) by the
     adjugate; write the solution to ``out[0:3]`` and the inverse's upper triangle to
-    ``out[3:9]``. False when ``det < 1e-13 (trace / 3)^3`` (rays within ~1e-6 rad of parallel).
+    ``out[3:9]``. False when ``det < rel_det (trace / 3)^3`` (for the default, rays within
+    about 1e-6 rad of parallel).
     """
     a00, a01, a02, a11, a12, a22 = A[0], A[1], A[2], A[3], A[4], A[5]
     c00 = a11 * a22 - a12 * a12
@@ -34,7 +37,7 @@ def _solve_sym3(A: FloatArray, b0: float, b1: float, b2: float, out: FloatArray)
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
     tr = (a00 + a11 + a22) / 3.0
-    if not det > 1e-13 * tr * tr * tr:
+    if not det > rel_det * tr * tr * tr:
         return False
     inv = 1.0 / det
     out[0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .._kernels import _solve_sym3
 from .._validate import FloatArray
 
 #: Columns of a design row: X0, Y0, Z0, omega, phi, kappa | f, x0, y0, K1, K2, K3, P1, P2 | X, Y, Z
@@ -234,32 +235,22 @@ def design_rows(
 
 @njit(cache=True, nogil=True)
 def invert_sym3(V: FloatArray) -> tuple[FloatArray, int]:
-    """Inverses of symmetric positive definite 3 x 3 blocks; the index of a singular one or -1."""
+    """Inverses of symmetric positive definite 3 x 3 blocks; the index of a singular one or -1.
+
+    By the adjugate of :func:`.._kernels._solve_sym3`, singular below ``det < 1e-14 (tr/3)^3``.
+    """
     n = V.shape[0]
     out = np.empty((n, 3, 3))
+    upper = np.empty(6)
+    sol = np.empty(9)
     for j in range(n):
-        a00, a01, a02 = V[j, 0, 0], V[j, 0, 1], V[j, 0, 2]
-        a11, a12, a22 = V[j, 1, 1], V[j, 1, 2], V[j, 2, 2]
-        c00 = a11 * a22 - a12 * a12
-        c01 = a02 * a12 - a01 * a22
-        c02 = a01 * a12 - a02 * a11
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
-        det = a00 * c00 + a01 * c01 + a02 * c02
-        tr = (a00 + a11 + a22) / 3.0
-        if not det > 1e-14 * tr * tr * tr:
+        upper[0], upper[1], upper[2] = V[j, 0, 0], V[j, 0, 1], V[j, 0, 2]
+        upper[3], upper[4], upper[5] = V[j, 1, 1], V[j, 1, 2], V[j, 2, 2]
+        if not _solve_sym3(upper, 0.0, 0.0, 0.0, sol, 1e-14):
             return out, j
-        inv = 1.0 / det
-        out[j, 0, 0] = c00 * inv
-        out[j, 0, 1] = c01 * inv
-        out[j, 0, 2] = c02 * inv
-        out[j, 1, 0] = c01 * inv
-        out[j, 1, 1] = c11 * inv
-        out[j, 1, 2] = c12 * inv
-        out[j, 2, 0] = c02 * inv
-        out[j, 2, 1] = c12 * inv
-        out[j, 2, 2] = c22 * inv
+        out[j, 0, 0], out[j, 0, 1], out[j, 0, 2] = sol[3], sol[4], sol[5]
+        out[j, 1, 0], out[j, 1, 1], out[j, 1, 2] = sol[4], sol[6], sol[7]
+        out[j, 2, 0], out[j, 2, 1], out[j, 2, 2] = sol[5], sol[7], sol[8]
     return out, -1
 
 
