@@ -15,8 +15,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 lint: install
-	$(BIN)/ruff check api service workers tests bench
-	$(BIN)/ruff format --check api service workers tests bench
+	$(BIN)/ruff check api cli service workers tests bench
+	$(BIN)/ruff format --check api cli service workers tests bench
 	$(BIN)/lint-imports
 
 typecheck: install

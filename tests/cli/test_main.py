@@ -6,7 +6,7 @@ from importlib.metadata import version
 
 from typer.testing import CliRunner
 
-from service.cli import app
+from cli.main import app
 
 
 def test_version() -> None:
