@@ -1,0 +1,195 @@
+"""A block of images with its camera, control and observations, read from a folder.
+
+The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
+
+    project.json       {"crs": {"horizontal": "EPSG:25833", "vertical": "ellipsoidal"},
+                        "angle_unit": "deg", "allow_ballpark_vertical": false}
+    camera.txt         calibration protocol in the seed's layout, or camera.json (API.md body)
+    images/            the images
+    points.csv         name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]
+    observations.csv   image,point,col,row[,sigma_px]
+    fiducials.csv      optional: image,mark,col,row (otherwise the marks are detected)
+
+Every error names the file and, where it applies, the line, the image or the point.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from service.crs import CRSError, ProjectCRS
+from service.formats.protocol_text import read_protocol_text
+from service.formats.tables import (
+    ImageObservation,
+    PointRecord,
+    TableError,
+    read_observations_csv,
+    read_points_csv,
+)
+from service.photogrammetry.calibration import CalibrationError, CameraCalibration
+
+from .errors import InputError
+
+IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
+
+
+@dataclass(frozen=True)
+class BlockInputs:
+    """Everything a pipeline run needs, validated for form (not yet for geometry)."""
+
+    root: Path
+    crs_horizontal: str
+    crs_vertical: str
+    angle_unit: str
+    allow_ballpark_vertical: bool
+    camera: CameraCalibration
+    images: tuple[str, ...]  # file names in images/, sorted
+    points: tuple[PointRecord, ...]
+    observations: tuple[ImageObservation, ...]
+    fiducials: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
+
+    @property
+    def image_dir(self) -> Path:
+        return self.root / "images"
+
+    def project_crs(self) -> ProjectCRS:
+        try:
+            return ProjectCRS.create(
+                horizontal=self.crs_horizontal,
+                vertical=self.crs_vertical,
+                allow_ballpark_vertical=self.allow_ballpark_vertical,
+            )
+        except CRSError as exc:
+            raise InputError(f"project.json: {exc}", stage="ingest") from exc
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text("utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path.name}: missing from the block folder", stage="ingest") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path.name}: not UTF-8 text ({exc})", stage="ingest") from exc
+
+
+def _project(root: Path) -> dict[str, Any]:
+    text = _read(root / "project.json")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"project.json line {exc.lineno}: {exc.msg}", stage="ingest") from exc
+    crs = data.get("crs") if isinstance(data, dict) else None
+    if not isinstance(crs, dict) or not isinstance(crs.get("horizontal"), str):
+        raise InputError(
+            'project.json: expected {"crs": {"horizontal": ..., "vertical": ...}}', stage="ingest"
+        )
+    unit = data.get("angle_unit", "deg")
+    if unit not in ("deg", "gon", "rad"):
+        raise InputError(
+            f"project.json: angle_unit must be deg, gon or rad, got {unit!r}", stage="ingest"
+        )
+    return {
+        "horizontal": crs["horizontal"],
+        "vertical": str(crs.get("vertical", "ellipsoidal")),
+        "angle_unit": unit,
+        "allow_ballpark_vertical": bool(data.get("allow_ballpark_vertical", False)),
+    }
+
+
+def _camera(root: Path) -> CameraCalibration:
+    txt, js = root / "camera.txt", root / "camera.json"
+    try:
+        if txt.exists():
+            return read_protocol_text(text=_read(txt))
+        if js.exists():
+            try:
+                data = json.loads(_read(js))
+            except json.JSONDecodeError as exc:
+                raise InputError(
+                    f"camera.json line {exc.lineno}: {exc.msg}", stage="ingest"
+                ) from exc
+            return CameraCalibration.from_dict(data)
+    except CalibrationError as exc:
+        name = "camera.txt" if txt.exists() else "camera.json"
+        raise InputError(f"{name}: {exc}", stage="ingest") from exc
+    raise InputError(
+        "camera.txt or camera.json: the block has no calibration protocol",
+        stage="ingest",
+        code="no_camera",
+    )
+
+
+def _fiducials(root: Path, images: set[str]) -> dict[str, dict[str, tuple[float, float]]]:
+    path = root / "fiducials.csv"
+    if not path.exists():
+        return {}
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    reader = csv.DictReader(io.StringIO(_read(path)))
+    if reader.fieldnames is None or set(reader.fieldnames) != {"image", "mark", "col", "row"}:
+        raise InputError("fiducials.csv line 1: header must be image,mark,col,row", stage="ingest")
+    for row in reader:
+        line = reader.line_num
+        if row["image"] not in images:
+            raise InputError(
+                f"fiducials.csv line {line}: unknown image {row['image']!r}", stage="ingest"
+            )
+        try:
+            xy = (float(row["col"]), float(row["row"]))
+        except ValueError:
+            raise InputError(
+                f"fiducials.csv line {line}: col/row not numbers", stage="ingest"
+            ) from None
+        out.setdefault(row["image"], {})[row["mark"]] = xy
+    return out
+
+
+def read_block(root: Path | str) -> BlockInputs:
+    """Read and check the form of a block folder (see the module docstring)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root.name}: not a folder", stage="ingest")
+    project = _project(root)
+    camera = _camera(root)
+    image_dir = root / "images"
+    if not image_dir.is_dir():
+        raise InputError("images/: missing from the block folder", stage="ingest")
+    images = tuple(
+        sorted(p.name for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    )
+    if len(images) < 2:
+        raise InputError(f"images/: {len(images)} image(s), at least 2 needed", stage="ingest")
+    try:
+        points = tuple(read_points_csv(text=_read(root / "points.csv")))
+        observations = tuple(read_observations_csv(text=_read(root / "observations.csv")))
+    except TableError as exc:
+        raise InputError(str(exc), stage="ingest") from exc
+    names = {p.name for p in points}
+    image_set = set(images)
+    for o in observations:
+        if o.image not in image_set:
+            raise InputError(
+                f"observations.csv: image {o.image!r} (point {o.point!r}) is not in images/",
+                stage="ingest",
+            )
+        if o.point not in names:
+            raise InputError(
+                f"observations.csv: point {o.point!r} (image {o.image!r}) is not in points.csv",
+                stage="ingest",
+            )
+    return BlockInputs(
+        root=root,
+        crs_horizontal=project["horizontal"],
+        crs_vertical=project["vertical"],
+        angle_unit=project["angle_unit"],
+        allow_ballpark_vertical=project["allow_ballpark_vertical"],
+        camera=camera,
+        images=images,
+        points=points,
+        observations=observations,
+        fiducials=_fiducials(root, image_set),
+    )

@@ -1,0 +1,53 @@
+"""Typed options of a pipeline run (the job's ``options`` of API.md), with defaults that work
+on an ordinary block."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class InteriorOptions:
+    """Interior orientation: the fiducial transform and the distortion table's use."""
+
+    transform: Literal["affine", "similarity", "projective"] = "affine"
+    fiducial_threshold_um: float = 10.0
+    distortion_interpolation: Literal["linear", "cubic"] = "cubic"
+    distortion_use: Literal["mean", "per_diagonal"] = "mean"
+    scan_rotation_deg: int | None = 0
+
+
+@dataclass(frozen=True)
+class MatchingOptions:
+    """Feature extraction and matching (pycolmap SIFT)."""
+
+    strategy: Literal["exhaustive", "sequential", "spatial"] = "exhaustive"
+    max_image_size: int | None = None  # None: full resolution
+    max_features: int = 8192
+    sequential_overlap: int = 6
+
+
+@dataclass(frozen=True)
+class AdjustmentSettings:
+    """The bundle adjustment (service.photogrammetry.bundle)."""
+
+    image_sigma_um: float | None = None  # None: half a pixel of each image
+    robust: Literal["none", "huber", "cauchy"] = "none"
+    blunder_detection: bool = True
+    self_calibration: tuple[Literal["focal", "principal_point", "radial", "decentring"], ...] = ()
+    max_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    interior: InteriorOptions = field(default_factory=InteriorOptions)
+    matching: MatchingOptions = field(default_factory=MatchingOptions)
+    adjustment: AdjustmentSettings = field(default_factory=AdjustmentSettings)
+    min_points_per_image: int = 30
+    #: An image measurement of a control point more than this many pixels off the ray
+    #: intersection of its other measurements is dropped (and named) before the adjustment.
+    control_observation_tolerance_px: float = 5.0
+    #: A control point whose leave-one-out residual of the 7-parameter fit exceeds this many
+    #: metres plus 5 times the others' robust spread is excluded from the control (and named).
+    control_tolerance_m: float = 0.5

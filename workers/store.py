@@ -1,0 +1,71 @@
+"""Stage outputs in the job's work folder, written atomically so that a run resumes.
+
+Each finished stage leaves ``<workdir>/stages/<name>.npz`` (arrays) and
+``<workdir>/stages/<name>.json`` (metadata, written last: its presence marks the stage done).
+Both are written to a temporary name and renamed, so a crash never leaves a half-written
+stage that looks finished.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+class StageStore:
+    """Saved outputs of the pipeline's stages."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.root = Path(workdir) / "stages"
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def done(self, name: str) -> bool:
+        return (self.root / f"{name}.json").exists()
+
+    def save(
+        self, name: str, meta: dict[str, Any], arrays: dict[str, np.ndarray] | None = None
+    ) -> None:
+        if arrays:
+            import io
+
+            buf = io.BytesIO()
+            np.savez(buf, **arrays)  # type: ignore[arg-type]
+            atomic_write_bytes(self.root / f"{name}.npz", buf.getvalue())
+        atomic_write_text(self.root / f"{name}.json", json.dumps(meta, indent=1, sort_keys=True))
+
+    def load(self, name: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        meta = json.loads((self.root / f"{name}.json").read_text("utf-8"))
+        npz = self.root / f"{name}.npz"
+        arrays: dict[str, np.ndarray] = {}
+        if npz.exists():
+            with np.load(npz, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        return meta, arrays
+
+    def clear(self, name: str) -> None:
+        for suffix in (".json", ".npz"):
+            (self.root / f"{name}{suffix}").unlink(missing_ok=True)
