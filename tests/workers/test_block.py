@@ -75,5 +75,5 @@ def test_bad_blocks_are_named(tmp_path: Path, change, message: str) -> None:  # 
 def test_unknown_crs_is_named(tmp_path: Path) -> None:
     d = _block(tmp_path)
     (d / "project.json").write_text(json.dumps({"crs": {"horizontal": "EPSG:99999"}}))
-    with pytest.raises(InputError, match="project.json: .*EPSG:99999"):
+    with pytest.raises(InputError, match=r"project.json: .*EPSG:99999"):
         read_block(d).project_crs()

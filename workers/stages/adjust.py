@@ -1,0 +1,227 @@
+"""Stage 7, adjust: the bundle block adjustment with control and check points, and the
+results back in the project CRS with omega-phi-kappa relative to grid east/north/up.
+
+Tie points (from the SfM, in ideal mm) and the control/check measurements (tested in stage 6)
+enter with their sigmas (``image_sigma_um``, default half a pixel of each image; the user's
+``sigma_px`` for measured points). Control points excluded by stage 6 stay in the block as tie
+points. Output orientation: ``R_out = M R_local`` with ``M`` the station rotation of
+service.crs.LocalFrame (CONVENTIONS.md, the last Rotation bullet); the angles' covariance is
+propagated through that map numerically (central differences).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from service.crs import LocalFrame
+from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
+from service.photogrammetry.bundle.solver import AdjustmentOptions
+from service.photogrammetry.bundle.solver import adjust as bundle_adjust
+from service.photogrammetry.rotation import angles_from_matrix, from_radians, rotation_matrix
+
+from ..pipeline import StageContext
+from .interior import interior_orientation
+
+
+def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
+    return np.stack(angles_from_matrix(M @ R), axis=-1)
+
+
+def adjust(ctx: StageContext) -> None:
+    inputs = ctx.inputs
+    opts = ctx.options.adjustment
+    sfm_meta, sfm = ctx.load("sfm")
+    abs_meta, ab = ctx.load("absolute")
+    names: list[str] = sfm_meta["images"]
+    index = {n: i for i, n in enumerate(names)}
+    interior_meta = ctx.load("interior")[0]["images"]
+    mm_px = np.array([float(interior_meta[n]["mm_per_px"]) for n in names])
+    n_tie = sfm["points"].shape[0]
+
+    excluded = {e["point"] for e in abs_meta["excluded_control"]}
+    measured = [p for p in inputs.points if p.name in abs_meta["points_initial"]]
+    point_names = [f"tie {j}" for j in range(n_tie)] + [p.name for p in measured]
+    role = np.zeros(len(point_names), dtype=np.int64)
+    given = np.zeros((len(point_names), 3))
+    sigma = np.full((len(point_names), 3), np.inf)
+    crs = inputs.project_crs()
+    frame = LocalFrame.create(crs=crs, centre=abs_meta["frame_centre"])
+    if measured:
+        local = frame.to_local(xyz=np.array([[p.X, p.Y, p.Z] for p in measured]))
+    for a, p in enumerate(measured):
+        j = n_tie + a
+        given[j] = local[a]
+        if p.role == "check":
+            role[j] = PointRole.CHECK
+        elif p.name in excluded:
+            role[j] = PointRole.TIE
+        else:
+            role[j] = PointRole.CONTROL
+            if "x" in p.components:
+                sigma[j, :2] = p.sigma_xy_m
+            if "z" in p.components:
+                sigma[j, 2] = p.sigma_z_m
+    initial = np.vstack(
+        [
+            ab["points"],
+            np.array([abs_meta["points_initial"][p.name] for p in measured]).reshape(-1, 3),
+        ]
+    )
+    # Observations: tie points, then the tested control/check measurements.
+    tie_sigma = opts.image_sigma_um / 1000.0 if opts.image_sigma_um else 0.5 * mm_px
+    obs_i = [sfm["obs_image"]]
+    obs_p = [sfm["obs_point"]]
+    obs_mm = [sfm["obs_mm"]]
+    obs_s = [np.broadcast_to(tie_sigma, (len(names),))[sfm["obs_image"]]]
+    pidx = {p.name: n_tie + a for a, p in enumerate(measured)}
+    ios = {n: interior_orientation(ctx, n) for n in names}
+    for o in abs_meta["control_observations"]:
+        i = index[o["image"]]
+        obs_i.append(np.array([i]))
+        obs_p.append(np.array([pidx[o["point"]]]))
+        obs_mm.append(ios[o["image"]].pixel_to_ideal_mm([[o["col"], o["row"]]]))
+        obs_s.append(np.array([o["sigma_px"] * mm_px[i]]))
+    oi = np.concatenate(obs_i).astype(np.int64)
+    problem = problem_from_arrays(
+        image_camera=np.zeros(len(names), dtype=np.int64),
+        position=ab["C"],
+        angles=np.stack(angles_from_matrix(ab["R"]), axis=-1),
+        focal_mm=[inputs.camera.focal_mm],
+        principal_point_mm=[inputs.camera.principal_point_mm],
+        points=initial,
+        point_role=role,
+        obs_image=oi,
+        obs_point=np.concatenate(obs_p).astype(np.int64),
+        obs_mm=np.vstack(obs_mm),
+        obs_sigma_mm=np.concatenate(obs_s),
+        obs_mm_per_px=mm_px[oi],
+        control_xyz=given,
+        control_sigma_m=sigma,
+        image_names=names,
+        point_names=point_names,
+    )
+    result = bundle_adjust(
+        problem,
+        AdjustmentOptions(
+            robust=opts.robust,
+            blunder_detection=opts.blunder_detection,
+            self_calibration=opts.self_calibration,
+            max_iterations=opts.max_iterations,
+        ),
+    )
+    ctx.warnings.extend(result.warnings)
+    # Back to the project CRS.
+    C_out = frame.from_local(enu=result.position)
+    M = frame.station_rotation(xyz=C_out)
+    ang_out = np.stack(
+        [_output_angles(M[i : i + 1], result.angles[i : i + 1])[0] for i in range(len(names))]
+    )
+    cov = result.covariance_exterior
+    sig_out = np.zeros((len(names), 6))
+    if cov is not None:
+        for i in range(len(names)):
+            J = np.zeros((3, 3))
+            for c in range(3):
+                e = np.zeros(3)
+                e[c] = 1e-7
+                d = (
+                    _output_angles(M[i : i + 1], result.angles[i : i + 1] + e)
+                    - _output_angles(M[i : i + 1], result.angles[i : i + 1] - e)
+                )[0]
+                J[:, c] = np.angle(np.exp(1j * d)) / 2e-7
+            Mp = M[i]
+            cp = Mp @ cov[i, :3, :3] @ Mp.T
+            ca = J @ cov[i, 3:, 3:] @ J.T
+            sig_out[i] = np.sqrt(np.concatenate([np.diag(cp), np.diag(ca)]))
+    unit = inputs.angle_unit
+    exterior = [
+        {
+            "image": n,
+            "X": float(C_out[i, 0]),
+            "Y": float(C_out[i, 1]),
+            "Z": float(C_out[i, 2]),
+            "omega": float(from_radians(ang_out[i, 0], unit)),  # type: ignore[arg-type]
+            "phi": float(from_radians(ang_out[i, 1], unit)),  # type: ignore[arg-type]
+            "kappa": float(from_radians(ang_out[i, 2], unit)),  # type: ignore[arg-type]
+            "sigma": {
+                "X": float(sig_out[i, 0]),
+                "Y": float(sig_out[i, 1]),
+                "Z": float(sig_out[i, 2]),
+                "omega": float(from_radians(sig_out[i, 3], unit)),  # type: ignore[arg-type]
+                "phi": float(from_radians(sig_out[i, 4], unit)),  # type: ignore[arg-type]
+                "kappa": float(from_radians(sig_out[i, 5], unit)),  # type: ignore[arg-type]
+            },
+        }
+        for i, n in enumerate(names)
+    ]
+    pts_out = frame.from_local(enu=result.points[n_tie:]) if measured else np.zeros((0, 3))
+    points: list[dict[str, Any]] = []
+    for a, p in enumerate(measured):
+        j = n_tie + a
+        ok = role[j] != PointRole.CHECK or bool(result.check_intersected[j])
+        adj = pts_out[a]
+        points.append(
+            {
+                "name": p.name,
+                "role": p.role,
+                "used_as_control": bool(role[j] == PointRole.CONTROL),
+                "given": {"X": p.X, "Y": p.Y, "Z": p.Z},
+                "adjusted": {"X": float(adj[0]), "Y": float(adj[1]), "Z": float(adj[2])}
+                if ok
+                else None,
+                "residual": (
+                    {
+                        "dX": float(adj[0] - p.X),
+                        "dY": float(adj[1] - p.Y),
+                        "dZ": float(adj[2] - p.Z),
+                    }
+                    if ok
+                    else None
+                ),
+                "images": int(np.sum(problem.obs_point == j)),
+            }
+        )
+    rejections = [
+        {
+            "kind": r.kind,
+            "image": r.image,
+            "point": r.point,
+            "normalized_residual": r.normalized_residual,
+            "residual": list(r.residual),
+        }
+        for r in result.rejections
+    ]
+    used = result.used
+    tie_used = used & (problem.obs_point < n_tie)
+    mult = np.bincount(np.bincount(problem.obs_point[tie_used], minlength=n_tie))
+    ctx.save(
+        {
+            "exterior": exterior,
+            "points": points,
+            "sigma0": result.sigma0,
+            "redundancy": result.redundancy,
+            "observations": result.n_equations,
+            "unknowns": result.n_unknowns,
+            "iterations": result.iterations,
+            "datum": result.datum,
+            "rms_image_residual_um": 1000 * float(np.sqrt(np.mean(result.residuals_mm[used] ** 2))),
+            "rms_image_residual_px": float(np.sqrt(np.mean(result.residuals_px[used] ** 2))),
+            "tie_points": int(
+                np.sum(np.bincount(problem.obs_point[tie_used], minlength=n_tie) >= 2)
+            ),
+            "multiplicity_histogram": {str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
+            "rejected_observations": rejections,
+            "image_sigma_um": float(np.median(np.atleast_1d(tie_sigma)) * 1000),
+            "adjustment_timings": result.timings,
+            "calibration": None if result.calibration is None else result.calibration.tolist(),
+        },
+        {
+            "tie_points_local": result.points[:n_tie],
+            "tie_points": frame.from_local(enu=result.points[:n_tie])
+            if n_tie
+            else np.zeros((0, 3)),
+        },
+    )

@@ -1,0 +1,49 @@
+"""Stage 1, ingest: every image readable, a camera for it, enough control, the CRS usable."""
+
+from __future__ import annotations
+
+import cv2
+
+from ..errors import InputError
+from ..pipeline import StageContext
+
+
+def ingest(ctx: StageContext) -> None:
+    inputs = ctx.inputs
+    inputs.project_crs()  # raises a named InputError for an unusable CRS or vertical datum
+    sizes: dict[str, list[int]] = {}
+    for i, name in enumerate(inputs.images):
+        ctx.check_cancel()
+        img = cv2.imread(str(inputs.image_dir / name), cv2.IMREAD_UNCHANGED)
+        if img is None or img.size == 0:
+            raise InputError(
+                f"images/{name}: not a readable image", stage="ingest", code="bad_image"
+            )
+        sizes[name] = [int(img.shape[1]), int(img.shape[0])]
+        ctx.report_progress((i + 1) / len(inputs.images))
+    control = [p for p in inputs.points if p.role == "control"]
+    measured = {o.point for o in inputs.observations}
+    usable = [p for p in control if p.name in measured]
+    full = sum(1 for p in usable if p.components == "xyz")
+    height = sum(1 for p in usable if p.components in ("xyz", "z"))
+    plan = sum(1 for p in usable if p.components in ("xyz", "xy"))
+    if plan < 2 or height < 3:
+        raise InputError(
+            f"control: {len(usable)} measured control point(s) ({full} full, {plan} with X, Y, "
+            f"{height} with Z); the datum needs at least 2 planimetric and 3 height points "
+            "(or GNSS positions of the images)",
+            stage="ingest",
+            code="too_few_control",
+        )
+    for p in control:
+        if p.name not in measured:
+            ctx.warnings.append(f"control point '{p.name}' is measured in no image")
+    if inputs.camera.kind == "digital" and inputs.camera.sensor_px is not None:
+        w, h = inputs.camera.sensor_px
+        for name, (iw, ih) in sizes.items():
+            if (iw, ih) != (w, h):
+                raise InputError(
+                    f"images/{name}: {iw} x {ih} px, but the camera's sensor is {w} x {h}",
+                    stage="ingest",
+                )
+    ctx.save({"sizes": sizes})

@@ -1,0 +1,110 @@
+"""Stage 2, interior: per image, pixel -> ideal image mm, and the feature mask.
+
+Film: the fiducial marks are detected (or taken from fiducials.csv), the 2D transform fitted
+with named rejections (service.photogrammetry.interior.fit_interior); digital: the pixel size.
+The distortion model is the protocol's (service.photogrammetry.distortion). Saved per image:
+the InteriorOrientation (to_dict), the fiducial report, and a mask file for extraction.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from service.photogrammetry.calibration import CameraCalibration
+from service.photogrammetry.distortion import distortion_from_calibration
+from service.photogrammetry.errors import PhotogrammetryError
+from service.photogrammetry.interior import (
+    InteriorOrientation,
+    as_window_reader,
+    detect_fiducials,
+    feature_mask,
+    fit_interior,
+)
+
+from ..errors import StageFailed
+from ..pipeline import StageContext
+from ..store import atomic_write_bytes
+
+
+def distortion_of(camera: CameraCalibration, ctx: StageContext) -> Any:
+    o = ctx.options.interior
+    return distortion_from_calibration(
+        calibration=camera, interpolation=o.distortion_interpolation, use=o.distortion_use
+    )
+
+
+def interior_orientation(ctx: StageContext, name: str) -> InteriorOrientation:
+    """The saved interior orientation of image ``name`` (for later stages)."""
+    meta, _ = ctx.load("interior")
+    return InteriorOrientation.from_dict(
+        meta["images"][name]["interior"], distortion=distortion_of(ctx.inputs.camera, ctx)
+    )
+
+
+def interior(ctx: StageContext) -> None:
+    inputs = ctx.inputs
+    cam = inputs.camera
+    sizes = ctx.load("ingest")[0]["sizes"]
+    distortion = distortion_of(cam, ctx)
+    o = ctx.options.interior
+    out: dict[str, Any] = {}
+    mask_dir = ctx.workdir / "masks"
+    mask_dir.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(inputs.images):
+        ctx.check_cancel()
+        w, h = sizes[name]
+        entry: dict[str, Any] = {"width": w, "height": h}
+        if cam.kind == "film":
+            marks = inputs.fiducials.get(name)
+            if marks is None:
+                img = cv2.imread(str(inputs.image_dir / name), cv2.IMREAD_GRAYSCALE)
+                detection = detect_fiducials(
+                    as_window_reader(img),
+                    fiducials_mm=cam.fiducials_mm,
+                    scan_rotation_deg=o.scan_rotation_deg,
+                )
+                marks = dict(detection)
+                if detection.missing:
+                    ctx.warnings.append(f"image '{name}': {detection.describe_missing()}")
+            try:
+                fit = fit_interior(
+                    marks_px=marks,
+                    fiducials_mm=cam.fiducials_mm,
+                    kind=o.transform,
+                    threshold_mm=o.fiducial_threshold_um / 1000.0,
+                )
+            except PhotogrammetryError as exc:
+                raise StageFailed(f"image '{name}': {exc}", stage="interior") from exc
+            for mark in fit.rejected:
+                ctx.warnings.append(f"image '{name}': fiducial {mark} rejected")
+            ctx.warnings.extend(f"image '{name}': {w_}" for w_ in fit.warnings)
+            io = InteriorOrientation.from_fit(
+                fit,
+                principal_point_mm=cam.principal_point_mm,
+                distortion=distortion,
+                image_size=(w, h),
+            )
+            entry["fiducials"] = fit.to_dict()
+            mask = feature_mask(interior=io, fiducials_mm=cam.fiducials_mm)
+        else:
+            assert cam.pixel_size_mm is not None
+            io = InteriorOrientation.digital(
+                width=w,
+                height=h,
+                pixel_size_mm=cam.pixel_size_mm,
+                principal_point_mm=cam.principal_point_mm,
+                distortion=distortion,
+            )
+            mask = np.full((h, w), 255, np.uint8)
+        ok, png = cv2.imencode(".png", mask)
+        if not ok:
+            raise StageFailed(f"image '{name}': could not encode its mask", stage="interior")
+        atomic_write_bytes(mask_dir / f"{name}.png", png.tobytes())
+        entry["interior"] = io.to_dict()
+        entry["mm_per_px"] = io.mm_per_pixel
+        out[name] = entry
+        ctx.report_progress((i + 1) / len(inputs.images))
+    ctx.save({"images": out})
