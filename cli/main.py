@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Annotated
 
 import typer
+
+from cli.process import process
 
 app = typer.Typer(
     name="aerotri",
@@ -50,3 +54,73 @@ def info() -> None:
     typer.echo(f"aerotri {_version()}")
     typer.echo(f"numpy {numpy.__version__}, scipy {scipy.__version__}")
     typer.echo(f"pyproj {pyproj.__version__}, PROJ {pyproj.proj_version_str}")
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Argument(help="Block folder to create (it must not hold files).")],
+    strips: int = typer.Option(2, help="Number of strips."),
+    images_per_strip: int = typer.Option(4, help="Images per strip."),
+    camera: str = typer.Option("film", help="film (LMK 15 scans) or digital (50 mm frame)."),
+    scan_px: int = typer.Option(
+        1500, help="Image size in pixels: the film scan's side, the digital sensor's long side."
+    ),
+    seed: int = typer.Option(0, help="Seed of everything: the same options give the same files."),
+    noise_px: float = typer.Option(0.3, help="Noise of the control/check measurements (px)."),
+    control: str = typer.Option(
+        "corners+edges", help="Control layout: corners, corners+edges, or a number of points."
+    ),
+    check_points: int = typer.Option(6, help="Number of check points."),
+    wrong_control: int = typer.Option(
+        0, help="Control points whose given coordinates are moved by --wrong-control-m."
+    ),
+    wrong_control_m: float = typer.Option(5.0, help="How far wrong control points are moved (m)."),
+    crs: str = typer.Option("EPSG:25833", help="Horizontal CRS (EPSG:25833 or EPSG:5514 ...)."),
+    vertical: str = typer.Option("ellipsoidal", help="Vertical CRS or 'ellipsoidal'."),
+    flying_height_m: float | None = typer.Option(
+        None, help="Above the mean terrain; default 1500 m (film), 1000 m (digital)."
+    ),
+    relief_m: float = typer.Option(100.0, help="Peak-to-valley terrain relief (m)."),
+    targets: bool = typer.Option(True, help="Paint targets at control and check points."),
+) -> None:
+    """Render a synthetic aerial block with known truth (images, camera, points, truth/)."""
+    from service.crs import CRSError
+    from workers.synth import write_block
+
+    layout: int | str = int(control) if control.strip().isdigit() else control.strip()
+
+    def report(done: int, total: int, name: str) -> None:
+        typer.echo(f"[{done}/{total}] {name}")
+
+    try:
+        result = write_block(
+            out,
+            progress=report,
+            seed=seed,
+            strips=strips,
+            images_per_strip=images_per_strip,
+            camera=camera,
+            scan_px=scan_px,
+            noise_px=noise_px,
+            control=layout,
+            check_points=check_points,
+            wrong_control=wrong_control,
+            wrong_control_m=wrong_control_m,
+            crs=crs,
+            vertical=vertical,
+            flying_height_m=flying_height_m,
+            terrain_relief_m=relief_m,
+            targets=targets,
+        )
+    except (FileExistsError, CRSError, ValueError, TypeError) as exc:
+        typer.echo(f"aerotri synth: {exc}", err=True)
+        raise typer.Exit(code=1) from None
+    plan = result.plan
+    typer.echo(
+        f"{len(plan.image_names)} images of {plan.image_size[0]} x {plan.image_size[1]} px, "
+        f"GSD {plan.block.gsd_m:.3f} m, {plan.control.size} control and {plan.check.size} check "
+        f"points, in {result.seconds:.1f} s -> {out}"
+    )
+
+
+app.command()(process)

@@ -12,6 +12,7 @@ class InteriorOptions:
     """Interior orientation: the fiducial transform and the distortion table's use."""
 
     transform: Literal["affine", "similarity", "projective"] = "affine"
+    #: A fiducial mark off by more than this (and more than a quarter pixel) is rejected.
     fiducial_threshold_um: float = 10.0
     distortion_interpolation: Literal["linear", "cubic"] = "cubic"
     distortion_use: Literal["mean", "per_diagonal"] = "mean"

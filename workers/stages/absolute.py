@@ -9,7 +9,8 @@
 2. The 7-parameter similarity model -> adjustment frame (service.photogrammetry.similarity3d,
    per-component weights for xy- or z-only control) from the control points, made robust by
    leave-one-out: the point whose prediction from all others is worst is excluded while it is
-   off by more than ``control_tolerance_m`` + 5 robust sigmas of the others, and named.
+   off by more than ``max(control_tolerance_m, 3 GSD)`` + 5 robust sigmas of the others, and
+   named. Smaller errors are left to the adjustment's data snooping.
 3. The adjustment frame is a local ENU frame at the control's centre (service.crs.LocalFrame).
 """
 
@@ -132,7 +133,12 @@ def absolute(ctx: StageContext) -> None:
     src = np.array([model_xyz[p.name] for p in control])
     W = np.array([_weights(p.components, p.sigma_xy_m, p.sigma_z_m) for p in control])
 
-    # 2. Robust similarity by leave-one-out.
+    # 2. Robust similarity by leave-one-out. A good point's prediction from the others is off
+    # by the SfM model's own deformation, about a GSD: the tolerance is never below 3 GSD.
+    first = fit_similarity3d(source=src, target=local, weights=W)
+    height = float(np.median(first.apply(C)[:, 2]) - np.median(local[:, 2]))
+    gsd = float(np.median(list(mm_px.values()))) / f * abs(height)
+    tolerance = max(opts.control_tolerance_m, 3.0 * gsd)
     keep = np.ones(len(control), dtype=bool)
     excluded: list[dict[str, Any]] = []
     while keep.sum() > 3:
@@ -150,7 +156,7 @@ def absolute(ctx: StageContext) -> None:
         worst_k = int(np.argmax(loo))
         others = np.delete(loo, worst_k)
         spread = 1.4826 * float(np.median(np.abs(others - np.median(others))))
-        if loo[worst_k] <= opts.control_tolerance_m + 5 * spread:
+        if loo[worst_k] <= tolerance + 5 * spread:
             break
         bad = int(idx[worst_k])
         keep[bad] = False

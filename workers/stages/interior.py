@@ -69,12 +69,21 @@ def interior(ctx: StageContext) -> None:
                 marks = dict(detection)
                 if detection.missing:
                     ctx.warnings.append(f"image '{name}': {detection.describe_missing()}")
+                estimated = detection.pixel_size_mm
+            else:
+                estimated = None
+            # The nominal scan pixel (the film format over the scan) when not estimated.
+            scan_mm = float(estimated) if estimated else 230.0 / max(w, h)
+            # A mark is rejected when it is off by more than the threshold, which is never
+            # below a quarter pixel: sub-pixel detection on a coarse scan is good to about
+            # 0.05-0.15 px, and 10 um is less than that above 60 um per pixel.
+            threshold_mm = max(o.fiducial_threshold_um / 1000.0, 0.25 * scan_mm)
             try:
                 fit = fit_interior(
                     marks_px=marks,
                     fiducials_mm=cam.fiducials_mm,
                     kind=o.transform,
-                    threshold_mm=o.fiducial_threshold_um / 1000.0,
+                    threshold_mm=threshold_mm,
                 )
             except PhotogrammetryError as exc:
                 raise StageFailed(f"image '{name}': {exc}", stage="interior") from exc

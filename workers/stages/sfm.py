@@ -138,7 +138,19 @@ def sfm(ctx: StageContext) -> None:
     p = np.array([virt[n]["p"] for n in names])
     w = np.array([virt[n]["w"] for n in names])
     h = np.array([virt[n]["h"] for n in names])
-    ti, tk = rec.track_image, rec.track_keypoint
+    # One observation per point and image (COLMAP tracks may repeat an image, PITFALLS.md),
+    # and only points still seen from two images.
+    tp, ti, tk = rec.track_point, rec.track_image, rec.track_keypoint
+    _, first = np.unique(tp * len(names) + ti, return_index=True)
+    keep = np.zeros(len(tp), dtype=bool)
+    keep[first] = True
+    n_img = np.bincount(tp[keep], minlength=len(rec.xyz))
+    keep &= n_img[tp] >= 2
+    if (~keep).any():
+        ctx.warnings.append(
+            f"{int((~keep).sum())} repeated or single-image tie observations left out"
+        )
+    tp, ti, tk = tp[keep], ti[keep], tk[keep]
     xy = np.zeros((len(ti), 2))
     for k, name in enumerate(names):
         sel = ti == k
@@ -151,7 +163,7 @@ def sfm(ctx: StageContext) -> None:
             "t": np.asarray([rec.images[n].t for n in names]),
             "points": np.asarray(rec.xyz),
             "obs_image": np.asarray(ti, dtype=np.int64),
-            "obs_point": np.asarray(rec.track_point, dtype=np.int64),
+            "obs_point": np.asarray(tp, dtype=np.int64),
             "obs_mm": obs_mm,
         },
     )

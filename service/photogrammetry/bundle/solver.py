@@ -1006,12 +1006,19 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         np.add.at(n_img, pairs // k, 1)
         full_ctrl = np.zeros(n, dtype=bool)
         full_ctrl[ctrl_idx] = np.all(np.isfinite(d.ctrl_sig), axis=1)
-        bad = np.flatnonzero((role != PointRole.CHECK) & (n_img < 2) & ~full_ctrl)
+        bad = np.flatnonzero((role != PointRole.CHECK) & (n_img == 1) & ~full_ctrl)
         if bad.size:
             names = ", ".join(f"'{problem.point_names[j]}'" for j in bad[:10])
-            raise TooFewPoints(
-                f"points measured in fewer than 2 images (and not full control): {names}"
+            if rounds == 0:
+                raise TooFewPoints(
+                    f"points measured in fewer than 2 images (and not full control): {names}"
+                )
+            # Rejections left these points in a single image: they leave the block too.
+            used_mask &= ~np.isin(problem.obs_point, bad)
+            warnings.append(
+                f"{bad.size} point(s) left in a single image by rejections and dropped: {names}"
             )
+            continue
         solver = _Solver(s, d, o, fixed_arr, datum == "inner constraints", k, cal_mask)
         t0 = time.perf_counter()
         st, lin, its, converged = solver.run(st)
@@ -1366,7 +1373,8 @@ def _snoop(
     n_rejected: int,
 ) -> list[Rejection]:
     """Rejections of this round: the largest normalised residual above the critical value,
-    and others above it that share neither image nor point with one already taken."""
+    and others above it and above half the largest that share no point with one already
+    taken."""
     w, wc, v_mm = stats.w, stats.w_ctrl, stats.v_mm
     n_tests = w.size + int(np.isfinite(d.ctrl_sig).sum())
     crit = o.critical_value
@@ -1392,17 +1400,15 @@ def _snoop(
             )
         ]
     out: list[Rejection] = []
-    taken_i: set[int] = set()
     taken_p: set[int] = set()
     for a in np.argsort(-wi):
         if wi[a] <= crit or n_rejected + len(out) >= o.max_rejections:
             break
         i, j = int(s.oi[a]), int(s.op[a])
-        if i in taken_i or j in taken_p:
-            continue
+        if j in taken_p:
+            continue  # one per point and round: a blunder smears onto its point's other rays
         if out and wi[a] < 0.5 * best_img:
             break  # much smaller ones may be smearing of the large ones: test them again
-        taken_i.add(i)
         taken_p.add(j)
         out.append(
             Rejection(

@@ -47,7 +47,10 @@ def test_columns_in_any_order_comments_and_bom() -> None:
         ("name,role,X,Y,Z\nA,tie,1,2,3\n", "line 2, column role: expected control or check"),
         ("name,role,X,Y,Z\nA,control,1,2,3\nA,check,1,2,3\n", "line 3, column name: .*line 2"),
         ("name,role,X,Y,Z\nA,control,1,2\n", "line 2: 4 fields, the header has 5"),
-        ("name,role,X,Y,Z,sigma_z_m\nA,control,1,2,3,-1\n", "line 2, column sigma_z_m: must be > 0"),
+        (
+            "name,role,X,Y,Z,sigma_z_m\nA,control,1,2,3,-1\n",
+            "line 2, column sigma_z_m: must be > 0",
+        ),
         ("name,role,X,Y,Z,components\nA,control,1,2,3,yz\n", "line 2, column components: expected"),
     ],
 )

@@ -1,0 +1,207 @@
+"""The whole pipeline on synthetic blocks rendered by ``aerotri synth`` (slow: pycolmap).
+
+Accuracy targets (issue 5): every image oriented; check point RMSE <= 1 GSD horizontally and
+<= 1.5 GSD vertically; median projection-centre error <= 1 GSD. The truth is the renderer's
+(truth/ in the block folder).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from workers.block import read_block
+from workers.errors import InputError
+from workers.options import MatchingOptions, PipelineOptions
+from workers.pipeline import STAGES, run_pipeline
+from workers.synth import write_block
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=4000))
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(path.read_text())))
+
+
+def _accuracy(block: Path, workdir: Path) -> dict[str, float]:
+    truth = json.loads((block / "truth" / "block.json").read_text())
+    gsd = float(truth["gsd_m"])
+    rep = json.loads((workdir / "results" / "report.json").read_text())
+    t = {r["image"]: r for r in _rows(block / "truth" / "exterior.csv")}
+    e = {r["image"]: r for r in _rows(workdir / "results" / "exterior.csv")}
+    centre = [np.linalg.norm([float(e[n][c]) - float(t[n][c]) for c in "XYZ"]) for n in e]
+    chk = rep["summary"]["check"]
+    return {
+        "oriented": rep["oriented_images"],
+        "images": rep["images"],
+        "check_xy": max(chk["rmse_X"], chk["rmse_Y"]) / gsd,
+        "check_z": chk["rmse_Z"] / gsd,
+        "centre": float(np.median(centre)) / gsd,
+        "check_count": chk["count"],
+    }
+
+
+def _assert_accurate(acc: dict[str, float]) -> None:
+    assert acc["oriented"] == acc["images"], acc
+    assert acc["check_count"] >= 4, acc
+    assert acc["check_xy"] <= 1.0, acc
+    assert acc["check_z"] <= 1.5, acc
+    assert acc["centre"] <= 1.0, acc
+
+
+@pytest.fixture(scope="module")
+def film_block(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("film") / "block"
+    write_block(out, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000)
+    return out
+
+
+@pytest.fixture(scope="module")
+def film_run(film_block: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    work = tmp_path_factory.mktemp("film_run")
+    run_pipeline(read_block(film_block), work, OPTIONS)
+    return work
+
+
+def test_film_block_end_to_end(film_block: Path, film_run: Path) -> None:
+    acc = _accuracy(film_block, film_run)
+    _assert_accurate(acc)
+    rep = json.loads((film_run / "results" / "report.json").read_text())
+    assert 0.1 < rep["sigma0"] < 2.0
+    assert rep["tie_points"] > 1000
+    opk = (film_run / "results" / "exterior.opk").read_text().splitlines()
+    assert len(opk) == 1 + acc["images"]
+
+
+def test_wrong_control_point_is_found_and_named(
+    film_block: Path, film_run: Path, tmp_path: Path
+) -> None:
+    block = tmp_path / "block"
+    shutil.copytree(film_block, block)
+    rows = _rows(block / "points.csv")
+    victim = next(r for r in rows if r["role"] == "control")
+    victim["Z"] = str(float(victim["Z"]) + 15.0)
+    victim["X"] = str(float(victim["X"]) - 10.0)
+    with (block / "points.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    # The images and tie points are unchanged: resume the earlier run from stage 'absolute'.
+    work = tmp_path / "work"
+    shutil.copytree(film_run, work)
+    for stage in ("absolute", "adjust", "report"):
+        for f in (work / "stages").glob(f"{stage}.*"):
+            f.unlink()
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    assert "features" in result.resumed
+    named = [w for w in result.report["warnings"] if victim["name"] in w]
+    assert named, result.report["warnings"]
+    _assert_accurate(_accuracy(block, work))
+
+
+def test_killed_run_resumes_and_an_isolated_image_is_named(
+    film_block: Path, tmp_path: Path
+) -> None:
+    block = tmp_path / "block"
+    shutil.copytree(film_block, block)
+    # A scan of other ground: the first scan's fiducials, noise everywhere else.
+    first = sorted((block / "images").iterdir())[0]
+    stray = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.integers(0, 255, stray.shape, dtype=np.uint8), (5, 5), 1.5)
+    keep = np.zeros(stray.shape, dtype=bool)
+    truth = json.loads((block / "truth" / "block.json").read_text())
+    scan = next(i for i in truth["images"] if i["name"] == first.name)["scan"]
+    from service.formats.protocol_text import read_protocol_text
+
+    cal = read_protocol_text(text=(block / "camera.txt").read_text())
+    for x, y in cal.fiducials_mm.values():
+        c, r, _ = np.asarray(scan["pixel_from_film"]) @ [x, y, 1.0]
+        keep[max(int(r) - 15, 0) : int(r) + 15, max(int(c) - 15, 0) : int(c) + 15] = True
+    stray = np.where(keep, stray, noise)
+    cv2.imwrite(str(block / "images" / "ZZ_stray.tif"), stray)
+    work = tmp_path / "work"
+    code = (
+        "import sys; from workers.block import read_block; from workers.pipeline import "
+        "run_pipeline; from workers.options import PipelineOptions, MatchingOptions; "
+        "run_pipeline(read_block(sys.argv[1]), sys.argv[2], "
+        "PipelineOptions(matching=MatchingOptions(max_features=4000)))"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(block), str(work)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    marker = work / "stages" / "interior.json"
+    deadline = time.monotonic() + 300
+    while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert marker.exists(), "the interior stage did not finish"
+    proc.send_signal(signal.SIGKILL)  # in the middle of feature extraction
+    proc.wait(timeout=30)
+    assert not (work / "stages" / "report.json").exists()
+    done_before = [s for s, _ in STAGES if (work / "stages" / f"{s}.json").exists()]
+    assert done_before[:2] == ["ingest", "interior"]
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    assert list(result.resumed) == done_before
+    assert result.timings["features"] > 0  # it ran again, from its start
+    warned = [w for w in result.report["warnings"] if "ZZ_stray.tif" in w]
+    assert any("not oriented" in w for w in warned), result.report["warnings"]
+    acc = _accuracy(block, work)
+    assert acc["oriented"] == acc["images"] - 1
+
+
+def test_bad_inputs_are_named(film_block: Path, tmp_path: Path) -> None:
+    block = tmp_path / "block"
+    shutil.copytree(film_block, block)
+    (block / "camera.txt").unlink()
+    with pytest.raises(InputError, match="no calibration protocol"):
+        read_block(block)
+    shutil.copy(film_block / "camera.txt", block / "camera.txt")
+    rows = _rows(block / "points.csv")
+    keep = [r for r in rows if r["role"] == "check"] + [r for r in rows if r["role"] == "control"][
+        :2
+    ]
+    with (block / "points.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+    obs = [r for r in _rows(block / "observations.csv") if r["point"] in {k["name"] for k in keep}]
+    with (block / "observations.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(obs[0]))
+        w.writeheader()
+        w.writerows(obs)
+    with pytest.raises(InputError, match="control: 2 measured control point") as err:
+        run_pipeline(read_block(block), tmp_path / "work", OPTIONS)
+    assert err.value.stage == "ingest"
+
+
+def test_aerotri_process_command(film_block: Path, film_run: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out = tmp_path / "out"
+    shutil.copytree(film_run, out)  # every stage done: the command resumes and reports
+    result = CliRunner().invoke(app, ["process", str(film_block), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert '"oriented_images": 8' in result.output
+    assert "results in" in result.output
+    bad = CliRunner().invoke(app, ["process", str(tmp_path / "missing"), "--out", str(out)])
+    assert bad.exit_code == 2
+    assert "not a folder" in bad.output

@@ -1,0 +1,347 @@
+"""The synthetic block folder: read back with the project's own readers, against the truth.
+
+Every check re-derives what the folder claims from the files alone (protocol text, camera JSON,
+CSVs, block.json) through independent code paths: the CRS through ``LocalFrame.to_local`` and
+``station_rotation``, the measurements through collinearity and the interior orientation, the
+fiducials through ``detect_fiducials``; the reference truth is ``simulate_block``'s.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from typer.testing import CliRunner
+
+from cli.main import app
+from service.crs import LocalFrame, ProjectCRS
+from service.formats.protocol_text import read_protocol_text
+from service.photogrammetry.calibration import CameraCalibration
+from service.photogrammetry.collinearity import project
+from service.photogrammetry.distortion import distortion_from_calibration
+from service.photogrammetry.errors import ShapeMismatch
+from service.photogrammetry.interior import FiducialMark, InteriorOrientation, detect_fiducials
+from service.photogrammetry.rotation import rotation_matrix
+from workers.block import read_block
+from workers.synth import SynthOptions, plan_block, write_block
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+FILM = dict(seed=3, strips=2, images_per_strip=3, scan_px=600, wrong_control=1)
+DIGITAL = dict(seed=4, strips=2, images_per_strip=3, scan_px=600, camera="digital")
+
+
+@pytest.fixture(scope="module")
+def film_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("film") / "block"
+    write_block(out, **FILM)
+    return out
+
+
+@pytest.fixture(scope="module")
+def digital_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("digital") / "block"
+    write_block(out, **DIGITAL)
+    return out
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with path.open(encoding="utf-8", newline="") as fh:
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        return list(reader.fieldnames or []), rows
+
+
+def frame_of(folder: Path) -> LocalFrame:
+    crs = json.loads((folder / "project.json").read_text())["crs"]
+    info = json.loads((folder / "truth" / "block.json").read_text())
+    pcrs = ProjectCRS.create(horizontal=crs["horizontal"], vertical=crs["vertical"])
+    return LocalFrame.create(crs=pcrs, centre=info["frame"]["centre"])
+
+
+def interiors_of(folder: Path) -> dict[str, InteriorOrientation]:
+    """Each image's interior orientation from the camera file and block.json alone."""
+    info = json.loads((folder / "truth" / "block.json").read_text())
+    if (folder / "camera.txt").exists():
+        cal = read_protocol_text(text=(folder / "camera.txt").read_text(encoding="utf-8"))
+        dm = info["distortion_model"]
+        dist = distortion_from_calibration(
+            calibration=cal, interpolation=dm["interpolation"], use=dm["use"]
+        )
+        return {
+            im["name"]: InteriorOrientation(
+                camera_kind="film",
+                transform_kind="affine",
+                film_from_pixel=np.linalg.inv(np.array(im["scan"]["pixel_from_film"])),
+                principal_point_mm=cal.principal_point_mm,
+                distortion=dist,
+            )
+            for im in info["images"]
+        }
+    cal = CameraCalibration.from_dict(json.loads((folder / "camera.json").read_text()))
+    assert cal.sensor_px is not None
+    assert cal.pixel_size_mm is not None
+    io = InteriorOrientation.digital(
+        width=cal.sensor_px[0],
+        height=cal.sensor_px[1],
+        pixel_size_mm=cal.pixel_size_mm,
+        principal_point_mm=cal.principal_point_mm,
+        distortion=distortion_from_calibration(calibration=cal, interpolation=None),
+    )
+    return {im["name"]: io for im in info["images"]}
+
+
+def focal_of(folder: Path) -> float:
+    if (folder / "camera.txt").exists():
+        return read_protocol_text(text=(folder / "camera.txt").read_text("utf-8")).focal_mm
+    return float(json.loads((folder / "camera.json").read_text())["focal_mm"])
+
+
+def observation_residuals(folder: Path) -> np.ndarray:
+    """observations.csv minus the projection of truth/points.csv into the truth/exterior.csv
+    images through each image's interior orientation (px, (m, 2))."""
+    frame = frame_of(folder)
+    _, ext = read_csv(folder / "truth" / "exterior.csv")
+    XYZ = np.array([[float(r[k]) for k in "XYZ"] for r in ext])
+    opk = np.deg2rad([[float(r[k]) for k in ("omega", "phi", "kappa")] for r in ext])
+    R_local = np.swapaxes(frame.station_rotation(xyz=XYZ), 1, 2) @ rotation_matrix(*opk.T)
+    C_local = frame.to_local(xyz=XYZ)
+    img_index = {r["image"]: i for i, r in enumerate(ext)}
+    _, pts = read_csv(folder / "truth" / "points.csv")
+    P_local = frame.to_local(xyz=np.array([[float(r[k]) for k in "XYZ"] for r in pts]))
+    pt_index = {r["name"]: i for i, r in enumerate(pts)}
+    _, obs = read_csv(folder / "observations.csv")
+    ios = interiors_of(folder)
+    f = focal_of(folder)
+    res = []
+    for o in obs:  # a few dozen measurements
+        i, p = img_index[o["image"]], pt_index[o["point"]]
+        io = ios[o["image"]]
+        mm = project(
+            object_xyz=P_local[p],
+            position=C_local[i],
+            rotation=R_local[i],
+            focal_mm=f,
+            principal_point_mm=io.principal_point_mm,
+        )
+        pred = io.ideal_mm_to_pixel(mm)[0]
+        res.append([float(o["col"]) - pred[0], float(o["row"]) - pred[1]])
+    return np.array(res)
+
+
+def test_protocol_text_reads_back_as_the_seed(film_dir: Path) -> None:
+    written = read_protocol_text(text=(film_dir / "camera.txt").read_text(encoding="utf-8"))
+    seed = read_protocol_text(text=(DATA / "lmk15_263790A.txt").read_text(encoding="utf-8"))
+    assert written == seed
+    assert written.focal_mm == 152.135
+    assert written.principal_point_mm == (0.015, 0.006)
+
+
+@pytest.mark.parametrize("which", ["film", "digital"])
+def test_the_block_reader_reads_it(which: str, film_dir: Path, digital_dir: Path) -> None:
+    """workers.block.read_block (the input of ``aerotri process``) accepts the folder."""
+    folder = film_dir if which == "film" else digital_dir
+    block = read_block(folder)
+    assert len(block.images) == 6
+    assert block.camera.kind == which
+    assert {p.role for p in block.points} == {"control", "check"}
+    lines = (folder / "observations.csv").read_text().splitlines()
+    assert len(block.observations) == len(lines) - 1
+    assert block.crs_horizontal == "EPSG:25833"
+    assert block.angle_unit == "deg"
+
+
+def test_folder_layout_and_columns(film_dir: Path) -> None:
+    project_json = json.loads((film_dir / "project.json").read_text())
+    assert project_json == {
+        "crs": {"horizontal": "EPSG:25833", "vertical": "ellipsoidal"},
+        "angle_unit": "deg",
+    }
+    head, points = read_csv(film_dir / "points.csv")
+    assert head == ["name", "role", "X", "Y", "Z", "components", "sigma_xy_m", "sigma_z_m"]
+    assert {r["role"] for r in points} == {"control", "check"}
+    assert all(r["components"] == "xyz" and float(r["sigma_xy_m"]) == 0.02 for r in points)
+    head, obs = read_csv(film_dir / "observations.csv")
+    assert head == ["image", "point", "col", "row", "sigma_px"]
+    images = sorted(p.name for p in (film_dir / "images").iterdir())
+    assert len(images) == 6
+    assert all(n.endswith(".tif") for n in images)
+    img = cv2.imread(str(film_dir / "images" / images[0]), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (600, 600)
+    assert img.dtype == np.uint8
+    names = {r["name"] for r in points}
+    assert {o["point"] for o in obs} == names  # every point measured
+    assert {o["image"] for o in obs} <= set(images)
+    per_point = {n: sum(o["point"] == n for o in obs) for n in names}
+    assert min(per_point.values()) >= 2
+    cr = np.array([[float(o["col"]), float(o["row"])] for o in obs])
+    assert np.all((cr > 0) & (cr < 600))
+    assert {float(o["sigma_px"]) for o in obs} == {0.3}
+    head, ext = read_csv(film_dir / "truth" / "exterior.csv")
+    assert head == ["image", "X", "Y", "Z", "omega", "phi", "kappa"]
+    assert [r["image"] for r in ext] == images
+    head, _ = read_csv(film_dir / "truth" / "points.csv")
+    assert head == ["name", "role", "X", "Y", "Z"]
+    info = json.loads((film_dir / "truth" / "block.json").read_text())
+    for key in ("gsd_m", "flying_height_m", "pixel_size_mm", "noise", "seed", "wrong_control"):
+        assert key in info
+    assert info["pixel_size_mm"] == pytest.approx(0.4)
+    assert len(info["images"][0]["scan"]["pixel_from_film"]) == 3
+
+
+@pytest.mark.parametrize("which", ["film", "digital"])
+def test_measurements_are_noisy_projections_of_the_truth(
+    which: str, film_dir: Path, digital_dir: Path
+) -> None:
+    """From the files alone: measurement - projection of the true point has mean ~0 and the
+    stated 0.3 px standard deviation (bounds: 4 sigma of the sample estimates)."""
+    res = observation_residuals(film_dir if which == "film" else digital_dir)
+    m = res.size
+    assert m >= 40
+    assert np.abs(res.mean(axis=0)).max() < 4 * 0.3 / np.sqrt(m / 2)
+    rms = float(np.sqrt(np.mean(res**2)))
+    assert 0.3 * (1 - 4 / np.sqrt(2 * m)) < rms < 0.3 * (1 + 4 / np.sqrt(2 * m))
+
+
+def test_truth_round_trips_to_simulate(film_dir: Path) -> None:
+    """truth/ in the CRS -> LocalFrame -> simulate frame: projection centres and points within
+    1 mm, rotations within 1e-6 rad of simulate_block's truth."""
+    plan = plan_block(SynthOptions(**FILM))  # type: ignore[arg-type]
+    frame = frame_of(film_dir)
+    _, ext = read_csv(film_dir / "truth" / "exterior.csv")
+    XYZ = np.array([[float(r[k]) for k in "XYZ"] for r in ext])
+    C_sim = frame.to_local(xyz=XYZ) + plan.shift
+    assert_allclose(C_sim, plan.block.true_position, atol=1e-3, rtol=0)
+    opk = np.deg2rad([[float(r[k]) for k in ("omega", "phi", "kappa")] for r in ext])
+    R_sim = np.swapaxes(frame.station_rotation(xyz=XYZ), 1, 2) @ rotation_matrix(*opk.T)
+    R_true = rotation_matrix(*plan.block.true_angles.T)
+    dR = np.swapaxes(R_true, 1, 2) @ R_sim
+    angle = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert angle.max() < 1e-6
+    # the grid attitude differs from the local one by the meridian convergence (~0.3 deg here)
+    kappa_local = plan.block.true_angles[:, 2]
+    d_kappa = np.angle(np.exp(1j * (opk[:, 2] - kappa_local)))
+    assert np.abs(d_kappa).min() > 1e-3
+    assert np.ptp(d_kappa) < 1e-3
+    _, pts = read_csv(film_dir / "truth" / "points.csv")
+    P = frame.to_local(xyz=np.array([[float(r[k]) for k in "XYZ"] for r in pts])) + plan.shift
+    idx = np.concatenate([plan.control, plan.check])
+    assert_allclose(P, plan.block.true_points[idx], atol=1e-3, rtol=0)
+
+
+def test_wrong_control_is_named_and_moved(film_dir: Path) -> None:
+    info = json.loads((film_dir / "truth" / "block.json").read_text())
+    wrong = {w["name"] for w in info["wrong_control"]}
+    assert len(wrong) == 1
+    _, given = read_csv(film_dir / "points.csv")
+    _, truth = read_csv(film_dir / "truth" / "points.csv")
+    t = {r["name"]: np.array([float(r[k]) for k in "XYZ"]) for r in truth}
+    for r in given:
+        d = float(np.linalg.norm(np.array([float(r[k]) for k in "XYZ"]) - t[r["name"]]))
+        if r["name"] in wrong:
+            assert r["role"] == "control"
+            assert 4.9 < d < 5.1
+        elif r["role"] == "control":
+            assert d < 0.15  # 2 cm control noise per component, 4 sigma of the 3D length
+        else:
+            assert d < 1e-3  # check points carry their true coordinates
+
+
+def test_fiducials_of_the_written_scan(film_dir: Path) -> None:
+    info = json.loads((film_dir / "truth" / "block.json").read_text())
+    cal = read_protocol_text(text=(film_dir / "camera.txt").read_text(encoding="utf-8"))
+    mark = FiducialMark(kind="dot", diameter_mm=info["fiducial_mark"]["diameter_mm"])
+    for im in info["images"][:2]:
+        img = cv2.imread(str(film_dir / "images" / im["name"]), cv2.IMREAD_UNCHANGED)
+        det = detect_fiducials(img, fiducials_mm=cal.fiducials_mm, mark=mark)
+        P = np.array(im["scan"]["pixel_from_film"])
+        for k, (x, y) in cal.fiducials_mm.items():
+            true = (P @ [x, y, 1.0])[:2]
+            assert np.hypot(*(np.array(det[k]) - true)) < 0.3
+
+
+def test_digital_block(digital_dir: Path) -> None:
+    cal = CameraCalibration.from_dict(json.loads((digital_dir / "camera.json").read_text()))
+    assert cal.kind == "digital"
+    assert cal.focal_mm == 50.0
+    assert cal.sensor_px == (400, 600)
+    images = sorted((digital_dir / "images").iterdir())
+    assert len(images) == 6
+    assert all(p.suffix == ".jpg" for p in images)
+    img = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (600, 400)
+    assert not (digital_dir / "camera.txt").exists()
+
+
+def all_files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_reproducible_exact_and_in_epsg_5514(tmp_path: Path) -> None:
+    """Same options, same bytes; another seed, other images. Without noise the measurements
+    are the exact projections (to the CSV's 1e-4 px). Krovak coordinates are negative."""
+    opts: dict[str, Any] = dict(
+        seed=11, images_per_strip=2, scan_px=300, noise_px=0.0, crs="EPSG:5514"
+    )
+    write_block(tmp_path / "a", **opts)
+    write_block(tmp_path / "b", **opts)
+    a, b = all_files(tmp_path / "a"), all_files(tmp_path / "b")
+    assert a.keys() == b.keys()
+    assert all(a[k] == b[k] for k in a)
+    write_block(tmp_path / "c", **{**opts, "seed": 12})
+    c = all_files(tmp_path / "c")
+    assert a["images/S00_000.tif"] != c["images/S00_000.tif"]
+    res = observation_residuals(tmp_path / "a")
+    assert np.abs(res).max() < 2e-3
+    _, ext = read_csv(tmp_path / "a" / "truth" / "exterior.csv")
+    E = np.array([float(r["X"]) for r in ext])
+    N = np.array([float(r["Y"]) for r in ext])
+    assert np.all(np.abs(E + 743000) < 3000)
+    assert np.all(np.abs(N + 1043000) < 3000)
+    _, obs = read_csv(tmp_path / "a" / "observations.csv")
+    assert {float(o["sigma_px"]) for o in obs} == {0.1}  # the floor for a noise-free block
+
+
+def test_bad_options_are_named(tmp_path: Path) -> None:
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="out_dir"):
+        write_block(tmp_path / "full", scan_px=300)
+    with pytest.raises(ShapeMismatch, match="camera"):
+        write_block(tmp_path / "a", camera="lidar")
+    with pytest.raises(ShapeMismatch, match="scan_px"):
+        write_block(tmp_path / "a", scan_px=50)
+    with pytest.raises(ShapeMismatch, match="centre"):
+        write_block(tmp_path / "a", crs="EPSG:32633")
+    with pytest.raises(TypeError, match="colour"):
+        write_block(tmp_path / "a", colour=True)
+    assert not (tmp_path / "a").exists()  # nothing written on bad options
+
+    def interrupt(done: int, total: int, name: str) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_block(tmp_path / "b", scan_px=300, images_per_strip=2, progress=interrupt)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full"]  # no partial folder left
+
+
+def test_cli_synth(tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "blk"
+    args = ["synth", str(out), "--camera", "digital", "--images-per-strip", "2"]
+    result = runner.invoke(app, [*args, "--scan-px", "300", "--seed", "5", "--wrong-control", "1"])
+    assert result.exit_code == 0, result.output
+    assert "[4/4]" in result.stdout
+    assert "GSD" in result.stdout
+    assert len(list((out / "images").iterdir())) == 4
+    info = json.loads((out / "truth" / "block.json").read_text())
+    assert info["camera"] == "digital"
+    assert len(info["wrong_control"]) == 1
+    again = runner.invoke(app, [*args, "--scan-px", "300"])
+    assert again.exit_code == 1
+    assert "not an empty folder" in again.stderr

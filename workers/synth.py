@@ -1,0 +1,731 @@
+"""``aerotri synth``: write a synthetic aerial block folder with known truth.
+
+The geometry is :func:`service.photogrammetry.simulate.simulate_block`'s (flight plan, terrain,
+control and check points, true exterior orientation), in its own frame: a local east-north-up
+frame whose origin is moved to the block centre at the mean terrain height. That frame is the
+adjustment frame of :class:`service.crs.LocalFrame` at ``centre`` (E, N, H in the project CRS),
+so every coordinate written is ``LocalFrame.from_local(simulate - shift)`` with
+``shift = (block centre x, y, terrain mean)``, and every written attitude is the simulate
+rotation carried to the station's grid east/north/up axes (``station_rotation``,
+CONVENTIONS.md "Rotation", last bullet).
+
+Images are rendered by :func:`service.photogrammetry.render.render_image`: film scans through a
+random per-scan affine (rotation of a few tenths of a degree, film shrinkage, offset;
+``synthetic_scan.scan_geometry``) and the seed's LMK 15 no. 263790 A protocol (fiducials, PPA,
+mean distortion row, cubic interpolation); digital frames through the sensor formula and a
+small Brown distortion. Control and check point measurements are the exact projections of the
+true points through each image's interior orientation plus Gaussian noise.
+
+The folder (input of ``aerotri process``)::
+
+    project.json       {"crs": {"horizontal", "vertical"}, "angle_unit": "deg"}
+    camera.txt         film: the protocol in the seed's text layout
+    camera.json        digital: the API.md camera body
+    images/            one TIFF (film) or JPEG (digital) per image
+    points.csv         name,role,X,Y,Z,components,sigma_xy_m,sigma_z_m
+    observations.csv   image,point,col,row,sigma_px   (top-left pixel centre at (0.5, 0.5))
+    truth/exterior.csv image,X,Y,Z,omega,phi,kappa (project CRS, degrees)
+    truth/points.csv   name,role,X,Y,Z (true coordinates)
+    truth/block.json   settings, per-image scan transform, wrong control points
+
+Images are named after the flight plan (``S00_000.tif``: strip 0, first image); the ``image``
+columns hold these file names. The folder is written under a temporary name next to
+``out_dir`` and renamed when complete, so a failed run leaves no half-written block.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from service.crs import LocalFrame, ProjectCRS
+from service.formats.protocol_text import read_protocol_text, write_protocol_text
+from service.formats.tables import (
+    ImageObservation,
+    PointRecord,
+    write_observations_csv,
+    write_points_csv,
+)
+from service.photogrammetry.bundle.problem import PointRole
+from service.photogrammetry.calibration import CameraCalibration, Decentring, RadialCoefficients
+from service.photogrammetry.distortion import distortion_from_calibration
+from service.photogrammetry.errors import ShapeMismatch
+from service.photogrammetry.interior import FiducialMark, InteriorOrientation
+from service.photogrammetry.render import FilmFrame, ground_texture, render_image
+from service.photogrammetry.rotation import angles_from_matrix, rotation_matrix
+from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from service.photogrammetry.synthetic_scan import scan_geometry
+
+__all__ = [
+    "DEFAULT_CENTRES",
+    "BlockPlan",
+    "SynthOptions",
+    "SynthResult",
+    "lmk15_calibration",
+    "plan_block",
+    "write_block",
+]
+
+CameraChoice = Literal["film", "digital"]
+
+#: Default block centres (E, N; the height is the terrain mean) for the built-in CRSs.
+DEFAULT_CENTRES: dict[str, tuple[float, float]] = {
+    "EPSG:25833": (460000.0, 5550000.0),  # ETRS89 / UTM 33N, central Germany
+    "EPSG:5514": (-743000.0, -1043000.0),  # S-JTSK / Krovak East North, near Prague
+}
+
+#: The seed's calibration protocol (LMK 15 no. 263790 A, 08.12.2003), as in the seed.
+_LMK15_PROTOCOL = """kalibrace dne 08.12.2003
+
+Základní údaje:
+
+Typ kamery\tČíslo kamery\tČíslo objektivu\tKonstanta kamery
+LMK 15\t263790 A\t7381668C\t152,135
+
+Souřadnice rámových značek:
+
+Číslo RZ\t1\t2\t3\t4\t5\t6\t7\t8
+X\t+110,033\t-109,968\t+0,030\t+0,043\t+110,036\t-109,958\t-109,969\t+110,039
+Y\t+0,011\t+0,024\t+110,017\t-109,998\t+109,998\t-109,981\t+110,022\t-109,998
+
+Souřadnice středů:
+
+\t\tx/mm\ty/mm
+Hlavní bod autokolimace\tPPA\t+0,015\t+0,006
+Předpokládaný střed\tFC\t+0,036\t+0,018
+Průsečík spojnic rohových RZ\tFCC\t+0,039\t+0,008
+
+Radiální zkreslení:
+
+s./mm\t0\t20\t40\t60\t80\t100\t120\t140
+5\t0\t1\t1\t-2\t-7\t-4\t1\t5
+6\t0\t1\t1\t2\t0\t2\t5\t1
+7\t0\t2\t1\t0\t-3\t-2\t2\t3
+8\t0\t1\t1\t0\t-2\t-1\t3\t2
+průměr\t0\t1\t1\t0\t-3\t-1\t3\t3
+"""
+
+_FILM_FORMAT_MM = 230.0  # exposed format of the LMK 15 (23 x 23 cm)
+_SCAN_EXTENT_MM = 240.0  # the scan covers the format and a 5 mm border on each side
+_SENSOR_MM = (24.0, 36.0)  # digital: x' (along the flight) and y' extent of the sensor
+_DIGITAL_FOCAL_MM = 50.0
+_CONTROL_SIGMA_M = 0.02
+_MIN_SIGMA_PX = 0.1
+
+
+def lmk15_calibration() -> CameraCalibration:
+    """The seed's LMK 15 no. 263790 A protocol, read by the project's protocol reader."""
+    return read_protocol_text(text=_LMK15_PROTOCOL)
+
+
+def _digital_calibration(pixel_mm: float) -> CameraCalibration:
+    w = round(_SENSOR_MM[0] / pixel_mm)
+    h = round(_SENSOR_MM[1] / pixel_mm)
+    return CameraCalibration(
+        name="Synthetic frame camera 50 mm",
+        kind="digital",
+        focal_mm=_DIGITAL_FOCAL_MM,
+        principal_point_mm=(0.021, -0.014),
+        pixel_size_um=pixel_mm * 1000.0,
+        sensor_px=(w, h),
+        # dr = k1 r^3 + k2 r^5 (mm): -17 um at the corner (21.6 mm); decentring < 1 um
+        radial_distortion=RadialCoefficients(k1=-2.0e-6, k2=1.0e-9),
+        decentring=Decentring(p1=1.5e-6, p2=-1.0e-6),
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class SynthOptions:
+    """Options of a synthetic block (the keyword arguments of :func:`write_block`).
+
+    Attributes
+    ----------
+    seed : int
+        Seed of everything (geometry, scan transforms, texture, noise): the same options give
+        the same files, byte for byte.
+    strips, images_per_strip : int
+    camera : {"film", "digital"}
+        Film: the seed's LMK 15 protocol, 230 mm format scanned at ``scan_px`` x ``scan_px``
+        (pixel ``240 mm / scan_px``). Digital: 50 mm lens, 24 x 36 mm sensor (the short side
+        along the flight) of ``scan_px`` pixels on the long side, small Brown distortion.
+    scan_px : int
+        Image size (see ``camera``), 200..20000.
+    noise_px : float
+        Standard deviation of the Gaussian noise of the control/check measurements (px).
+    control : int or "corners" / "corners+edges"
+        Control layout (:func:`simulate_block`); ``check_points`` at random positions.
+    wrong_control, wrong_control_m
+        That many control points get their given coordinates moved by ``wrong_control_m``
+        metres (random direction); named in truth/block.json.
+    crs, vertical, centre
+        Project CRS and block centre (E, N); ``centre`` has defaults for EPSG:25833 and
+        EPSG:5514 (:data:`DEFAULT_CENTRES`). The centre's height is ``terrain_mean_m``.
+    flying_height_m
+        Above the mean terrain; default 1500 m (film), 1000 m (digital).
+    terrain_mean_m, terrain_relief_m, forward_overlap, side_overlap
+        As :func:`simulate_block`.
+    tilt_sigma_deg
+        Standard deviation of omega and phi; default 1.5 deg (film), 0.5 deg (digital, whose
+        small footprint would otherwise lose block-corner control from the second image).
+    image_noise_dn, blur_px
+        Image noise (DN) and Gaussian blur (px) of the rendering.
+    targets : bool
+        Paint a white target with a dark ring at every control and check point.
+    image_format : {"tif", "jpg"}, optional
+        Default: TIFF for film, JPEG (quality 95) for digital.
+    """
+
+    seed: int = 0
+    strips: int = 2
+    images_per_strip: int = 4
+    camera: CameraChoice = "film"
+    scan_px: int = 1500
+    noise_px: float = 0.3
+    control: int | str = "corners+edges"
+    check_points: int = 6
+    wrong_control: int = 0
+    wrong_control_m: float = 5.0
+    crs: str = "EPSG:25833"
+    vertical: str = "ellipsoidal"
+    centre: tuple[float, float] | None = None
+    flying_height_m: float | None = None
+    terrain_mean_m: float = 300.0
+    terrain_relief_m: float = 100.0
+    forward_overlap: float = 0.6
+    side_overlap: float = 0.3
+    tilt_sigma_deg: float | None = None
+    image_noise_dn: float = 2.0
+    blur_px: float = 0.5
+    targets: bool = True
+    image_format: Literal["tif", "jpg"] | None = None
+
+    def __post_init__(self) -> None:
+        if self.camera not in ("film", "digital"):
+            raise ShapeMismatch(f"camera: expected 'film' or 'digital', got {self.camera!r}")
+        if not 200 <= int(self.scan_px) <= 20000:
+            raise ShapeMismatch(f"scan_px: expected 200..20000 pixels, got {self.scan_px}")
+        if not float(self.noise_px) >= 0:
+            raise ShapeMismatch(f"noise_px: must be >= 0, got {self.noise_px}")
+        if self.image_format not in (None, "tif", "jpg"):
+            raise ShapeMismatch(f"image_format: expected 'tif' or 'jpg', got {self.image_format!r}")
+        if self.centre is None and self.crs not in DEFAULT_CENTRES:
+            raise ShapeMismatch(
+                f"centre: required for crs {self.crs!r} (defaults exist for "
+                f"{', '.join(DEFAULT_CENTRES)})"
+            )
+        for name in ("image_noise_dn", "blur_px", "wrong_control_m"):
+            if not float(getattr(self, name)) >= 0:
+                raise ShapeMismatch(f"{name}: must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def format(self) -> Literal["tif", "jpg"]:
+        """The image file format."""
+        if self.image_format is not None:
+            return self.image_format
+        return "tif" if self.camera == "film" else "jpg"
+
+
+@dataclass(frozen=True, eq=False)
+class BlockPlan:
+    """Everything about a synthetic block but its pixels (:func:`plan_block`).
+
+    Attributes
+    ----------
+    options : SynthOptions
+    calibration : CameraCalibration
+        The camera's protocol (camera.txt / camera.json).
+    block : SyntheticBlock
+        The simulate block: truth in the simulate frame.
+    interiors : tuple of InteriorOrientation
+        Pixel <-> ideal image mm of every image (film: its own scan transform).
+    scans : tuple of dict
+        Film: per image ``rotation_deg``, ``scale``, ``offset_mm`` and the 3 x 3
+        ``pixel_from_film`` of its scan; empty for digital.
+    film : FilmFrame or None
+        Fiducial marks and film border of the scans.
+    image_size : (width, height)
+    pixel_mm : float
+        Scan pixel or sensor pixel (mm).
+    frame : LocalFrame
+        The adjustment frame at the block centre.
+    shift : (3,)
+        ``local = simulate - shift`` (m).
+    image_names : tuple of str
+        File names.
+    point_names : dict point index -> name
+        Control ``C01..``, check ``K01..``.
+    """
+
+    options: SynthOptions
+    calibration: CameraCalibration
+    block: SyntheticBlock
+    interiors: tuple[InteriorOrientation, ...]
+    scans: tuple[dict[str, Any], ...]
+    film: FilmFrame | None
+    image_size: tuple[int, int]
+    pixel_mm: float
+    frame: LocalFrame
+    shift: NDArray[np.float64]
+    image_names: tuple[str, ...]
+    point_names: dict[int, str]
+
+    @property
+    def control(self) -> NDArray[np.int64]:
+        """Indices (into the simulate points) of the control points."""
+        return np.flatnonzero(np.asarray(self.block.problem.point_role) == PointRole.CONTROL)
+
+    @property
+    def check(self) -> NDArray[np.int64]:
+        """Indices of the check points."""
+        return np.flatnonzero(np.asarray(self.block.problem.point_role) == PointRole.CHECK)
+
+    def to_crs(self, xyz: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Simulate frame (n, 3) -> project CRS (E, N, H)."""
+        local = np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - self.shift
+        return self.frame.from_local(enu=local)
+
+    def exterior_crs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """True projection centres (k, 3) in the project CRS and omega, phi, kappa (k, 3) in
+        radians relative to the stations' grid east/north/up (CONVENTIONS.md "Rotation")."""
+        C = self.to_crs(np.asarray(self.block.true_position))
+        R = rotation_matrix(*np.asarray(self.block.true_angles).T)
+        om, ph, ka = angles_from_matrix(self.frame.station_rotation(xyz=C) @ R)
+        return C, np.column_stack([om, ph, ka])
+
+
+def plan_block(options: SynthOptions) -> BlockPlan:
+    """The geometry of a synthetic block: camera, flight (:func:`simulate_block`), scan
+    transforms, CRS placement. No files are read or written.
+
+    Raises
+    ------
+    ShapeMismatch, TooFewPoints
+        Bad options, or a layout that :func:`simulate_block` cannot fill.
+    service.crs.CRSError
+        An unusable CRS or centre.
+    """
+    o = options
+    centre = o.centre if o.centre is not None else DEFAULT_CENTRES[o.crs]
+    project_crs = ProjectCRS.create(horizontal=o.crs, vertical=o.vertical)
+    frame = LocalFrame.create(
+        crs=project_crs, centre=[float(centre[0]), float(centre[1]), float(o.terrain_mean_m)]
+    )
+    n_px = int(o.scan_px)
+    calibration: CameraCalibration
+    if o.camera == "film":
+        calibration = lmk15_calibration()
+        pixel_mm = _SCAN_EXTENT_MM / n_px
+        format_mm = (_FILM_FORMAT_MM, _FILM_FORMAT_MM)
+        distortion = distortion_from_calibration(
+            calibration=calibration, interpolation="cubic", use="mean", tol_mm=1e-6
+        )
+        size = (n_px, n_px)
+        H = 1500.0 if o.flying_height_m is None else float(o.flying_height_m)
+    else:
+        pixel_mm = _SENSOR_MM[1] / n_px
+        calibration = _digital_calibration(pixel_mm)
+        assert calibration.sensor_px is not None
+        size = calibration.sensor_px
+        format_mm = (size[0] * pixel_mm, size[1] * pixel_mm)
+        distortion = distortion_from_calibration(
+            calibration=calibration, interpolation=None, tol_mm=1e-6
+        )
+        H = 1000.0 if o.flying_height_m is None else float(o.flying_height_m)
+    tilt = o.tilt_sigma_deg
+    if tilt is None:
+        tilt = 1.5 if o.camera == "film" else 0.5
+    pp = calibration.principal_point_mm
+    block = simulate_block(
+        rng_seed=int(o.seed),
+        strips=int(o.strips),
+        images_per_strip=int(o.images_per_strip),
+        forward_overlap=float(o.forward_overlap),
+        side_overlap=float(o.side_overlap),
+        focal_mm=calibration.focal_mm,
+        format_mm=format_mm,
+        pixel_mm=pixel_mm,
+        principal_point_mm=pp,
+        flying_height_m=H,
+        terrain_mean_m=float(o.terrain_mean_m),
+        terrain_relief_m=float(o.terrain_relief_m),
+        tilt_sigma_deg=float(tilt),
+        image_sigma_mm=max(float(o.noise_px), _MIN_SIGMA_PX) * pixel_mm,
+        control=o.control,  # type: ignore[arg-type]
+        check_points=int(o.check_points),
+        control_sigma_m=_CONTROL_SIGMA_M,
+        control_blunders=int(o.wrong_control),
+        control_blunder_m=float(o.wrong_control_m),
+    )
+    k = int(block.true_position.shape[0])
+    scan_rng = np.random.default_rng(np.random.SeedSequence([int(o.seed), 5, 1]))
+    interiors: list[InteriorOrientation] = []
+    scans: list[dict[str, Any]] = []
+    film: FilmFrame | None = None
+    if o.camera == "film":
+        film = FilmFrame(
+            fiducials_mm=dict(calibration.fiducials_mm),
+            mark=_mark_for(pixel_mm),
+            format_half_mm=_FILM_FORMAT_MM / 2,
+        )
+        rot = scan_rng.uniform(-0.4, 0.4, k)
+        shrink = 1.0 - scan_rng.uniform(0.0, 4e-4, (k, 2))
+        offset = scan_rng.uniform(-1.0, 1.0, (k, 2))
+        for i in range(k):  # a loop over the images
+            P = scan_geometry(
+                shape=(n_px, n_px),
+                pixel_size_mm=pixel_mm,
+                rotation_deg=float(rot[i]),
+                scale=(float(shrink[i, 0]), float(shrink[i, 1])),
+                offset_mm=(float(offset[i, 0]), float(offset[i, 1])),
+            )
+            interiors.append(
+                InteriorOrientation(
+                    camera_kind="film",
+                    transform_kind="affine",
+                    film_from_pixel=np.asarray(np.linalg.inv(P), dtype=np.float64),
+                    principal_point_mm=pp,
+                    distortion=distortion,
+                    image_size=size,
+                )
+            )
+            scans.append(
+                {
+                    "rotation_deg": float(rot[i]),
+                    "scale": [float(shrink[i, 0]), float(shrink[i, 1])],
+                    "offset_mm": [float(offset[i, 0]), float(offset[i, 1])],
+                    "pixel_from_film": P.tolist(),
+                }
+            )
+    else:
+        io = InteriorOrientation.digital(
+            width=size[0],
+            height=size[1],
+            pixel_size_mm=pixel_mm,
+            principal_point_mm=pp,
+            distortion=distortion,
+        )
+        interiors = [io] * k
+    roles = np.asarray(block.problem.point_role)
+    names = {
+        int(p): f"C{j + 1:02d}" for j, p in enumerate(np.flatnonzero(roles == PointRole.CONTROL))
+    }
+    names.update(
+        {int(p): f"K{j + 1:02d}" for j, p in enumerate(np.flatnonzero(roles == PointRole.CHECK))}
+    )
+    pos = np.asarray(block.true_position)
+    shift = np.array(
+        [
+            0.5 * float(pos[:, 0].min() + pos[:, 0].max()),
+            0.5 * float(pos[:, 1].min() + pos[:, 1].max()),
+            float(o.terrain_mean_m),
+        ]
+    )
+    shift.flags.writeable = False
+    return BlockPlan(
+        options=o,
+        calibration=calibration,
+        block=block,
+        interiors=tuple(interiors),
+        scans=tuple(scans),
+        film=film,
+        image_size=(int(size[0]), int(size[1])),
+        pixel_mm=pixel_mm,
+        frame=frame,
+        shift=shift,
+        image_names=tuple(f"{n}.{o.format}" for n in block.problem.image_names),
+        point_names=names,
+    )
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    """What :func:`write_block` wrote.
+
+    Attributes
+    ----------
+    folder : Path
+    plan : BlockPlan
+    render_seconds : tuple of float
+        Rendering time of each image (not written to the folder, which is reproducible).
+    seconds : float
+        Total time.
+    """
+
+    folder: Path
+    plan: BlockPlan
+    render_seconds: tuple[float, ...]
+    seconds: float
+
+
+def _csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _mark_for(pixel_mm: float) -> FiducialMark:
+    """Dot marks of 1.2 mm, larger on coarse scans so that they stay >= 6 pixels across."""
+    return FiducialMark(kind="dot", diameter_mm=round(max(1.2, 6.0 * pixel_mm), 3))
+
+
+def write_block(
+    out_dir: str | Path,
+    *,
+    progress: Callable[[int, int, str], None] | None = None,
+    **options: Any,
+) -> SynthResult:
+    """Render a synthetic block into ``out_dir`` (module text).
+
+    Parameters
+    ----------
+    out_dir
+        The block folder; created, and it must not hold files already.
+    progress : callable(done, total, image name), optional
+        Called after each image.
+    **options
+        The fields of :class:`SynthOptions` (``seed``, ``strips``, ``images_per_strip``,
+        ``camera``, ``scan_px``, ``noise_px``, ``control``, ``check_points``,
+        ``wrong_control``, ``crs``, ...).
+
+    Raises
+    ------
+    FileExistsError
+        ``out_dir`` exists and is not an empty folder.
+    TypeError
+        An unknown option.
+    ShapeMismatch, TooFewPoints, service.crs.CRSError
+        As :func:`plan_block`.
+    OSError
+        An image cannot be written.
+    """
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(f"out_dir: {str(out)!r} exists and is not an empty folder")
+    opts = SynthOptions(**options)
+    plan = plan_block(opts)  # everything that can fail on the options fails before any IO
+    final = out
+    out = final.parent / f".{final.name}.partial-{os.getpid()}"
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    render_s: list[float] = []
+    try:
+        _write(out, opts, plan, progress, render_s)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    if final.exists():
+        final.rmdir()  # empty (checked above)
+    out.rename(final)
+    return SynthResult(
+        folder=final,
+        plan=plan,
+        render_seconds=tuple(render_s),
+        seconds=time.perf_counter() - t_start,
+    )
+
+
+def _write(
+    out: Path,
+    opts: SynthOptions,
+    plan: BlockPlan,
+    progress: Callable[[int, int, str], None] | None,
+    render_s: list[float],
+) -> None:
+    """Render and write the block folder into ``out`` (an empty folder)."""
+    block = plan.block
+    prob = block.problem
+    k_images = int(block.true_position.shape[0])
+    R_sim = rotation_matrix(*np.asarray(block.true_angles).T)
+    ctl, chk = plan.control, plan.check
+    marked = np.concatenate([ctl, chk])
+    true_pts = np.asarray(block.true_points)
+    names = plan.point_names
+    w, h = plan.image_size
+    (out / "images").mkdir()
+    (out / "truth").mkdir()
+    texture = ground_texture(
+        seed=int(opts.seed),
+        gsd_m=block.gsd_m,
+        origin_m=(float(block.terrain.extent[0]), float(block.terrain.extent[2])),
+        targets_xy=true_pts[marked, :2] if opts.targets else None,
+    )
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if opts.format == "jpg" else []
+    for i in range(k_images):  # a loop over the images
+        t0 = time.perf_counter()
+        img = render_image(
+            shape=(h, w),
+            interior=plan.interiors[i],
+            focal_mm=plan.calibration.focal_mm,
+            position=block.true_position[i],
+            rotation=R_sim[i],
+            terrain=block.terrain,
+            texture=texture,
+            film=plan.film,
+            blur_px=float(opts.blur_px),
+            noise_dn=float(opts.image_noise_dn),
+            seed=int(opts.seed) * 100_003 + i,
+        )
+        if not cv2.imwrite(str(out / "images" / plan.image_names[i]), img, params):
+            raise OSError(f"images/{plan.image_names[i]}: OpenCV could not write the image")
+        render_s.append(time.perf_counter() - t0)
+        if progress is not None:
+            progress(i + 1, k_images, plan.image_names[i])
+
+    # ---- truth: exterior orientation and points in the project CRS
+    C_crs, angles = plan.exterior_crs()
+    deg = np.rad2deg(angles)
+    _csv(
+        out / "truth" / "exterior.csv",
+        ["image", "X", "Y", "Z", "omega", "phi", "kappa"],
+        [
+            [plan.image_names[i], *(f"{v:.4f}" for v in C_crs[i]), *(f"{a:.9f}" for a in deg[i])]
+            for i in range(k_images)
+        ],
+    )
+    roles = np.asarray(prob.point_role)
+    role = ["control" if roles[p] == PointRole.CONTROL else "check" for p in marked]
+    truth = plan.to_crs(true_pts[marked])
+    _csv(
+        out / "truth" / "points.csv",
+        ["name", "role", "X", "Y", "Z"],
+        [[names[int(p)], role[j], *(f"{v:.4f}" for v in truth[j])] for j, p in enumerate(marked)],
+    )
+    # given coordinates: control with its noise (the wrong ones moved), check = truth
+    given = plan.to_crs(np.asarray(prob.control_xyz)[marked])
+    csig = np.asarray(prob.control_sigma_m)
+    records: list[PointRecord] = []
+    for j, p in enumerate(marked):  # a loop over the control and check points (a few dozen)
+        s = csig[p] if role[j] == "control" else np.full(3, _CONTROL_SIGMA_M)
+        comps = "xyz" if np.all(np.isfinite(s)) else ("xy" if np.isfinite(s[0]) else "z")
+        records.append(
+            PointRecord(
+                name=names[int(p)],
+                role=role[j],  # type: ignore[arg-type]
+                X=round(float(given[j, 0]), 4),
+                Y=round(float(given[j, 1]), 4),
+                Z=round(float(given[j, 2]), 4),
+                components=comps,  # type: ignore[arg-type]
+                sigma_xy_m=float(s[0]) if np.isfinite(s[0]) else _CONTROL_SIGMA_M,
+                sigma_z_m=float(s[2]) if np.isfinite(s[2]) else _CONTROL_SIGMA_M,
+            )
+        )
+    (out / "points.csv").write_text(write_points_csv(records), "utf-8")
+
+    # ---- observations: exact projection through the interior orientation, plus noise
+    obs_point = np.asarray(prob.obs_point)
+    obs_image = np.asarray(prob.obs_image)
+    sel = np.flatnonzero(np.isin(obs_point, marked))
+    o_img, o_pt = obs_image[sel], obs_point[sel]
+    true_mm = np.asarray(block.true_image_mm)[sel]
+    px = np.empty((sel.size, 2))
+    for i in range(k_images):  # a loop over the images, vectorised over their observations
+        here = o_img == i
+        if np.any(here):
+            px[here] = plan.interiors[i].ideal_mm_to_pixel(true_mm[here])
+    obs_rng = np.random.default_rng(np.random.SeedSequence([int(opts.seed), 5, 2]))
+    px += obs_rng.normal(0.0, 1.0, px.shape) * float(opts.noise_px)
+    inside = (px[:, 0] > 0) & (px[:, 0] < w) & (px[:, 1] > 0) & (px[:, 1] < h)
+    sigma_px = max(float(opts.noise_px), _MIN_SIGMA_PX)
+    measured = [
+        ImageObservation(
+            image=plan.image_names[int(o_img[o])],
+            point=names[int(o_pt[o])],
+            col=round(float(px[o, 0]), 4),
+            row=round(float(px[o, 1]), 4),
+            sigma_px=sigma_px,
+        )
+        for o in np.lexsort((o_pt, o_img))
+        if inside[o]
+    ]
+    (out / "observations.csv").write_text(write_observations_csv(measured), "utf-8")
+
+    # ---- camera, project, block.json
+    if opts.camera == "film":
+        text = write_protocol_text(calibration=plan.calibration)
+        (out / "camera.txt").write_text(text, "utf-8")
+    else:
+        body = json.dumps(plan.calibration.to_dict(), indent=2) + "\n"
+        (out / "camera.json").write_text(body, "utf-8")
+    project = {"crs": {"horizontal": opts.crs, "vertical": opts.vertical}, "angle_unit": "deg"}
+    (out / "project.json").write_text(json.dumps(project, indent=2) + "\n", "utf-8")
+    row_of = {int(p): j for j, p in enumerate(marked)}
+    wrong = [
+        {
+            "name": names[int(p)],
+            "offset_local_m": [float(v) for v in block.control_blunder_m[j]],
+            "given_minus_true_m": [float(v) for v in given[row_of[int(p)]] - truth[row_of[int(p)]]],
+        }
+        for j, p in enumerate(block.control_blunder_point)
+    ]
+    film = plan.film
+    info = {
+        "seed": int(opts.seed),
+        "camera": opts.camera,
+        "camera_name": plan.calibration.name,
+        "image_format": opts.format,
+        "image_size": [w, h],
+        "pixel_size_mm": plan.pixel_mm,
+        "gsd_m": block.gsd_m,
+        "flying_height_m": block.flying_height_m,
+        "terrain_mean_m": float(opts.terrain_mean_m),
+        "terrain_relief_m": float(opts.terrain_relief_m),
+        "strips": int(opts.strips),
+        "images_per_strip": int(opts.images_per_strip),
+        "forward_overlap": float(opts.forward_overlap),
+        "side_overlap": float(opts.side_overlap),
+        "base_m": block.base_m,
+        "strip_spacing_m": block.strip_spacing_m,
+        "crs": project["crs"],
+        "frame": {
+            "centre": [float(v) for v in plan.frame.centre],
+            "simulate_to_local_shift_m": [float(v) for v in plan.shift],
+            "note": "adjustment frame = LocalFrame at centre; local = simulate - shift",
+        },
+        "distortion_model": (
+            {"source": "camera.txt", "interpolation": "cubic", "use": "mean"}
+            if opts.camera == "film"
+            else {"source": "camera.json", "model": "brown"}
+        ),
+        "fiducial_mark": (
+            None
+            if film is None
+            else {
+                "kind": film.mark.kind,
+                "diameter_mm": film.mark.diameter_mm,
+                "polarity": film.polarity,
+            }
+        ),
+        "images": [
+            {
+                "name": plan.image_names[i],
+                "strip": int(block.strip[i]),
+                **({"scan": plan.scans[i]} if plan.scans else {}),
+            }
+            for i in range(k_images)
+        ],
+        "noise": {
+            "observation_px": float(opts.noise_px),
+            "observation_sigma_px": sigma_px,
+            "image_dn": float(opts.image_noise_dn),
+            "blur_px": float(opts.blur_px),
+            "control_sigma_m": _CONTROL_SIGMA_M,
+        },
+        "observations": {"written": int(inside.sum()), "outside_image": int((~inside).sum())},
+        "wrong_control": wrong,
+        "texture": {"cell_m": texture.cell_m, "targets": bool(opts.targets)},
+    }
+    (out / "truth" / "block.json").write_text(json.dumps(info, indent=2) + "\n", "utf-8")
