@@ -118,8 +118,10 @@ průměr\t0\t1\t1\t0\t-3\t-1\t3\t3
 
 _FILM_FORMAT_MM = 230.0  # exposed format of the LMK 15 (23 x 23 cm)
 _SCAN_EXTENT_MM = 240.0  # the scan covers the format and a 5 mm border on each side
-_SENSOR_MM = (24.0, 36.0)  # digital: x' (along the flight) and y' extent of the sensor
-_DIGITAL_FOCAL_MM = 50.0
+# Digital: x' (along the flight) and y' extent of the sensor; a 35 mm lens with the long side
+# along the flight gives a base/height ratio of about 0.4 at 60 % overlap, as mapping cameras.
+_SENSOR_MM = (36.0, 24.0)
+_DIGITAL_FOCAL_MM = 35.0
 _CONTROL_SIGMA_M = 0.02
 _MIN_SIGMA_PX = 0.1
 
@@ -133,7 +135,7 @@ def _digital_calibration(pixel_mm: float) -> CameraCalibration:
     w = round(_SENSOR_MM[0] / pixel_mm)
     h = round(_SENSOR_MM[1] / pixel_mm)
     return CameraCalibration(
-        name="Synthetic frame camera 50 mm",
+        name=f"Synthetic frame camera {_DIGITAL_FOCAL_MM:g} mm",
         kind="digital",
         focal_mm=_DIGITAL_FOCAL_MM,
         principal_point_mm=(0.021, -0.014),
@@ -157,7 +159,7 @@ class SynthOptions:
     strips, images_per_strip : int
     camera : {"film", "digital"}
         Film: the seed's LMK 15 protocol, 230 mm format scanned at ``scan_px`` x ``scan_px``
-        (pixel ``240 mm / scan_px``). Digital: 50 mm lens, 24 x 36 mm sensor (the short side
+        (pixel ``240 mm / scan_px``). Digital: 35 mm lens, 36 x 24 mm sensor (the long side
         along the flight) of ``scan_px`` pixels on the long side, small Brown distortion.
     scan_px : int
         Image size (see ``camera``), 200..20000.
@@ -333,7 +335,7 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         size = (n_px, n_px)
         H = 1500.0 if o.flying_height_m is None else float(o.flying_height_m)
     else:
-        pixel_mm = _SENSOR_MM[1] / n_px
+        pixel_mm = max(_SENSOR_MM) / n_px
         calibration = _digital_calibration(pixel_mm)
         assert calibration.sensor_px is not None
         size = calibration.sensor_px

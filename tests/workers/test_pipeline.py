@@ -87,6 +87,26 @@ def test_film_block_end_to_end(film_block: Path, film_run: Path) -> None:
     assert len(opk) == 1 + acc["images"]
 
 
+@pytest.mark.parametrize(
+    ("camera", "strips", "images_per_strip", "scan_px"),
+    [("film", 3, 5, 1000), ("digital", 2, 4, 1200)],
+)
+def test_more_blocks_end_to_end(
+    camera: str, strips: int, images_per_strip: int, scan_px: int, tmp_path: Path
+) -> None:
+    block = tmp_path / "block"
+    write_block(
+        block,
+        seed=4,
+        strips=strips,
+        images_per_strip=images_per_strip,
+        camera=camera,
+        scan_px=scan_px,
+    )
+    run_pipeline(read_block(block), tmp_path / "work", OPTIONS)
+    _assert_accurate(_accuracy(block, tmp_path / "work"))
+
+
 def test_wrong_control_point_is_found_and_named(
     film_block: Path, film_run: Path, tmp_path: Path
 ) -> None:
@@ -189,6 +209,22 @@ def test_bad_inputs_are_named(film_block: Path, tmp_path: Path) -> None:
     with pytest.raises(InputError, match="control: 2 measured control point") as err:
         run_pipeline(read_block(block), tmp_path / "work", OPTIONS)
     assert err.value.stage == "ingest"
+
+
+def test_control_outside_the_block_is_named(
+    film_block: Path, film_run: Path, tmp_path: Path
+) -> None:
+    block = tmp_path / "block"
+    shutil.copytree(film_block, block)
+    with (block / "points.csv").open("a") as fh:
+        fh.write("FAR,control,470000.0,5560000.0,300.0,xyz,0.02,0.02\n")
+    work = tmp_path / "work"
+    shutil.copytree(film_run, work)
+    for f in (work / "stages").glob("*"):
+        if f.stem in ("ingest", "absolute", "adjust", "report"):
+            f.unlink()
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    assert any("'FAR' is measured in no image" in w for w in result.report["warnings"])
 
 
 def test_aerotri_process_command(film_block: Path, film_run: Path, tmp_path: Path) -> None:

@@ -268,13 +268,13 @@ def test_fiducials_of_the_written_scan(film_dir: Path) -> None:
 def test_digital_block(digital_dir: Path) -> None:
     cal = CameraCalibration.from_dict(json.loads((digital_dir / "camera.json").read_text()))
     assert cal.kind == "digital"
-    assert cal.focal_mm == 50.0
-    assert cal.sensor_px == (400, 600)
+    assert cal.focal_mm == 35.0
+    assert cal.sensor_px == (600, 400)
     images = sorted((digital_dir / "images").iterdir())
     assert len(images) == 6
     assert all(p.suffix == ".jpg" for p in images)
     img = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)
-    assert img.shape == (600, 400)
+    assert img.shape == (400, 600)  # rows, cols: the long side along x
     assert not (digital_dir / "camera.txt").exists()
 
 
