@@ -97,7 +97,10 @@ def interior(ctx: StageContext) -> None:
                 image_size=(w, h),
             )
             entry["fiducials"] = fit.to_dict()
-            mask = feature_mask(interior=io, fiducials_mm=cam.fiducials_mm)
+            # At a quarter of the resolution, then enlarged: the mask's edge is a margin,
+            # a pixel or two does not matter, and it costs a sixteenth.
+            small = feature_mask(interior=io, fiducials_mm=cam.fiducials_mm, downscale=4)
+            mask = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
         else:
             assert cam.pixel_size_mm is not None
             io = InteriorOrientation.digital(
