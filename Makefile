@@ -33,6 +33,7 @@ bench: install
 	$(BIN)/python bench/core.py
 	$(BIN)/python bench/interior.py
 	$(BIN)/python bench/bundle.py --images 50 200 1000 --runs 3
+	$(BIN)/python bench/pipeline.py --runs 3
 
 demo:
 	@echo "make demo arrives with issue 6 (the service); see README.md." && exit 1
