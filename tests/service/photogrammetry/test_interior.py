@@ -43,18 +43,9 @@ from service.photogrammetry.synthetic_scan import (
     scan_geometry,
 )
 
-# Seed, "Souřadnice rámových značek" of the LMK 15 no. 263790 A protocol (08.12.2003).
-LMK: dict[str, tuple[float, float]] = {
-    "1": (110.033, 0.011),
-    "2": (-109.968, 0.024),
-    "3": (0.030, 110.017),
-    "4": (0.043, -109.998),
-    "5": (110.036, 109.998),
-    "6": (-109.958, -109.981),
-    "7": (-109.969, 110.022),
-    "8": (110.039, -109.998),
-}
-PPA = (0.015, 0.006)
+# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
+from tests.lmk15 import LMK, PPA
+
 # Seed, "Radiální zkreslení", the mean row ("průměr"): r (mm), dr (um).
 RADII = [0, 20, 40, 60, 80, 100, 120, 140]
 MEAN_UM = [0, 1, 1, 0, -3, -1, 3, 3]

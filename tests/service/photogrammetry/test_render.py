@@ -37,18 +37,9 @@ from service.photogrammetry.rotation import rotation_matrix
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from service.photogrammetry.synthetic_scan import scan_geometry
 
-# Seed, "Souřadnice rámových značek" and PPA of the LMK 15 no. 263790 A protocol.
-LMK: dict[str, tuple[float, float]] = {
-    "1": (110.033, 0.011),
-    "2": (-109.968, 0.024),
-    "3": (0.030, 110.017),
-    "4": (0.043, -109.998),
-    "5": (110.036, 109.998),
-    "6": (-109.958, -109.981),
-    "7": (-109.969, 110.022),
-    "8": (110.039, -109.998),
-}
-PPA = (0.015, 0.006)
+# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
+from tests.lmk15 import LMK, PPA
+
 F_FILM = 152.135
 # The seed's mean distortion row, exaggerated 60 times (up to 0.42 mm, about 1 px at the test
 # scans' pixel) so that a renderer that ignored or inverted the distortion fails the tests.
