@@ -9,6 +9,9 @@ The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
     points.csv         name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]
     observations.csv   image,point,col,row[,sigma_px]
     fiducials.csv      optional: image,mark,col,row (otherwise the marks are detected)
+    approximate.csv    optional GNSS/IMU: image,X,Y,Z,sigma_position_m[,omega,phi,kappa,
+                       sigma_angle] in the project CRS and angle unit (API.md
+                       "approximate-orientation"); with it the control may be fewer than 3
 
 Every error names the file and, where it applies, the line, the image or the point.
 """
@@ -21,6 +24,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from service.crs import CRSError, ProjectCRS
 from service.formats.protocol_text import read_protocol_text
@@ -39,6 +44,18 @@ IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
 
 
 @dataclass(frozen=True)
+class ApproximateOrientation:
+    """A GNSS position (and optionally IMU angles) of an image's projection centre."""
+
+    X: float
+    Y: float
+    Z: float
+    sigma_position_m: float
+    angles: tuple[float, float, float] | None = None  # omega, phi, kappa in the angle unit
+    sigma_angle: float | None = None
+
+
+@dataclass(frozen=True)
 class BlockInputs:
     """Everything a pipeline run needs, validated for form (not yet for geometry)."""
 
@@ -52,6 +69,7 @@ class BlockInputs:
     points: tuple[PointRecord, ...]
     observations: tuple[ImageObservation, ...]
     fiducials: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
+    approximate: dict[str, ApproximateOrientation] = field(default_factory=dict)
 
     @property
     def image_dir(self) -> Path:
@@ -148,6 +166,62 @@ def _fiducials(root: Path, images: set[str]) -> dict[str, dict[str, tuple[float,
     return out
 
 
+def _approximate(root: Path, images: set[str]) -> dict[str, ApproximateOrientation]:
+    path = root / "approximate.csv"
+    if not path.exists():
+        return {}
+    reader = csv.DictReader(io.StringIO(_read(path)))
+    cols = set(reader.fieldnames or [])
+    required = {"image", "X", "Y", "Z", "sigma_position_m"}
+    optional = {"omega", "phi", "kappa", "sigma_angle"}
+    if not required <= cols or not cols <= required | optional:
+        raise InputError(
+            "approximate.csv line 1: header must be image,X,Y,Z,sigma_position_m"
+            "[,omega,phi,kappa,sigma_angle]",
+            stage="ingest",
+        )
+    out: dict[str, ApproximateOrientation] = {}
+    for row in reader:
+        line = reader.line_num
+        name = row["image"]
+        if name not in images:
+            raise InputError(f"approximate.csv line {line}: unknown image {name!r}", stage="ingest")
+        if name in out:
+            raise InputError(
+                f"approximate.csv line {line}: image {name!r} given twice", stage="ingest"
+            )
+        vals: dict[str, float] = {}
+        for col in cols - {"image"}:
+            if not row[col]:
+                continue
+            try:
+                vals[col] = float(row[col])
+            except ValueError:
+                raise InputError(
+                    f"approximate.csv line {line}, column {col}: not a number", stage="ingest"
+                ) from None
+            if not np.isfinite(vals[col]):
+                raise InputError(
+                    f"approximate.csv line {line}, column {col}: not finite", stage="ingest"
+                )
+        if vals.get("sigma_position_m", 0.0) <= 0:
+            raise InputError(
+                f"approximate.csv line {line}, column sigma_position_m: must be > 0", stage="ingest"
+            )
+        angles = None
+        if all(c in vals for c in ("omega", "phi", "kappa")):
+            angles = (vals["omega"], vals["phi"], vals["kappa"])
+        out[name] = ApproximateOrientation(
+            vals["X"],
+            vals["Y"],
+            vals["Z"],
+            vals["sigma_position_m"],
+            angles,
+            vals.get("sigma_angle"),
+        )
+    return out
+
+
 def read_block(root: Path | str) -> BlockInputs:
     """Read and check the form of a block folder (see the module docstring)."""
     root = Path(root)
@@ -192,4 +266,5 @@ def read_block(root: Path | str) -> BlockInputs:
         points=points,
         observations=observations,
         fiducials=_fiducials(root, image_set),
+        approximate=_approximate(root, image_set),
     )

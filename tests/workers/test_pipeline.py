@@ -241,3 +241,40 @@ def test_aerotri_process_command(film_block: Path, film_run: Path, tmp_path: Pat
     bad = CliRunner().invoke(app, ["process", str(tmp_path / "missing"), "--out", str(out)])
     assert bad.exit_code == 2
     assert "not a folder" in bad.output
+
+
+def test_gnss_positions_fix_the_datum_without_control(
+    film_block: Path, film_run: Path, tmp_path: Path
+) -> None:
+    """No control point, GNSS positions (sigma 0.1 m) and IMU attitudes of every image."""
+    block = tmp_path / "block"
+    shutil.copytree(film_block, block)
+    rows = [r for r in _rows(block / "points.csv") if r["role"] == "check"]
+    with (block / "points.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    obs = [r for r in _rows(block / "observations.csv") if r["point"] in {p["name"] for p in rows}]
+    with (block / "observations.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(obs[0]))
+        w.writeheader()
+        w.writerows(obs)
+    rng = np.random.default_rng(5)
+    lines = ["image,X,Y,Z,sigma_position_m,omega,phi,kappa,sigma_angle"]
+    for t in _rows(block / "truth" / "exterior.csv"):
+        xyz = [float(t[c]) + rng.normal(0, 0.1) for c in "XYZ"]
+        ang = [float(t[c]) + rng.normal(0, 0.01) for c in ("omega", "phi", "kappa")]
+        lines.append(",".join([t["image"], *map(repr, xyz), "0.1", *map(repr, ang), "0.01"]))
+    (block / "approximate.csv").write_text("\n".join(lines) + "\n")
+    work = tmp_path / "work"
+    shutil.copytree(film_run, work)
+    for f in (work / "stages").glob("*"):
+        if f.stem in ("ingest", "absolute", "adjust", "report"):
+            f.unlink()
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    assert json.loads((work / "stages" / "absolute.json").read_text())["datum"] == "gnss"
+    acc = _accuracy(block, work)
+    _assert_accurate(acc)
+    # The GNSS centres are good to 0.1 m: the adjusted ones stay within a few decimetres.
+    assert acc["centre"] * json.loads((block / "truth" / "block.json").read_text())["gsd_m"] < 0.5
+    assert result.report["summary"]["control"]["count"] == 0

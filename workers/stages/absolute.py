@@ -12,6 +12,9 @@
    off by more than ``max(control_tolerance_m, 3 GSD)`` + 5 robust sigmas of the others, and
    named. Smaller errors are left to the adjustment's data snooping.
 3. The adjustment frame is a local ENU frame at the control's centre (service.crs.LocalFrame).
+
+With fewer than 3 control points and GNSS positions of 3 or more oriented images, the same
+robust similarity maps the model's projection centres onto the GNSS positions instead.
 """
 
 from __future__ import annotations
@@ -116,30 +119,44 @@ def absolute(ctx: StageContext) -> None:
             ]
 
     control = [p for p in inputs.points if p.role == "control" and p.name in model_xyz]
-    if len(control) < 3:
+    gnss = [n for n in names if n in inputs.approximate]
+    use_gnss = len(control) < 3 and len(gnss) >= 3
+    if len(control) < 3 and not use_gnss:
         raise InputError(
             f"control: only {len(control)} control point(s) can be intersected in the oriented "
-            "images; at least 3 are needed (and no GNSS positions are given)",
+            f"images and {len(gnss)} oriented image(s) have GNSS positions; at least 3 of "
+            "either are needed",
             stage="absolute",
             code="too_few_control",
         )
-    # 3. The adjustment frame at the centre of the control.
+    # 3. The adjustment frame at the centre of the control (or of the GNSS positions).
     crs = inputs.project_crs()
-    given = np.array([[p.X, p.Y, p.Z] for p in control])
+    if use_gnss:
+        # From the GNSS positions of the projection centres instead (the same similarity).
+        apx = [inputs.approximate[n] for n in gnss]
+        given = np.array([[a.X, a.Y, a.Z] for a in apx])
+        src = C[[index[n] for n in gnss]]
+        W = np.array([[1.0 / a.sigma_position_m**2] * 3 for a in apx])
+        labels = [f"GNSS position of image '{n}'" for n in gnss]
+        keys = list(gnss)
+    else:
+        given = np.array([[p.X, p.Y, p.Z] for p in control])
+        src = np.array([model_xyz[p.name] for p in control])
+        W = np.array([_weights(p.components, p.sigma_xy_m, p.sigma_z_m) for p in control])
+        labels = [f"control point '{p.name}'" for p in control]
+        keys = [p.name for p in control]
     frame = LocalFrame.create(crs=crs, centre=given.mean(axis=0))
     if frame.ballpark_vertical:
         ctx.warnings.extend(frame.notes)
     local = frame.to_local(xyz=given)
-    src = np.array([model_xyz[p.name] for p in control])
-    W = np.array([_weights(p.components, p.sigma_xy_m, p.sigma_z_m) for p in control])
 
     # 2. Robust similarity by leave-one-out. A good point's prediction from the others is off
     # by the SfM model's own deformation, about a GSD: the tolerance is never below 3 GSD.
     first = fit_similarity3d(source=src, target=local, weights=W)
-    height = float(np.median(first.apply(C)[:, 2]) - np.median(local[:, 2]))
+    height = float(np.median(first.apply(C)[:, 2]) - np.median(first.apply(arr["points"])[:, 2]))
     gsd = float(np.median(list(mm_px.values()))) / f * abs(height)
     tolerance = max(opts.control_tolerance_m, 3.0 * gsd)
-    keep = np.ones(len(control), dtype=bool)
+    keep = np.ones(len(given), dtype=bool)
     excluded: list[dict[str, Any]] = []
     while keep.sum() > 3:
         idx = np.flatnonzero(keep)
@@ -160,10 +177,12 @@ def absolute(ctx: StageContext) -> None:
             break
         bad = int(idx[worst_k])
         keep[bad] = False
-        excluded.append({"point": control[bad].name, "loo_residual_m": float(loo[worst_k])})
+        excluded.append(
+            {"point": keys[bad], "gnss": use_gnss, "loo_residual_m": float(loo[worst_k])}
+        )
         ctx.warnings.append(
-            f"control point '{control[bad].name}' excluded from the control: its given "
-            f"coordinates are {loo[worst_k]:.2f} m from where the other control puts it"
+            f"{labels[bad]} excluded from the datum: its given coordinates are "
+            f"{loo[worst_k]:.2f} m from where the others put it"
         )
     try:
         fit = fit_similarity3d(source=src[keep], target=local[keep], weights=W[keep])
@@ -179,9 +198,10 @@ def absolute(ctx: StageContext) -> None:
             "frame_centre": given.mean(axis=0).tolist(),
             "scale": s,
             "similarity_residuals_m": {
-                p.name: fit.residuals[i].tolist()
-                for i, p in enumerate(p for p, k in zip(control, keep, strict=True) if k)
+                key: fit.residuals[i].tolist()
+                for i, key in enumerate(x for x, k in zip(keys, keep, strict=True) if k)
             },
+            "datum": "gnss" if use_gnss else "control",
             "excluded_control": excluded,
             "dropped_observations": dropped,
             "control_observations": used_obs,

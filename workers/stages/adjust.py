@@ -19,7 +19,12 @@ from service.crs import LocalFrame
 from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
 from service.photogrammetry.bundle.solver import AdjustmentOptions
 from service.photogrammetry.bundle.solver import adjust as bundle_adjust
-from service.photogrammetry.rotation import angles_from_matrix, from_radians, rotation_matrix
+from service.photogrammetry.rotation import (
+    angles_from_matrix,
+    from_radians,
+    rotation_matrix,
+    to_radians,
+)
 
 from ..pipeline import StageContext
 from .interior import interior_orientation
@@ -41,7 +46,8 @@ def adjust(ctx: StageContext) -> None:
     mm_px = np.array([float(interior_meta[n]["mm_per_px"]) for n in names])
     n_tie = sfm["points"].shape[0]
 
-    excluded = {e["point"] for e in abs_meta["excluded_control"]}
+    excluded = {e["point"] for e in abs_meta["excluded_control"] if not e.get("gnss")}
+    bad_gnss = {e["point"] for e in abs_meta["excluded_control"] if e.get("gnss")}
     measured = [p for p in inputs.points if p.name in abs_meta["points_initial"]]
     point_names = [f"tie {j}" for j in range(n_tie)] + [p.name for p in measured]
     role = np.zeros(len(point_names), dtype=np.int64)
@@ -85,6 +91,23 @@ def adjust(ctx: StageContext) -> None:
         obs_mm.append(ios[o["image"]].pixel_to_ideal_mm([[o["col"], o["row"]]]))
         obs_s.append(np.array([o["sigma_px"] * mm_px[i]]))
     oi = np.concatenate(obs_i).astype(np.int64)
+    # GNSS positions (and IMU angles) of the images, in the adjustment frame.
+    unit = inputs.angle_unit
+    g_img = [i for i, n in enumerate(names) if n in inputs.approximate and n not in bad_gnss]
+    approx = [inputs.approximate[names[i]] for i in g_img]
+    g_xyz = frame.to_local(xyz=[[g.X, g.Y, g.Z] for g in approx]) if approx else np.zeros((0, 3))
+    g_sig = np.array([[g.sigma_position_m] * 3 for g in approx]).reshape(-1, 3)
+    imu = [(i, g) for i, g in zip(g_img, approx, strict=True) if g.angles and g.sigma_angle]
+    imu_ang = np.zeros((len(imu), 3))
+    imu_sig = np.zeros((len(imu), 3))
+    for q, (_, g) in enumerate(imu):
+        assert g.angles is not None
+        assert g.sigma_angle is not None
+        # Given relative to the station's grid axes: R_local = M^T R_out (CONVENTIONS.md).
+        M = frame.station_rotation(xyz=[[g.X, g.Y, g.Z]])[0]
+        R_out = rotation_matrix(*to_radians(g.angles, unit))  # type: ignore[arg-type]
+        imu_ang[q] = np.stack(angles_from_matrix(M.T @ R_out))
+        imu_sig[q] = float(to_radians(g.sigma_angle, unit))  # type: ignore[arg-type]
     problem = problem_from_arrays(
         image_camera=np.zeros(len(names), dtype=np.int64),
         position=ab["C"],
@@ -100,6 +123,12 @@ def adjust(ctx: StageContext) -> None:
         obs_mm_per_px=mm_px[oi],
         control_xyz=given,
         control_sigma_m=sigma,
+        gnss_image=np.asarray(g_img, dtype=np.int64),
+        gnss_xyz=g_xyz,
+        gnss_sigma_m=g_sig,
+        imu_image=np.asarray([i for i, _ in imu], dtype=np.int64),
+        imu_angles=imu_ang,
+        imu_sigma_rad=imu_sig,
         image_names=names,
         point_names=point_names,
     )
@@ -136,7 +165,6 @@ def adjust(ctx: StageContext) -> None:
             cp = Mp @ cov[i, :3, :3] @ Mp.T
             ca = J @ cov[i, 3:, 3:] @ J.T
             sig_out[i] = np.sqrt(np.concatenate([np.diag(cp), np.diag(ca)]))
-    unit = inputs.angle_unit
     exterior = [
         {
             "image": n,

@@ -27,11 +27,12 @@ def ingest(ctx: StageContext) -> None:
     full = sum(1 for p in usable if p.components == "xyz")
     height = sum(1 for p in usable if p.components in ("xyz", "z"))
     plan = sum(1 for p in usable if p.components in ("xyz", "xy"))
-    if plan < 2 or height < 3:
+    gnss = len(inputs.approximate)
+    if (plan < 2 or height < 3) and gnss < 3:
         raise InputError(
             f"control: {len(usable)} measured control point(s) ({full} full, {plan} with X, Y, "
-            f"{height} with Z); the datum needs at least 2 planimetric and 3 height points "
-            "(or GNSS positions of the images)",
+            f"{height} with Z) and {gnss} GNSS position(s); the datum needs at least 2 "
+            "planimetric and 3 height control points, or GNSS positions of 3 images",
             stage="ingest",
             code="too_few_control",
         )
