@@ -37,6 +37,13 @@ def _rows(path: Path) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(path.read_text())))
 
 
+def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def _accuracy(block: Path, workdir: Path) -> dict[str, float]:
     truth = json.loads((block / "truth" / "block.json").read_text())
     gsd = float(truth["gsd_m"])
@@ -116,10 +123,7 @@ def test_wrong_control_point_is_found_and_named(
     victim = next(r for r in rows if r["role"] == "control")
     victim["Z"] = str(float(victim["Z"]) + 15.0)
     victim["X"] = str(float(victim["X"]) - 10.0)
-    with (block / "points.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    _write_rows(block / "points.csv", rows)
     # The images and tie points are unchanged: resume the earlier run from stage 'absolute'.
     work = tmp_path / "work"
     shutil.copytree(film_run, work)
@@ -197,15 +201,9 @@ def test_bad_inputs_are_named(film_block: Path, tmp_path: Path) -> None:
     keep = [r for r in rows if r["role"] == "check"] + [r for r in rows if r["role"] == "control"][
         :2
     ]
-    with (block / "points.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(keep)
+    _write_rows(block / "points.csv", keep)
     obs = [r for r in _rows(block / "observations.csv") if r["point"] in {k["name"] for k in keep}]
-    with (block / "observations.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(obs[0]))
-        w.writeheader()
-        w.writerows(obs)
+    _write_rows(block / "observations.csv", obs)
     with pytest.raises(InputError, match="control: 2 measured control point") as err:
         run_pipeline(read_block(block), tmp_path / "work", OPTIONS)
     assert err.value.stage == "ingest"
@@ -250,15 +248,9 @@ def test_gnss_positions_fix_the_datum_without_control(
     block = tmp_path / "block"
     shutil.copytree(film_block, block)
     rows = [r for r in _rows(block / "points.csv") if r["role"] == "check"]
-    with (block / "points.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    _write_rows(block / "points.csv", rows)
     obs = [r for r in _rows(block / "observations.csv") if r["point"] in {p["name"] for p in rows}]
-    with (block / "observations.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(obs[0]))
-        w.writeheader()
-        w.writerows(obs)
+    _write_rows(block / "observations.csv", obs)
     rng = np.random.default_rng(5)
     lines = ["image,X,Y,Z,sigma_position_m,omega,phi,kappa,sigma_angle"]
     for t in _rows(block / "truth" / "exterior.csv"):
