@@ -31,7 +31,7 @@ from service.photogrammetry.similarity3d import fit_similarity3d
 
 from ..errors import InputError, StageFailed
 from ..pipeline import StageContext
-from .interior import interior_orientation
+from .interior import interior_orientations
 
 
 def model_poses(arrays: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
@@ -56,8 +56,9 @@ def absolute(ctx: StageContext) -> None:
     C, R = model_poses(arr)
     f = inputs.camera.focal_mm
     pp = inputs.camera.principal_point_mm
-    ios = {n: interior_orientation(ctx, n) for n in names}
-    mm_px = {n: float(ctx.load("interior")[0]["images"][n]["mm_per_px"]) for n in names}
+    ios = interior_orientations(ctx)
+    interior_meta = ctx.load("interior")[0]["images"]
+    mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in names}
 
     # 1. Intersect every measured control/check point in the model, testing each measurement.
     by_point: dict[str, list[Any]] = {}

@@ -27,7 +27,7 @@ from service.photogrammetry.rotation import (
 )
 
 from ..pipeline import StageContext
-from .interior import interior_orientation
+from .interior import interior_orientations
 
 
 def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
@@ -83,7 +83,7 @@ def adjust(ctx: StageContext) -> None:
     obs_mm = [sfm["obs_mm"]]
     obs_s = [np.broadcast_to(tie_sigma, (len(names),))[sfm["obs_image"]]]
     pidx = {p.name: n_tie + a for a, p in enumerate(measured)}
-    ios = {n: interior_orientation(ctx, n) for n in names}
+    ios = interior_orientations(ctx)
     for o in abs_meta["control_observations"]:
         i = index[o["image"]]
         obs_i.append(np.array([i]))

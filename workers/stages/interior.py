@@ -36,12 +36,15 @@ def distortion_of(camera: CameraCalibration, ctx: StageContext) -> Any:
     )
 
 
-def interior_orientation(ctx: StageContext, name: str) -> InteriorOrientation:
-    """The saved interior orientation of image ``name`` (for later stages)."""
+def interior_orientations(ctx: StageContext) -> dict[str, InteriorOrientation]:
+    """The saved interior orientation of every image (for later stages): one read of the
+    stage's output and one distortion model for them all."""
     meta, _ = ctx.load("interior")
-    return InteriorOrientation.from_dict(
-        meta["images"][name]["interior"], distortion=distortion_of(ctx.inputs.camera, ctx)
-    )
+    distortion = distortion_of(ctx.inputs.camera, ctx)
+    return {
+        name: InteriorOrientation.from_dict(e["interior"], distortion=distortion)
+        for name, e in meta["images"].items()
+    }
 
 
 def interior(ctx: StageContext) -> None:

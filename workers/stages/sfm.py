@@ -19,7 +19,7 @@ import numpy as np
 from .. import colmap
 from ..errors import StageFailed
 from ..pipeline import StageContext
-from .interior import interior_orientation
+from .interior import interior_orientations
 
 
 def _virtual(ctx: StageContext) -> dict[str, dict[str, float]]:
@@ -76,9 +76,10 @@ def features(ctx: StageContext) -> None:
         cancel=ctx.cancelled,
     )
     ctx.report_progress(0.8)
+    ios = interior_orientations(ctx)
 
     def to_virtual(name: str) -> Any:
-        io = interior_orientation(ctx, name)
+        io = ios[name]
         v = virt[name]
 
         def fn(px: np.ndarray) -> np.ndarray:

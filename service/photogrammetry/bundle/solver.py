@@ -25,7 +25,7 @@ import itertools
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal, TypeVar
 
 import numpy as np
@@ -66,7 +66,6 @@ _SINGULAR = (
     "reduced camera system is singular: the datum is not fixed or a part of the block is not "
     "connected"
 )
-_DEBUG = False
 
 
 @dataclass(frozen=True)
@@ -849,8 +848,6 @@ class _Solver:
             rho = actual / pred if pred > 0 else -1.0
             step = float(np.sqrt(np.sum(dc**2) + np.sum(dp**2) + np.sum(dq_cam**2)))
             size = float(np.sqrt(np.sum(st.C**2) + np.sum(st.ang**2) + np.sum(st.X**2)))
-            if _DEBUG:
-                print(it, lin.cost, new_cost, rho, lam, step)
             if np.isfinite(new_cost) and rho > 1e-3:
                 st = new
                 old_cost = lin.cost
@@ -879,7 +876,7 @@ class _Solver:
 # The public entry point.
 
 
-def _check_geometry(problem: BundleProblem, used: IntArray) -> list[str]:
+def _check_geometry(problem: BundleProblem, used: IntArray) -> None:
     """Named errors for images with too few observations and blocks that fall apart."""
     k, n = problem.n_images, problem.n_points
     oi, op = problem.obs_image[used], problem.obs_point[used]
@@ -901,7 +898,6 @@ def _check_geometry(problem: BundleProblem, used: IntArray) -> list[str]:
         raise DegenerateConfiguration(
             f"the block falls into {labels.size} parts that share no points: {described}"
         )
-    return []
 
 
 def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> BundleResult:
@@ -1421,8 +1417,3 @@ def _snoop(
             )
         )
     return out
-
-
-def with_options(options: AdjustmentOptions, **changes: object) -> AdjustmentOptions:
-    """A copy of ``options`` with some fields changed (validated by the dataclass)."""
-    return replace(options, **changes)  # type: ignore[arg-type]
