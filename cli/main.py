@@ -1,4 +1,5 @@
-"""The ``aerotri`` command line (typer). More commands arrive with the pipeline and service."""
+"""The ``aerotri`` command line (typer): tools (synth, process), the service (serve, worker,
+keys) and its client (submit)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from typing import Annotated
 import typer
 
 from cli.process import process
+from cli.service import keys_app, serve, worker
+from cli.submit import submit
 
 app = typer.Typer(
     name="aerotri",
@@ -124,3 +127,10 @@ def synth(
 
 
 app.command()(process)
+app.command()(serve)
+app.command()(worker)
+app.command()(submit)
+app.add_typer(keys_app, name="keys")
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,84 @@
+"""``create_app(settings)``: the FastAPI application of API.md.
+
+The database is opened (and migrated) and the storage prepared when the application starts
+(its lifespan), not at import; a test hands in its own settings, or an open database.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib import metadata
+from typing import Any
+
+from fastapi import Depends, FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from service.config import Settings
+from service.db import Database, open_database
+from service.storage import Storage
+
+from . import problems
+from .deps import require_key
+from .routes import cameras, images, jobs, points, projects, results, service
+from .routes._common import EXTRA_SCHEMAS
+
+DESCRIPTION = """Aerial triangulation: images, calibration protocols and ground control in;
+tie points by pycolmap, then interior orientation from fiducials, absolute orientation and a
+collinearity bundle block adjustment with control and check points, blunder detection and
+full precision statistics out (JSON, CSV, OPK, LAS, HTML).
+
+Every route but /healthz and /readyz needs `Authorization: Bearer <api key>`. Errors are
+RFC 9457 `application/problem+json`; `detail` names the field, file, line or point."""
+
+
+def _version() -> str:
+    try:
+        return metadata.version("aerotri")
+    except metadata.PackageNotFoundError:  # pragma: no cover - always installed here
+        return "0"
+
+
+def create_app(settings: Settings | None = None, *, database: Database | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        own = database is None
+        db = database or open_database(
+            settings.url, busy_timeout_ms=settings.sqlite_busy_timeout_ms
+        )
+        storage = Storage(settings.data_dir)
+        storage.ensure()
+        storage.sweep_uploads()
+        app.state.db, app.state.storage, app.state.settings = db, storage, settings
+        try:
+            yield
+        finally:
+            if own:
+                db.dispose()
+
+    app = FastAPI(title="aerotri", version=_version(), description=DESCRIPTION, lifespan=lifespan)
+    problems.install(app)
+    app.include_router(service.router)
+    secured = [Depends(require_key)]
+    for r in (projects, cameras, images, points, jobs, results):
+        app.include_router(r.router, dependencies=secured)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        comps = doc.setdefault("components", {}).setdefault("schemas", {})
+        for model in EXTRA_SCHEMAS:
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in schema.pop("$defs", {}).items():
+                comps.setdefault(name, sub)
+            comps.setdefault(model.__name__, schema)
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app

@@ -1,0 +1,94 @@
+"""Errors as RFC 9457 ``application/problem+json`` (API.md "Errors").
+
+Every exception a request can raise ends here: the service's errors with their status, request
+validation as 422 naming each field, HTTP errors (404 route, 405) with their own status, and
+anything else as a logged 500 problem (a bug, never an answer to bad input).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.errors import ServiceError
+
+log = logging.getLogger("aerotri.api")
+
+PROBLEM = "application/problem+json"
+TYPE_BASE = "https://aerotri.dev/problems/"
+
+
+def problem(
+    status: int,
+    title: str,
+    detail: str,
+    slug: str,
+    errors: list[dict[str, Any]] | None = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": TYPE_BASE + slug,
+        "title": title,
+        "status": status,
+        "detail": detail,
+    }
+    if errors:
+        body["errors"] = jsonable_encoder(errors)
+    return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
+
+
+def _loc_text(loc: Any) -> str:
+    return ".".join(str(x) for x in loc if x not in ("body",)) or "body"
+
+
+def validation_errors(errors: Any) -> tuple[str, list[dict[str, Any]]]:
+    items = []
+    for e in errors:
+        loc = list(e.get("loc", ()))
+        msg = str(e.get("msg", "invalid"))
+        if e.get("type") == "json_invalid":
+            ctx = e.get("ctx") or {}
+            msg = f"the body is not valid JSON ({ctx.get('error', msg)})"
+        items.append({"loc": loc, "msg": msg})
+    first = items[0] if items else {"loc": ["body"], "msg": "invalid"}
+    more = f" (and {len(items) - 1} more)" if len(items) > 1 else ""
+    return f"{_loc_text(first['loc'])}: {first['msg']}{more}", items
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return problem(exc.status, exc.title, exc.detail, exc.slug, exc.errors, headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def request_invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        detail, items = validation_errors(exc.errors())
+        return problem(422, "Invalid input", detail, "invalid-input", items)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        titles = {404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
+        return problem(
+            exc.status_code,
+            titles.get(exc.status_code, "Error"),
+            str(exc.detail),
+            f"http-{exc.status_code}",
+            headers=getattr(exc, "headers", None),
+        )
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return problem(
+            500,
+            "Internal server error",
+            f"{type(exc).__name__}: the server failed on this request; it has been logged",
+            "internal",
+        )

@@ -1,0 +1,82 @@
+"""Helpers shared by the routers: problem responses in the OpenAPI document, body parsing for
+routes that take JSON or CSV."""
+
+from __future__ import annotations
+
+from typing import Any, TypeVar
+
+from fastapi import Request
+from pydantic import BaseModel, ValidationError
+
+from service.errors import InvalidInput, UnsupportedMediaType
+
+from ..problems import PROBLEM, validation_errors
+from ..schemas import Problem
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` entries: each status as a problem+json body."""
+    text = {
+        400: "Bad request",
+        401: "No or wrong API key",
+        404: "Unknown id",
+        409: "Conflict (duplicate name, state)",
+        413: "Too large",
+        415: "Unsupported media type",
+        422: "Invalid input (the field, line or point is named)",
+    }
+    return {
+        c: {"model": Problem, "description": text.get(c, "Error"), "content": {PROBLEM: {}}}
+        for c in (401, *codes)
+    }
+
+
+def media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+async def read_text(request: Request, what: str) -> str:
+    body = await request.body()
+    try:
+        return body.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InvalidInput(f"{what}: not UTF-8 text (byte {exc.start})", loc=["body"]) from exc
+
+
+async def read_json(request: Request, model: type[M]) -> M:
+    body = await request.body()
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        detail, items = validation_errors(exc.errors(include_url=False))
+        raise InvalidInput(
+            detail, errors=[{"loc": ["body", *i["loc"]], "msg": i["msg"]} for i in items]
+        ) from exc
+
+
+def json_or_csv(request: Request) -> str:
+    mt = media_type(request)
+    if mt in ("application/json", ""):
+        return "json"
+    if mt in ("text/csv", "application/csv", "text/plain"):
+        return "csv"
+    raise UnsupportedMediaType(f"Content-Type {mt!r}: send application/json or text/csv")
+
+
+#: Models that appear only in ``openapi_extra``; the app adds them to the components.
+EXTRA_SCHEMAS: list[type[BaseModel]] = []
+
+
+def body_spec(model: type[BaseModel], csv_columns: str | None) -> dict[str, Any]:
+    """``openapi_extra`` for a route whose body is JSON (``model``) or, with columns, CSV."""
+    EXTRA_SCHEMAS.append(model)
+    content: dict[str, Any] = {
+        "application/json": {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}
+    }
+    if csv_columns:
+        content["text/csv"] = {
+            "schema": {"type": "string", "description": f"Header row: {csv_columns}"}
+        }
+    return {"requestBody": {"required": True, "content": content}}

@@ -1,0 +1,93 @@
+"""/v1/projects/{project_id}/cameras"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query, Request, Response, status
+
+from service import repository as repo
+from service.db import Camera
+from service.errors import InvalidInput
+
+from ..deps import Cursor, Limit, SessionDep
+from ..schemas import CameraCreate, CameraPublic, Page
+from ._common import problems, read_text
+
+router = APIRouter(prefix="/v1/projects/{project_id}/cameras", tags=["cameras"])
+
+
+def public(c: Camera) -> CameraPublic:
+    return CameraPublic(
+        id=c.id,
+        project_id=c.project_id,
+        name=c.name,
+        kind=c.kind,
+        created_at=c.created_at,
+        calibration=c.body,
+    )
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=CameraPublic,
+    responses=problems(404, 409, 422),
+)
+async def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> CameraPublic:
+    """Add a calibration protocol (film with fiducials, or digital); each field is checked and
+    a wrong one named."""
+    return public(
+        repo.create_camera(s, project_id, body.model_dump(exclude_none=True, mode="json"))
+    )
+
+
+@router.post(
+    ":import",
+    status_code=status.HTTP_201_CREATED,
+    response_model=CameraPublic,
+    responses=problems(404, 409, 415, 422),
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "text/plain": {
+                    "schema": {
+                        "type": "string",
+                        "description": "A calibration protocol in the layout "
+                        "of the seed's LMK 15 protocol (fiducials, centres, radial distortion).",
+                    }
+                }
+            },
+        }
+    },
+)
+async def import_camera(
+    project_id: str,
+    request: Request,
+    s: SessionDep,
+    name: str | None = Query(None, description="The camera's name (default: from the text)."),
+) -> CameraPublic:
+    """Import a calibration protocol as text; a wrong line is named."""
+    text = await read_text(request, "protocol")
+    if not text.strip():
+        raise InvalidInput("protocol: the body is empty", loc=["body"])
+    return public(repo.import_camera(s, project_id, text, name))
+
+
+@router.get("", response_model=Page[CameraPublic], responses=problems(404, 422))
+def list_cameras(
+    project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
+) -> Page[CameraPublic]:
+    page = repo.list_cameras(s, project_id, limit=limit, cursor=cursor)
+    return Page(items=[public(c) for c in page.items], next_cursor=page.next_cursor)
+
+
+@router.get("/{camera_id}", response_model=CameraPublic, responses=problems(404))
+def get_camera(project_id: str, camera_id: str, s: SessionDep) -> CameraPublic:
+    return public(repo.get_camera(s, project_id, camera_id))
+
+
+@router.delete("/{camera_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problems(404, 409))
+def delete_camera(project_id: str, camera_id: str, s: SessionDep) -> Response:
+    """Delete a camera that no image uses (409 otherwise)."""
+    repo.delete_camera(s, project_id, camera_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

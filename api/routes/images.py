@@ -1,0 +1,123 @@
+"""/v1/projects/{project_id}/images"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request, Response, status
+from starlette.concurrency import run_in_threadpool
+
+from service import repository as repo
+from service.db import Image
+
+from ..deps import Cursor, DatabaseDep, Limit, SessionDep, SettingsDep, StorageDep
+from ..schemas import ApproximateIn, FiducialsIn, ImageList, ImagePublic, Page
+from ..uploads import stream_form
+from ._common import problems
+
+router = APIRouter(prefix="/v1/projects/{project_id}/images", tags=["images"])
+
+
+def public(i: Image) -> ImagePublic:
+    return ImagePublic(
+        id=i.id,
+        name=i.name,
+        camera_id=i.camera_id,
+        width=i.width,
+        height=i.height,
+        bytes=i.bytes,
+        sha256=i.sha256,
+        created_at=i.created_at,
+        fiducials=i.fiducials,
+        approximate_orientation=i.approximate,
+    )
+
+
+_UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["files", "camera_id"],
+                    "properties": {
+                        "files": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "TIFF, JPEG or PNG images; the file name is the image's "
+                            "name (.tif/.tiff/.jpg/.jpeg/.png).",
+                        },
+                        "camera_id": {
+                            "type": "string",
+                            "description": "The camera of every image.",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=ImageList,
+    responses=problems(404, 409, 413, 415, 422),
+    openapi_extra=_UPLOAD_BODY,
+)
+async def upload_images(
+    project_id: str, request: Request, db: DatabaseDep, storage: StorageDep, settings: SettingsDep
+) -> ImageList:
+    """Upload images (streamed to disk, checksummed, decoded once). A name already in the
+    project is 409; a file that is not a readable image is 422; beyond the configured size
+    413. Either every file of the request is kept or none."""
+    with db.session() as s:
+        repo.get_project(s, project_id)
+    form = await stream_form(
+        request, storage, project_id, file_field="files", limit=settings.max_upload_bytes
+    )
+
+    def keep() -> list[ImagePublic]:
+        with db.session() as s:
+            rows = repo.add_images(s, storage, project_id, form.fields.get("camera_id"), form.files)
+            return [public(r) for r in rows]
+
+    return ImageList(items=await run_in_threadpool(keep))
+
+
+@router.get("", response_model=Page[ImagePublic], responses=problems(404, 422))
+def list_images(
+    project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
+) -> Page[ImagePublic]:
+    page = repo.list_images(s, project_id, limit=limit, cursor=cursor)
+    return Page(items=[public(i) for i in page.items], next_cursor=page.next_cursor)
+
+
+@router.get("/{image_id}", response_model=ImagePublic, responses=problems(404))
+def get_image(project_id: str, image_id: str, s: SessionDep) -> ImagePublic:
+    return public(repo.get_image(s, project_id, image_id))
+
+
+@router.delete("/{image_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problems(404))
+def delete_image(project_id: str, image_id: str, s: SessionDep, storage: StorageDep) -> Response:
+    """Delete an image, its file and its measurements."""
+    repo.delete_image(s, storage, project_id, image_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.put("/{image_id}/fiducials", response_model=ImagePublic, responses=problems(404, 422))
+def put_fiducials(project_id: str, image_id: str, body: FiducialsIn, s: SessionDep) -> ImagePublic:
+    """Measured fiducial marks of a film image (otherwise they are detected)."""
+    return public(repo.set_fiducials(s, project_id, image_id, body.marks))
+
+
+@router.put(
+    "/{image_id}/approximate-orientation", response_model=ImagePublic, responses=problems(404, 422)
+)
+def put_approximate(
+    project_id: str, image_id: str, body: ApproximateIn, s: SessionDep
+) -> ImagePublic:
+    """GNSS/IMU exterior orientation in the project CRS and angle unit."""
+    return public(repo.set_approximate(s, project_id, image_id, body.model_dump()))

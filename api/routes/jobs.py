@@ -1,0 +1,156 @@
+"""/v1/projects/{project_id}/jobs and /v1/jobs/{job_id}"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Request, Response, status
+from fastapi.responses import StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from service import repository as repo
+from service.db import Job
+
+from ..deps import Cursor, DatabaseDep, Limit, SessionDep, SettingsDep, StorageDep
+from ..schemas import JobCreate, JobPublic, Page
+from ._common import body_spec, problems, read_json
+
+router = APIRouter(tags=["jobs"])
+
+FINAL = ("succeeded", "failed", "canceled")
+
+
+def public(j: Job) -> JobPublic:
+    return JobPublic(
+        id=j.id,
+        project_id=j.project_id,
+        status=j.status,
+        stage=j.stage,
+        progress=j.progress,
+        attempts=j.attempts,
+        created_at=j.created_at,
+        started_at=j.started_at,
+        finished_at=j.finished_at,
+        timings=j.timings or {},
+        error=j.error,
+        cancel_requested=j.cancel_requested,
+        options=j.options,
+    )
+
+
+@router.post(
+    "/v1/projects/{project_id}/jobs",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobPublic,
+    responses=problems(404, 409, 422),
+    openapi_extra=body_spec(JobCreate, None)
+    | {
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/JobCreate"}}},
+        }
+    },
+)
+async def create_job(
+    project_id: str,
+    request: Request,
+    response: Response,
+    db: DatabaseDep,
+    storage: StorageDep,
+    settings: SettingsDep,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JobPublic:
+    """Queue an aerial triangulation of the project. With an ``Idempotency-Key`` used before
+    in this project, the job made then is answered (202) instead of a new one."""
+    raw = await request.body()
+    body = await read_json(request, JobCreate) if raw.strip() else JobCreate()
+    options = body.options.model_dump(mode="json")
+
+    def make() -> Job:
+        with db.session() as s:
+            job, _new = repo.create_job(
+                s, storage, project_id, options, idempotency_key, settings.max_attempts
+            )
+            return job
+
+    job = await run_in_threadpool(make)
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return public(job)
+
+
+@router.get(
+    "/v1/projects/{project_id}/jobs", response_model=Page[JobPublic], responses=problems(404, 422)
+)
+def list_jobs(
+    project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
+) -> Page[JobPublic]:
+    page = repo.list_jobs(s, project_id, limit=limit, cursor=cursor)
+    return Page(items=[public(j) for j in page.items], next_cursor=page.next_cursor)
+
+
+@router.get("/v1/jobs/{job_id}", response_model=JobPublic, responses=problems(404))
+def get_job(job_id: str, s: SessionDep) -> JobPublic:
+    return public(repo.get_job(s, job_id))
+
+
+@router.post(
+    "/v1/jobs/{job_id}/cancel",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobPublic,
+    responses=problems(404, 409),
+)
+def cancel_job(job_id: str, s: SessionDep) -> JobPublic:
+    """Cancel: a queued job ends at once, a running one stops within seconds (its status says
+    when); a finished job is 409."""
+    return public(repo.cancel_job(s, job_id))
+
+
+@router.get(
+    "/v1/jobs/{job_id}/events",
+    responses=problems(404)
+    | {
+        200: {
+            "content": {"text/event-stream": {}},
+            "description": "Server-sent events: "
+            "`event: job` with the Job as data on every stage or progress change, and a last "
+            "`event: end` with the final Job.",
+        }
+    },
+)
+async def job_events(job_id: str, db: DatabaseDep, settings: SettingsDep) -> StreamingResponse:
+    """Follow a job as server-sent events until it ends."""
+
+    def load() -> JobPublic:
+        with db.session() as s:
+            return public(repo.get_job(s, job_id))
+
+    first = await run_in_threadpool(load)
+
+    async def events() -> AsyncIterator[str]:
+        job = first
+        last: tuple[object, ...] | None = None
+        idle = 0.0
+        while True:
+            key = (job.status, job.stage, round(job.progress, 3), job.attempts)
+            if key != last:
+                last = key
+                idle = 0.0
+                name = "end" if job.status in FINAL else "job"
+                yield f"event: {name}\ndata: {json.dumps(job.model_dump(mode='json'))}\n\n"
+                if job.status in FINAL:
+                    return
+            elif idle >= 15.0:
+                idle = 0.0
+                yield ": keep-alive\n\n"
+            await asyncio.sleep(settings.events_poll_seconds)
+            idle += settings.events_poll_seconds
+            job = await run_in_threadpool(load)
+
+    return StreamingResponse(
+        events(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )

@@ -1,0 +1,151 @@
+"""/v1/projects/{project_id}/points, .../observations and .../imports/gcp-list"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response, status
+from sqlalchemy.orm import Session
+
+from service import repository as repo
+from service.db import Image, Observation, Point
+from service.formats.tables import ImageObservation, PointRecord
+
+from ..deps import Cursor, Limit, SessionDep
+from ..schemas import (
+    ImportSummary,
+    ObservationPublic,
+    ObservationsIn,
+    Page,
+    PointPublic,
+    PointsIn,
+)
+from ._common import body_spec, json_or_csv, problems, read_json, read_text
+
+router = APIRouter(prefix="/v1/projects/{project_id}", tags=["points"])
+
+POINT_COLUMNS = "name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]"
+OBS_COLUMNS = "image,point,col,row[,sigma_px]"
+
+
+def point_public(p: Point) -> PointPublic:
+    return PointPublic.model_validate(p)
+
+
+def obs_public(s: Session, rows: list[Observation]) -> list[ObservationPublic]:
+    images = repo.names_of(s, (r.image_id for r in rows), Image)
+    points = repo.names_of(s, (r.point_id for r in rows), Point)
+    return [
+        ObservationPublic(
+            id=r.id,
+            image=images[r.image_id],
+            image_id=r.image_id,
+            point=points[r.point_id],
+            point_id=r.point_id,
+            col=r.col,
+            row=r.row,
+            sigma_px=r.sigma_px,
+            created_at=r.created_at,
+        )
+        for r in rows
+    ]
+
+
+@router.post(
+    "/points",
+    response_model=Page[PointPublic],
+    responses=problems(404, 415, 422),
+    openapi_extra=body_spec(PointsIn, POINT_COLUMNS),
+)
+async def upsert_points(project_id: str, request: Request, s: SessionDep) -> Page[PointPublic]:
+    """Add or update (by name) control and check points, as JSON ``{items}`` or as CSV; a
+    wrong field, line or point is named and nothing is stored."""
+    if json_or_csv(request) == "csv":
+        records = repo.points_from_csv(await read_text(request, "points CSV"))
+    else:
+        body = await read_json(request, PointsIn)
+        records = [PointRecord(**i.model_dump()) for i in body.items]
+    rows = repo.upsert_points(s, project_id, records)
+    return Page(items=[point_public(p) for p in rows], next_cursor=None)
+
+
+@router.get("/points", response_model=Page[PointPublic], responses=problems(404, 422))
+def list_points(
+    project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
+) -> Page[PointPublic]:
+    page = repo.list_points(s, project_id, limit=limit, cursor=cursor)
+    return Page(items=[point_public(p) for p in page.items], next_cursor=page.next_cursor)
+
+
+@router.delete(
+    "/points/{point_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problems(404)
+)
+def delete_point(project_id: str, point_id: str, s: SessionDep) -> Response:
+    """Delete a point and its measurements."""
+    repo.delete_point(s, project_id, point_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post(
+    "/observations",
+    response_model=Page[ObservationPublic],
+    responses=problems(404, 415, 422),
+    openapi_extra=body_spec(ObservationsIn, OBS_COLUMNS),
+)
+async def upsert_observations(
+    project_id: str, request: Request, s: SessionDep
+) -> Page[ObservationPublic]:
+    """Add or update (by image and point) image measurements of points, as JSON or CSV, in
+    pixels (centre of the top-left pixel at (0.5, 0.5))."""
+    if json_or_csv(request) == "csv":
+        records = repo.observations_from_csv(await read_text(request, "observations CSV"))
+    else:
+        body = await read_json(request, ObservationsIn)
+        records = [ImageObservation(**i.model_dump()) for i in body.items]
+    rows = repo.upsert_observations(s, project_id, records)
+    return Page(items=obs_public(s, rows), next_cursor=None)
+
+
+@router.get("/observations", response_model=Page[ObservationPublic], responses=problems(404, 422))
+def list_observations(
+    project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
+) -> Page[ObservationPublic]:
+    page = repo.list_observations(s, project_id, limit=limit, cursor=cursor)
+    return Page(items=obs_public(s, page.items), next_cursor=page.next_cursor)
+
+
+@router.delete(
+    "/observations/{observation_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=problems(404),
+)
+def delete_observation(project_id: str, observation_id: str, s: SessionDep) -> Response:
+    repo.delete_observation(s, project_id, observation_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post(
+    "/imports/gcp-list",
+    status_code=status.HTTP_201_CREATED,
+    response_model=ImportSummary,
+    responses=problems(404, 422),
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "text/plain": {
+                    "schema": {
+                        "type": "string",
+                        "description": "OpenDroneMap gcp_list.txt: a CRS line, then "
+                        "geo_x geo_y geo_z im_x im_y image_name [gcp_name] (pixels with the "
+                        "top-left pixel's centre at (0, 0); 0.5 is added).",
+                    }
+                }
+            },
+        }
+    },
+)
+async def import_gcp_list(project_id: str, request: Request, s: SessionDep) -> ImportSummary:
+    """Create control points and their measurements from a gcp_list.txt."""
+    n_points, n_obs, warnings = repo.import_gcp_list(
+        s, project_id, await read_text(request, "gcp_list.txt")
+    )
+    return ImportSummary(points=n_points, observations=n_obs, warnings=warnings)

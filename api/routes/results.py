@@ -1,0 +1,259 @@
+"""/v1/jobs/{job_id}/results/... (of a succeeded job; another status is 409)"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Query, Response
+from fastapi.responses import HTMLResponse, PlainTextResponse
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+
+from service import repository as repo
+from service.db import Project, Result
+from service.errors import InvalidInput
+from service.formats import exports
+from service.formats.report_html import render_report_html
+
+from ..deps import DatabaseDep, Limit, SessionDep, StorageDep
+from ..schemas import (
+    ExteriorResult,
+    InteriorResult,
+    PointsResult,
+    TiePointPage,
+)
+from ._common import problems
+
+router = APIRouter(prefix="/v1/jobs/{job_id}/results", tags=["results"])
+
+EO_COLUMNS = ("X", "Y", "Z", "omega", "phi", "kappa")
+
+
+def _exterior(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
+    _, res = repo.get_result(s, job_id)
+    items = [
+        {
+            "image": r.image,
+            "image_id": r.image_id,
+            "X": r.X,
+            "Y": r.Y,
+            "Z": r.Z,
+            "omega": r.omega,
+            "phi": r.phi,
+            "kappa": r.kappa,
+            "sigma": r.sigma,
+        }
+        for r in repo.result_exterior(s, job_id)
+    ]
+    return res, items
+
+
+def _csv_cell(v: Any) -> str:
+    return "" if v is None else repr(float(v)) if isinstance(v, float) else str(v)
+
+
+@router.get(
+    "/exterior-orientation",
+    response_model=ExteriorResult,
+    responses=problems(404, 409) | {200: {"content": {"text/csv": {}, "text/plain": {}}}},
+)
+def exterior_orientation(
+    job_id: str,
+    s: SessionDep,
+    format: Annotated[
+        Literal["json", "csv", "opk"],
+        Query(
+            description="json; csv (a header row and the JSON's columns); opk (the "
+            "'imageName X Y Z Omega Phi Kappa' text of Pix4D and Metashape)"
+        ),
+    ] = "json",
+) -> Any:
+    """One item per oriented image, in the project CRS and angle unit, with sigmas."""
+    res, items = _exterior(s, job_id)
+    if format == "csv":
+        head = ["image", "image_id", *EO_COLUMNS, *(f"sigma_{c}" for c in EO_COLUMNS)]
+        lines = [",".join(head)]
+        for e in items:
+            lines.append(
+                ",".join(
+                    [
+                        e["image"],
+                        e["image_id"] or "",
+                        *(_csv_cell(e[c]) for c in EO_COLUMNS),
+                        *(_csv_cell(e["sigma"][c]) for c in EO_COLUMNS),
+                    ]
+                )
+            )
+        return PlainTextResponse("\n".join(lines) + "\n", media_type="text/csv")
+    if format == "opk":
+        lines = [
+            f"# imageName X Y Z Omega Phi Kappa ({res.crs['horizontal']} + "
+            f"{res.crs['vertical']}, angles in {res.angle_unit})"
+        ]
+        lines += [
+            f"{e['image']} {e['X']:.4f} {e['Y']:.4f} {e['Z']:.4f} {e['omega']:.8f} "
+            f"{e['phi']:.8f} {e['kappa']:.8f}"
+            for e in items
+        ]
+        return PlainTextResponse("\n".join(lines) + "\n")
+    return ExteriorResult(
+        crs=res.crs,
+        angle_unit=res.angle_unit,
+        items=items,
+    )
+
+
+def _points(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
+    _, res = repo.get_result(s, job_id)
+    items = [
+        {
+            "name": p.name,
+            "role": p.role,
+            "used_as_control": p.used_as_control,
+            "given": p.given,
+            "adjusted": p.adjusted,
+            "residual": p.residual,
+            "images": p.images,
+        }
+        for p in repo.result_points(s, job_id)
+    ]
+    return res, items
+
+
+@router.get("/points", response_model=PointsResult, responses=problems(404, 409))
+def points(job_id: str, s: SessionDep) -> Any:
+    """Control and check points: given, adjusted, residual = adjusted - given, and the RMSE
+    per role. A check point's adjusted coordinates are intersected from the adjusted images;
+    a control point excluded as wrong has ``used_as_control`` false and is not in the RMSE."""
+    res, items = _points(s, job_id)
+    return {"items": items, "summary": res.report["summary"]}
+
+
+@router.get("/interior-orientation", response_model=InteriorResult, responses=problems(404, 409))
+def interior_orientation(job_id: str, s: SessionDep) -> Any:
+    """Per image: pixel -> image mm transform, its parameters and each fiducial's residual."""
+    _, res = repo.get_result(s, job_id)
+    return {
+        "items": [
+            {"image": name, **entry} for name, entry in sorted(res.interior["images"].items())
+        ]
+    }
+
+
+@router.get(
+    "/report",
+    responses=problems(404, 409) | {200: {"content": {"application/json": {}, "text/html": {}}}},
+)
+async def report(
+    job_id: str,
+    db: DatabaseDep,
+    format: Annotated[
+        Literal["json", "html"], Query(description="json, or html: the human report with plots")
+    ] = "json",
+) -> Any:
+    """sigma0, redundancy, residual RMS, tie points and multiplicity, rejected observations,
+    timings and warnings (every image that could not be oriented is named there)."""
+
+    def build() -> Any:
+        with db.session() as s:
+            res, exterior = _exterior(s, job_id)
+            if format == "json":
+                return res.report
+            _, pts = _points(s, job_id)
+            job = repo.get_job(s, job_id)
+            project = s.get(Project, job.project_id)
+            return render_report_html(
+                project_name=project.name if project else job.project_id,
+                crs=res.crs,
+                angle_unit=res.angle_unit,
+                report=res.report,
+                exterior=exterior,
+                points=pts,
+            )
+
+    out = await run_in_threadpool(build)
+    if format == "html":
+        return HTMLResponse(out)
+    return out
+
+
+def _tie_points(storage: Any, res: Result) -> dict[str, np.ndarray]:
+    with np.load(storage.path(res.tie_points_file), allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+@router.get(
+    "/tie-points",
+    response_model=TiePointPage,
+    responses=problems(404, 409, 422)
+    | {200: {"content": {"text/csv": {}, "application/vnd.las": {}, "application/x-ply": {}}}},
+)
+def tie_points(
+    job_id: str,
+    s: SessionDep,
+    storage: StorageDep,
+    limit: Limit = 100,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
+    format: Annotated[
+        Literal["json", "csv", "las", "ply"],
+        Query(
+            description="json (paged), or the whole cloud as csv, las (LAS 1.4 with the CRS) or ply"
+        ),
+    ] = "json",
+) -> Any:
+    """The adjusted tie points in the project CRS, with the images that see each."""
+    _, res = repo.get_result(s, job_id)
+    tp = _tie_points(storage, res)
+    xyz, counts = tp["xyz"], tp["images"]
+    if format == "csv":
+        ids = np.arange(len(xyz))
+        return PlainTextResponse(
+            exports.tie_points_csv(ids=ids, xyz=xyz, images=counts), media_type="text/csv"
+        )
+    if format in ("las", "ply"):
+        crs = (
+            res.crs["horizontal"]
+            if res.crs["vertical"] == "ellipsoidal"
+            else (
+                f"{res.crs['horizontal']}+{res.crs['vertical'].removeprefix('EPSG:')}"
+                if res.crs["horizontal"].startswith("EPSG:")
+                and res.crs["vertical"].startswith("EPSG:")
+                else None
+            )
+        )
+        data = (
+            exports.tie_points_las(xyz=xyz, images=counts, crs=crs)
+            if format == "las"
+            else exports.tie_points_ply(xyz=xyz, images=counts)
+        )
+        media = "application/vnd.las" if format == "las" else "application/x-ply"
+        return Response(
+            data,
+            media_type=media,
+            headers={"Content-Disposition": f'attachment; filename="tie_points_{job_id}.{format}"'},
+        )
+    start = 0
+    if cursor is not None:
+        if not cursor.isdigit() or int(cursor) > len(xyz):
+            raise InvalidInput(
+                f"cursor: not a cursor of this list: {cursor!r}", loc=["query", "cursor"]
+            )
+        start = int(cursor)
+    stop = min(start + limit, len(xyz))
+    names = tp["image_names"]
+    sel = (tp["obs_point"] >= start) & (tp["obs_point"] < stop)
+    seen: dict[int, list[str]] = {}
+    for p, i in zip(tp["obs_point"][sel], tp["obs_image"][sel], strict=True):
+        seen.setdefault(int(p), []).append(str(names[i]))
+    items = [
+        {
+            "id": j,
+            "X": float(xyz[j, 0]),
+            "Y": float(xyz[j, 1]),
+            "Z": float(xyz[j, 2]),
+            "images": sorted(seen.get(j, [])),
+        }
+        for j in range(start, stop)
+    ]
+    return {"items": items, "next_cursor": str(stop) if stop < len(xyz) else None}

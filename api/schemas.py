@@ -1,0 +1,376 @@
+"""Request and response bodies of the REST contract (API.md), one schema per use.
+
+Inputs refuse unknown fields and NaN/infinity (``allow_inf_nan=False``), so a typo or a NaN is
+a 422 that names the field, never a value that slips into an adjustment.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.options import JobOptions
+
+T = TypeVar("T")
+
+AngleUnit = Literal["deg", "gon", "rad"]
+
+
+class In(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, str_strip_whitespace=True)
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    errors: list[dict[str, Any]] | None = None
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    next_cursor: str | None = Field(None, description="Pass as ?cursor= for the next page.")
+
+
+# ----------------------------------------------------------------------------- projects
+
+
+class CRSIn(In):
+    horizontal: str = Field(
+        ...,
+        min_length=1,
+        examples=["EPSG:25833"],
+        description="Horizontal CRS (anything PROJ reads: EPSG:5514, WKT).",
+    )
+    vertical: str = Field(
+        "ellipsoidal",
+        min_length=1,
+        examples=["ellipsoidal", "EPSG:8357"],
+        description="Vertical CRS, or 'ellipsoidal' for ellipsoidal heights.",
+    )
+
+
+class ProjectCreate(In):
+    name: str = Field(..., min_length=1, max_length=200)
+    crs: CRSIn
+    angle_unit: AngleUnit = "deg"
+    allow_ballpark_vertical: bool = Field(
+        False, description="Accept PROJ's ballpark vertical step when the geoid grid is missing."
+    )
+
+
+class ProjectUpdate(In):
+    name: str | None = Field(None, min_length=1, max_length=200)
+    crs: CRSIn | None = None
+    angle_unit: AngleUnit | None = None
+    allow_ballpark_vertical: bool | None = None
+
+
+class Counts(BaseModel):
+    cameras: int
+    images: int
+    points: int
+    observations: int
+    jobs: int
+
+
+class CRSOut(BaseModel):
+    horizontal: str
+    vertical: str
+
+
+class ProjectPublic(BaseModel):
+    id: str
+    name: str
+    crs: CRSOut
+    angle_unit: AngleUnit
+    allow_ballpark_vertical: bool
+    created_at: dt.datetime
+    counts: Counts
+
+
+# ----------------------------------------------------------------------------- cameras
+
+XY = dict[str, float] | list[float]
+
+
+class RadialIn(In):
+    radius_mm: list[float] | None = None
+    distortion_um: list[float] | dict[str, list[float]] | None = None
+    k1: float | None = None
+    k2: float | None = None
+    k3: float | None = None
+
+
+class CameraCreate(In):
+    """A calibration protocol (API.md "Cameras"): film with fiducials or digital frame."""
+
+    name: str = Field(..., min_length=1, max_length=200)
+    kind: Literal["film", "digital"]
+    focal_mm: float = Field(..., gt=0)
+    principal_point_mm: XY
+    fiducials_mm: dict[str, list[float]] | None = None
+    fiducial_centre_mm: XY | None = None
+    corner_intersection_mm: XY | None = None
+    pixel_size_um: float | None = Field(None, gt=0)
+    sensor_px: list[int] | None = None
+    radial_distortion: RadialIn | None = None
+    decentring: dict[str, float] | None = Field(None, examples=[{"p1": 0.0, "p2": 0.0}])
+    calibration_date: dt.date | None = None
+    serial: str | None = None
+    lens: str | None = None
+    camera_type: str | None = None
+
+
+class CameraPublic(BaseModel):
+    id: str
+    project_id: str
+    name: str
+    kind: str
+    created_at: dt.datetime
+    calibration: dict[str, Any] = Field(..., description="The protocol as stored.")
+
+
+# ----------------------------------------------------------------------------- images
+
+
+class ImagePublic(BaseModel):
+    id: str
+    name: str
+    camera_id: str
+    width: int
+    height: int
+    bytes: int
+    sha256: str
+    created_at: dt.datetime
+    fiducials: dict[str, list[float]] | None = None
+    approximate_orientation: dict[str, float] | None = None
+
+
+class ImageList(BaseModel):
+    items: list[ImagePublic]
+
+
+class FiducialsIn(In):
+    marks: dict[str, list[float]] = Field(
+        ...,
+        description="Mark id -> [col, row] in pixels (centre of the top-left pixel at (0.5, 0.5)).",
+    )
+
+
+class ApproximateIn(In):
+    X: float
+    Y: float
+    Z: float
+    omega: float | None = None
+    phi: float | None = None
+    kappa: float | None = None
+    sigma_position_m: float | None = Field(None, gt=0)
+    sigma_angle: float | None = Field(None, gt=0)
+
+
+# ----------------------------------------------------------------------------- points
+
+
+class PointIn(In):
+    name: str = Field(..., min_length=1, max_length=200)
+    role: Literal["control", "check"]
+    X: float
+    Y: float
+    Z: float
+    components: Literal["xyz", "xy", "z"] = "xyz"
+    sigma_xy_m: float = Field(0.02, gt=0)
+    sigma_z_m: float = Field(0.02, gt=0)
+
+
+class PointsIn(In):
+    items: list[PointIn] = Field(..., min_length=1)
+
+
+class PointPublic(Out):
+    id: str
+    name: str
+    role: str
+    X: float
+    Y: float
+    Z: float
+    components: str
+    sigma_xy_m: float | None
+    sigma_z_m: float | None
+    created_at: dt.datetime
+
+
+class ObservationIn(In):
+    image: str = Field(..., min_length=1, description="The image's name.")
+    point: str = Field(..., min_length=1, description="The point's name.")
+    col: float
+    row: float
+    sigma_px: float = Field(0.5, gt=0)
+
+
+class ObservationsIn(In):
+    items: list[ObservationIn] = Field(..., min_length=1)
+
+
+class ObservationPublic(BaseModel):
+    id: str
+    image: str
+    image_id: str
+    point: str
+    point_id: str
+    col: float
+    row: float
+    sigma_px: float | None
+    created_at: dt.datetime
+
+
+class ImportSummary(BaseModel):
+    points: int
+    observations: int
+    warnings: list[str]
+
+
+# ----------------------------------------------------------------------------- jobs
+
+
+class JobCreate(In):
+    options: JobOptions = Field(default_factory=lambda: JobOptions())
+
+
+class JobError(BaseModel):
+    code: str
+    message: str
+    stage: str | None = None
+
+
+class JobPublic(BaseModel):
+    id: str
+    project_id: str
+    status: Literal["queued", "running", "succeeded", "failed", "canceled"]
+    stage: str | None
+    progress: float
+    attempts: int
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    timings: dict[str, float]
+    error: JobError | None
+    cancel_requested: bool
+    options: dict[str, Any]
+
+
+# ----------------------------------------------------------------------------- results
+
+
+class Sigma6(BaseModel):
+    X: float
+    Y: float
+    Z: float
+    omega: float
+    phi: float
+    kappa: float
+
+
+class ExteriorItem(BaseModel):
+    image: str
+    image_id: str | None
+    X: float
+    Y: float
+    Z: float
+    omega: float
+    phi: float
+    kappa: float
+    sigma: Sigma6
+
+
+class ExteriorResult(BaseModel):
+    crs: CRSOut
+    angle_unit: AngleUnit
+    items: list[ExteriorItem]
+
+
+class XYZ(BaseModel):
+    X: float
+    Y: float
+    Z: float
+
+
+class DXYZ(BaseModel):
+    dX: float
+    dY: float
+    dZ: float
+
+
+class PointResultItem(BaseModel):
+    name: str
+    role: str
+    used_as_control: bool
+    given: XYZ
+    adjusted: XYZ | None
+    residual: DXYZ | None
+    images: int
+
+
+class RoleSummary(BaseModel):
+    rmse_X: float | None
+    rmse_Y: float | None
+    rmse_Z: float | None
+    count: int
+
+
+class PointsSummary(BaseModel):
+    control: RoleSummary
+    check: RoleSummary
+
+
+class PointsResult(BaseModel):
+    items: list[PointResultItem]
+    summary: PointsSummary
+
+
+class InteriorItem(BaseModel):
+    image: str
+    width: int
+    height: int
+    mm_per_px: float
+    fiducials: dict[str, Any] | None = Field(
+        None,
+        description="The fiducial transform, its parameters and each mark's residual "
+        "(mm and px); absent for a digital camera.",
+    )
+    interior: dict[str, Any]
+
+
+class InteriorResult(BaseModel):
+    items: list[InteriorItem]
+
+
+class TiePoint(BaseModel):
+    id: int
+    X: float
+    Y: float
+    Z: float
+    images: list[str]
+
+
+class TiePointPage(BaseModel):
+    items: list[TiePoint]
+    next_cursor: str | None
+
+
+# ----------------------------------------------------------------------------- service
+
+
+class Info(BaseModel):
+    versions: dict[str, str]
+    queue: dict[str, int]
+    workers: list[dict[str, Any]]

@@ -1,0 +1,138 @@
+"""Streaming ``multipart/form-data``: file parts go straight into the store's temporary files.
+
+Starlette's own form parsing spools each file to a temporary file outside the data folder and
+then hands it over, which writes every byte twice; here the body is parsed as it arrives
+(python-multipart's push parser) and each ``files`` part is written into a
+:class:`service.storage.Upload` in the project's folder, in batches of about 1 MiB on a worker
+thread, so memory stays constant whatever the size and the event loop stays free. Form fields
+other than files are small (at most 4 KiB each).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from fastapi import Request
+from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
+
+from service.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from service.storage import Storage, Upload
+
+BATCH = 1 << 20
+FIELD_LIMIT = 4096
+
+
+@dataclass
+class Form:
+    files: list[Upload] = field(default_factory=list)
+    fields: dict[str, str] = field(default_factory=dict)
+
+    def abort(self) -> None:
+        for u in self.files:
+            u.abort()
+
+
+class _Parts:
+    """The push parser's callbacks: headers of each part, then its data."""
+
+    def __init__(
+        self, form: Form, storage: Storage, project_id: str, file_field: str, limit: int
+    ) -> None:
+        self.form, self.storage, self.project_id = form, storage, project_id
+        self.file_field, self.limit = file_field, limit
+        self.headers: dict[bytes, bytes] = {}
+        self.hfield = b""
+        self.hvalue = b""
+        self.upload: Upload | None = None
+        self.field: str | None = None
+        self.value = b""
+
+    def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self.hfield += data[start:end]
+
+    def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self.hvalue += data[start:end]
+
+    def on_header_end(self) -> None:
+        self.headers[self.hfield.lower()] = self.hvalue
+        self.hfield, self.hvalue = b"", b""
+
+    def on_headers_finished(self) -> None:
+        _, opts = parse_options_header(self.headers.get(b"content-disposition", b""))
+        name = opts.get(b"name", b"").decode("utf-8", "replace")
+        filename = opts.get(b"filename")
+        self.upload, self.field, self.value, self.headers = None, None, b"", {}
+        if filename is not None and name == self.file_field:
+            fname = filename.decode("utf-8", "replace")
+            # Some clients send a path ("C:\\scans\\a.tif"); the image's name is its last part.
+            fname = fname.replace("\\", "/").rsplit("/", 1)[-1]
+            self.upload = self.storage.begin_upload(self.project_id, name=fname, limit=self.limit)
+            self.form.files.append(self.upload)
+        elif filename is None:
+            self.field = name
+
+    def on_part_data(self, data: bytes, start: int, end: int) -> None:
+        if self.upload is not None:
+            self.upload.write(data[start:end])
+        elif self.field is not None:
+            self.value += data[start:end]
+            if len(self.value) > FIELD_LIMIT:
+                raise InvalidInput(
+                    f"{self.field}: form field longer than {FIELD_LIMIT} bytes",
+                    loc=["body", self.field],
+                )
+
+    def on_part_end(self) -> None:
+        if self.field is not None:
+            self.form.fields[self.field] = self.value.decode("utf-8", "replace").strip()
+        self.upload, self.field, self.value = None, None, b""
+
+
+async def stream_form(
+    request: Request, storage: Storage, project_id: str, *, file_field: str, limit: int
+) -> Form:
+    """Parse the request's multipart body; the uploads are finished (flushed, hashed)."""
+    ctype, params = parse_options_header(request.headers.get("content-type", ""))
+    if ctype != b"multipart/form-data" or b"boundary" not in params:
+        raise UnsupportedMediaType(
+            "Content-Type: send multipart/form-data with parts named "
+            f"{file_field!r} and a field camera_id"
+        )
+    form = Form()
+    p = _Parts(form, storage, project_id, file_field, limit)
+    parser = MultipartParser(
+        params[b"boundary"],
+        {
+            "on_header_field": p.on_header_field,
+            "on_header_value": p.on_header_value,
+            "on_header_end": p.on_header_end,
+            "on_headers_finished": p.on_headers_finished,
+            "on_part_data": p.on_part_data,
+            "on_part_end": p.on_part_end,
+        },
+    )
+    try:
+        batch: list[bytes] = []
+        size = 0
+        async for chunk in request.stream():
+            batch.append(chunk)
+            size += len(chunk)
+            if size >= BATCH:
+                await run_in_threadpool(parser.write, b"".join(batch))
+                batch, size = [], 0
+        if batch:
+            await run_in_threadpool(parser.write, b"".join(batch))
+        parser.finalize()
+        for u in form.files:
+            await run_in_threadpool(u.finish)
+    except PayloadTooLarge:
+        form.abort()
+        raise
+    except (InvalidInput, UnsupportedMediaType):
+        form.abort()
+        raise
+    except Exception as exc:
+        form.abort()
+        raise InvalidInput(f"the multipart body cannot be read: {exc}", loc=["body"]) from exc
+    return form

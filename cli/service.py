@@ -1,0 +1,216 @@
+"""``aerotri serve``, ``aerotri worker`` and ``aerotri keys``: the service on one data folder.
+
+``serve`` runs the API (uvicorn) and N worker processes (``aerotri worker``) and restarts a
+worker that dies, so a job whose worker was killed is claimed again once its lease runs out.
+``--data-dir`` wins over ``AEROTRI_DATA_DIR``; every other setting is an ``AEROTRI_*``
+variable (service.config.Settings).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from service.config import Settings
+
+DataDir = Annotated[
+    Path | None,
+    typer.Option("--data-dir", help="Data folder (default: AEROTRI_DATA_DIR or ./aerotri-data)."),
+]
+
+keys_app = typer.Typer(help="API keys: create, list, revoke.", no_args_is_help=True)
+
+
+def settings_for(data_dir: Path | None) -> Settings:
+    try:
+        return Settings(data_dir=data_dir) if data_dir is not None else Settings()
+    except Exception as exc:
+        typer.echo(f"aerotri: bad settings: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+def _database(settings: Settings) -> Any:
+    from service.db import open_database
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    return open_database(settings.url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+
+
+# ----------------------------------------------------------------------------- keys
+
+
+@keys_app.command("create")
+def keys_create(
+    name: Annotated[str, typer.Argument(help="Who or what uses the key.")], data_dir: DataDir = None
+) -> None:
+    """Create an API key and print it (only the key; it is shown this once)."""
+    from service import repository as repo
+    from service.errors import ServiceError
+
+    db = _database(settings_for(data_dir))
+    try:
+        with db.session() as s:
+            _, key = repo.create_api_key(s, name)
+    except ServiceError as exc:
+        typer.echo(f"aerotri keys create: {exc.detail}", err=True)
+        raise typer.Exit(2) from None
+    finally:
+        db.dispose()
+    typer.echo(key)
+
+
+@keys_app.command("list")
+def keys_list(data_dir: DataDir = None) -> None:
+    """List the keys (id, name, prefix, created, last used, revoked); never the keys."""
+    from service import repository as repo
+    from service.ids import rfc3339
+
+    db = _database(settings_for(data_dir))
+    try:
+        with db.session() as s:
+            rows = repo.list_api_keys(s)
+    finally:
+        db.dispose()
+    typer.echo("id\tname\tprefix\tcreated_at\trevoked_at")
+    for r in rows:
+        typer.echo(
+            f"{r.id}\t{r.name}\t{r.prefix}\t{rfc3339(r.created_at)}\t{rfc3339(r.revoked_at) or '-'}"
+        )
+
+
+@keys_app.command("revoke")
+def keys_revoke(
+    key: Annotated[str, typer.Argument(help="The key's id, name or prefix.")],
+    data_dir: DataDir = None,
+) -> None:
+    """Revoke keys by id, name or prefix."""
+    from service import repository as repo
+
+    db = _database(settings_for(data_dir))
+    try:
+        with db.session() as s:
+            n = repo.revoke_api_key(s, key)
+    finally:
+        db.dispose()
+    if n == 0:
+        typer.echo(f"aerotri keys revoke: no active key matches {key!r}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"revoked {n} key(s)")
+
+
+# ----------------------------------------------------------------------------- worker
+
+
+def worker(data_dir: DataDir = None) -> None:
+    """Run a worker: claim queued jobs and run them until stopped (SIGTERM/SIGINT give the
+    running job back to the queue, to resume after its last finished stage)."""
+    from workers.worker import run_worker
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    settings = settings_for(data_dir)
+    stop = threading.Event()
+
+    def on_signal(_sig: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    supervisor = os.environ.get("AEROTRI_SUPERVISOR_PID")
+    if supervisor:
+        # Started by `aerotri serve`: stop (giving the job back) when serve is gone, however
+        # it ended (uvicorn re-raises SIGTERM after its shutdown; SIGKILL runs nothing).
+        def watch(parent: int = int(supervisor)) -> None:
+            while not stop.wait(1.0):
+                if os.getppid() != parent:
+                    stop.set()
+
+        threading.Thread(target=watch, daemon=True, name="supervisor-watch").start()
+    run_worker(settings, stop=stop)
+
+
+# ----------------------------------------------------------------------------- serve
+
+
+class _Workers(threading.Thread):
+    """Keeps N worker processes running (restarts one that exits while serving)."""
+
+    def __init__(self, n: int, settings: Settings) -> None:
+        super().__init__(daemon=True, name="worker-supervisor")
+        self.n, self.settings = n, settings
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.stopping = threading.Event()
+
+    def spawn(self) -> subprocess.Popen[bytes]:
+        env = {
+            **os.environ,
+            "AEROTRI_DATA_DIR": str(self.settings.data_dir),
+            "AEROTRI_SUPERVISOR_PID": str(os.getpid()),
+        }
+        return subprocess.Popen([sys.executable, "-m", "cli.main", "worker"], env=env)
+
+    def run(self) -> None:
+        self.procs = [self.spawn() for _ in range(self.n)]
+        while not self.stopping.wait(1.0):
+            for i, p in enumerate(self.procs):
+                if p.poll() is not None and not self.stopping.is_set():
+                    logging.getLogger("aerotri.serve").warning(
+                        "worker %d (pid %d) exited with %s: starting another",
+                        i,
+                        p.pid,
+                        p.returncode,
+                    )
+                    self.procs[i] = self.spawn()
+
+    def stop(self) -> None:
+        self.stopping.set()
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 20
+        for p in self.procs:
+            try:
+                p.wait(max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def serve(
+    host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port.")] = 8000,
+    data_dir: DataDir = None,
+    workers: Annotated[int, typer.Option("--workers", help="Worker processes.", min=0)] = 1,
+) -> None:
+    """Run the REST API and N workers on one data folder. Creates a first API key when none
+    exists and prints it once."""
+    import uvicorn
+
+    from api import create_app
+    from service import repository as repo
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    settings = settings_for(data_dir)
+    db = _database(settings)  # migrates before any worker starts
+    with db.session() as s:
+        if repo.active_key_count(s) == 0:
+            _, key = repo.create_api_key(s, "first key (aerotri serve)")
+            typer.echo(f"API key (shown once): {key}")
+    db.dispose()
+    supervisor = _Workers(workers, settings)
+    if workers:
+        supervisor.start()
+    typer.echo(
+        f"aerotri serving {settings.data_dir} on http://{host}:{port} with {workers} worker(s)"
+    )
+    try:
+        uvicorn.run(create_app(settings), host=host, port=port, log_level="warning")
+    finally:
+        supervisor.stop()

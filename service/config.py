@@ -1,0 +1,62 @@
+"""The service's configuration: one pydantic-settings class, built by the caller and passed down.
+
+Nothing reads the environment at import time (DESIGN.md "Layout"): ``Settings()`` reads the
+``AEROTRI_*`` variables when it is constructed, and the command line passes its own values
+(``--data-dir`` wins over ``AEROTRI_DATA_DIR``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Every knob of the service, validated on load; ``AEROTRI_<NAME>`` sets each."""
+
+    model_config = SettingsConfigDict(env_prefix="AEROTRI_", extra="forbid", frozen=True)
+
+    data_dir: Path = Field(
+        default=Path("aerotri-data"),
+        description="Folder of the database (aerotri.db) and of every project's files.",
+    )
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL; default sqlite:///<data_dir>/aerotri.db. "
+        "postgresql+psycopg://... works too.",
+    )
+    max_upload_bytes: int = Field(
+        default=8 * 1024**3, gt=0, description="Largest accepted image upload (bytes); 413 above."
+    )
+    lease_seconds: float = Field(
+        default=60.0, gt=0, description="A running job's lease; renewed by the heartbeat."
+    )
+    heartbeat_seconds: float = Field(
+        default=5.0, gt=0, description="How often a worker renews its lease and reads cancel."
+    )
+    max_attempts: int = Field(
+        default=3, ge=1, description="Claims of one job before a lost lease fails it."
+    )
+    poll_seconds: float = Field(default=1.0, gt=0, description="Idle worker's queue poll.")
+    events_poll_seconds: float = Field(
+        default=0.5, gt=0, description="How often the events stream looks at the job row."
+    )
+    sqlite_busy_timeout_ms: int = Field(default=30000, ge=0)
+
+    @field_validator("data_dir")
+    @classmethod
+    def _absolute(cls, v: Path) -> Path:
+        return v.expanduser().resolve()
+
+    @model_validator(mode="after")
+    def _heartbeat_inside_lease(self) -> Settings:
+        if self.heartbeat_seconds >= self.lease_seconds:
+            raise ValueError("heartbeat_seconds must be shorter than lease_seconds")
+        return self
+
+    @property
+    def url(self) -> str:
+        """The database URL in use."""
+        return self.database_url or f"sqlite:///{self.data_dir / 'aerotri.db'}"

@@ -1,0 +1,239 @@
+"""Tie points of an adjusted block as CSV, LAS 1.4 and PLY (API.md ``results/tie-points``).
+
+All three take the adjusted tie point coordinates ``xyz`` (``(n, 3)``, columns X, Y, Z in the
+project CRS, metres for a projected CRS) and ``images``, the number of images that observe each
+point (``(n,)``, integers >= 0). They return the file's content and do no IO.
+
+- CSV: ``id,X,Y,Z,images``, coordinates written with Python's ``repr`` (the shortest text that
+  reads back to the same double, so nothing is lost).
+- LAS: version 1.4, point data format 6 (ASPRS LAS 1.4 R15, section 2.6 and table 14), scale
+  0.001 m, offsets the minimum of each axis rounded down to a whole unit, and ``images`` in an
+  extra bytes dimension named ``"images"`` (``uint16``, LAS 1.4 R15 section 2.16; the standard
+  ``point_source_id`` means the flight line and is left 0). The CRS, when given, is an OGC WKT
+  coordinate system VLR (record id 2112), written by laspy's ``LasHeader.add_crs``.
+- PLY: ``binary_little_endian 1.0``, one ``vertex`` element with ``double x, y, z`` and
+  ``uint images`` (Turk, "The PLY polygon file format", 1994). Doubles, because float32 keeps
+  only about 0.5 m at northings of 5e6 m.
+
+Bad input raises ``ValueError`` naming the argument: a wrong shape or length, NaN or infinity
+in ``xyz``, non-integer or negative ``images``, a CRS that pyproj does not accept.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import laspy
+import numpy as np
+import pyproj
+from numpy.typing import NDArray
+from pyproj.exceptions import CRSError
+
+__all__ = ["LAS_SCALE_M", "tie_points_csv", "tie_points_las", "tie_points_ply"]
+
+#: LAS coordinate resolution in metres (for a projected or vertical CRS in metres).
+LAS_SCALE_M = 0.001
+#: LAS horizontal resolution for a geographic CRS, in degrees (about 1.1 mm on the ground).
+_LAS_SCALE_DEG = 1e-8
+_INT32_MAX = 2**31 - 1
+
+
+def _check_xyz(xyz: object) -> NDArray[np.float64]:
+    arr = np.asarray(xyz)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"xyz: expected an array of shape (n, 3), got shape {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"xyz: expected numbers, got dtype {arr.dtype}")
+    out = arr.astype(np.float64)
+    bad = ~np.isfinite(out).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"xyz: {int(bad.sum())} point(s) with NaN or infinite coordinates, "
+            f"the first at row {first}"
+        )
+    return out
+
+
+def _check_images(images: object, n: int, *, maximum: int) -> NDArray[np.int64]:
+    arr = np.asarray(images)
+    if arr.ndim != 1 or arr.shape[0] != n:
+        raise ValueError(f"images: expected an array of shape ({n},), got shape {arr.shape}")
+    if n and not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"images: expected integers, got dtype {arr.dtype}")
+    out = arr.astype(np.int64)
+    if n and (out.min() < 0 or out.max() > maximum):
+        row = int(np.flatnonzero((out < 0) | (out > maximum))[0])
+        raise ValueError(f"images: row {row} is {int(out[row])}, expected 0 to {maximum}")
+    return out
+
+
+def tie_points_csv(*, ids: np.ndarray, xyz: np.ndarray, images: np.ndarray) -> str:
+    """Tie points as CSV text: header ``id,X,Y,Z,images``, one row per point.
+
+    Parameters
+    ----------
+    ids : numpy.ndarray
+        ``(n,)`` point identifiers (integers or strings), written as ``str(id)``.
+    xyz : numpy.ndarray
+        ``(n, 3)`` coordinates X, Y, Z in the project CRS; finite.
+    images : numpy.ndarray
+        ``(n,)`` integers >= 0: the number of images that observe each point.
+
+    Returns
+    -------
+    str
+        The CSV text, ``\\n`` line endings, coordinates as ``repr`` of the double (reads back
+        bit for bit).
+
+    Raises
+    ------
+    ValueError
+        Naming ``ids``, ``xyz`` or ``images`` for a wrong shape, NaN or a bad count.
+    """
+    pts = _check_xyz(xyz)
+    n = pts.shape[0]
+    id_arr = np.asarray(ids)
+    if id_arr.ndim != 1 or id_arr.shape[0] != n:
+        raise ValueError(f"ids: expected an array of shape ({n},), got shape {id_arr.shape}")
+    counts = _check_images(images, n, maximum=np.iinfo(np.int64).max)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["id", "X", "Y", "Z", "images"])
+    for i, (x, y, z), c in zip(id_arr.tolist(), pts.tolist(), counts.tolist(), strict=True):
+        w.writerow([str(i), repr(x), repr(y), repr(z), str(c)])
+    return buf.getvalue()
+
+
+def _parse_crs(crs: str) -> pyproj.CRS:
+    if not isinstance(crs, str) or not crs.strip():
+        raise ValueError(f"crs: expected a CRS definition string, got {crs!r}")
+    try:
+        return pyproj.CRS(crs)
+    except CRSError as exc:
+        raise ValueError(f"crs: pyproj does not accept {crs!r}: {exc}") from None
+
+
+def _is_geographic(crs: pyproj.CRS) -> bool:
+    horizontal = crs.sub_crs_list[0] if crs.is_compound and crs.sub_crs_list else crs
+    return bool(horizontal.is_geographic)
+
+
+def tie_points_las(*, xyz: np.ndarray, images: np.ndarray, crs: str | None) -> bytes:
+    """Tie points as a LAS 1.4 file, point data format 6.
+
+    Coordinates are stored as ``round((value - offset) / scale)`` in signed 32-bit integers
+    (ASPRS LAS 1.4 R15, section 2.4): scale 0.001 m on every axis (0.5 mm worst-case rounding),
+    for a geographic CRS 1e-8 degree horizontally; offsets the minimum of each axis rounded down
+    to a whole unit (0 for an empty file). ``images`` goes into the extra bytes dimension
+    ``"images"`` (``uint16``). The file's creation date is the day it is written (laspy's
+    default).
+
+    Parameters
+    ----------
+    xyz : numpy.ndarray
+        ``(n, 3)`` coordinates X, Y, Z in ``crs``; finite. ``n`` may be 0 (an empty, valid file).
+    images : numpy.ndarray
+        ``(n,)`` integers from 0 to 65535: the number of images that observe each point.
+    crs : str or None
+        Any definition pyproj accepts (``"EPSG:25833"``, ``"EPSG:5514+8357"``, WKT, PROJ
+        string), written as an OGC WKT coordinate system VLR and the global encoding WKT bit;
+        None writes no CRS.
+
+    Returns
+    -------
+    bytes
+        The LAS file.
+
+    Raises
+    ------
+    ValueError
+        Naming ``xyz``, ``images`` or ``crs``: wrong shape, NaN, a count out of range, a CRS
+        pyproj refuses, or a coordinate span too large for 32-bit integers at this scale.
+    """
+    pts = _check_xyz(xyz)
+    counts = _check_images(images, pts.shape[0], maximum=np.iinfo(np.uint16).max)
+    pcrs = None if crs is None else _parse_crs(crs)
+    scales = np.full(3, LAS_SCALE_M)
+    if pcrs is not None and _is_geographic(pcrs):
+        scales[:2] = _LAS_SCALE_DEG
+    if pts.shape[0]:
+        offsets = np.floor(pts.min(axis=0))
+        span = (pts.max(axis=0) - offsets) / scales
+        for axis, name in enumerate("XYZ"):
+            if span[axis] > _INT32_MAX:
+                raise ValueError(
+                    f"xyz: the {name} coordinates span {span[axis] * scales[axis]:.3f} units, "
+                    f"more than LAS stores at scale {scales[axis]:g}"
+                )
+    else:
+        offsets = np.zeros(3)
+
+    header = laspy.LasHeader(version="1.4", point_format=6)
+    header.generating_software = "aerotri"
+    header.scales = scales
+    header.offsets = offsets
+    header.add_extra_dim(
+        laspy.ExtraBytesParams(
+            name="images", type=np.uint16, description="images observing the point"
+        )
+    )
+    if pcrs is not None:
+        header.add_crs(pcrs)
+    las = laspy.LasData(header)
+    las.x = pts[:, 0]
+    las.y = pts[:, 1]
+    las.z = pts[:, 2]
+    las.images = counts.astype(np.uint16)
+    buf = io.BytesIO()
+    las.write(buf)
+    return buf.getvalue()
+
+
+# The PLY vertex record: three little-endian doubles and a little-endian uint32, packed.
+_PLY_VERTEX = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("images", "<u4")])
+
+
+def tie_points_ply(*, xyz: np.ndarray, images: np.ndarray) -> bytes:
+    """Tie points as a binary little-endian PLY 1.0 point cloud.
+
+    The header declares ``element vertex n`` with ``property double x``, ``y``, ``z`` and
+    ``property uint images``; the body is ``n`` packed 28-byte records (Turk 1994: binary
+    values in the order of the properties, no padding).
+
+    Parameters
+    ----------
+    xyz : numpy.ndarray
+        ``(n, 3)`` coordinates X, Y, Z; finite. ``n`` may be 0.
+    images : numpy.ndarray
+        ``(n,)`` integers from 0 to 2**32 - 1: the number of images that observe each point.
+
+    Returns
+    -------
+    bytes
+        The PLY file; the doubles are the input bit for bit.
+
+    Raises
+    ------
+    ValueError
+        Naming ``xyz`` or ``images`` for a wrong shape, NaN or a count out of range.
+    """
+    pts = _check_xyz(xyz)
+    n = pts.shape[0]
+    counts = _check_images(images, n, maximum=int(np.iinfo(np.uint32).max))
+    header = (
+        "ply\n"
+        "format binary_little_endian 1.0\n"
+        "comment aerotri tie points\n"
+        f"element vertex {n}\n"
+        "property double x\n"
+        "property double y\n"
+        "property double z\n"
+        "property uint images\n"
+        "end_header\n"
+    )
+    body = np.empty(n, dtype=_PLY_VERTEX)
+    body["x"], body["y"], body["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    body["images"] = counts
+    return header.encode("ascii") + body.tobytes()

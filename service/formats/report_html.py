@@ -1,0 +1,825 @@
+"""The human report of one adjusted block: a single self-contained HTML5 page (API.md
+``results/report?format=html``).
+
+Everything is inline: the CSS in a ``<style>`` element, the plots as ``data:image/png;base64,``
+PNGs drawn with matplotlib's Agg canvas on a :class:`matplotlib.figure.Figure` (no pyplot, no
+global state). The page is rendered by Jinja2 with autoescaping on, so names from users (the
+project, images, points) cannot inject markup. The output depends on the inputs only (no clock,
+no random state), so the same block gives the same page.
+
+Sections: header (project, CRS, angle unit), warnings (first, prominent), adjustment summary,
+RMSE at control and check points, plan view, point residuals, exterior orientation with its
+standard deviations, interior orientation RMS, self-calibration, tie point multiplicity,
+rejected observations, stage timings. A missing value is written ``none``.
+
+Flags in the point table: a residual component is flagged when ``|d| > 3 RMSE`` of its role
+(control points that were excluded from the adjustment are compared with the control RMSE).
+Since ``sum(d_i^2) = n RMSE^2``, one point can reach at most ``sqrt(n) RMSE``: with fewer than
+10 points of a role nothing can be flagged, and the page says so.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any, TypeGuard
+
+import jinja2
+import numpy as np
+import pyproj
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from pyproj.exceptions import CRSError
+
+__all__ = ["render_report_html"]
+
+NONE = "none"
+_FLAG_FACTOR = 3.0
+_MAX_REJECTED_ROWS = 500
+_MAX_LABELLED_IMAGES = 80
+_ANGLE_DECIMALS = {"deg": 6, "gon": 6, "rad": 8}
+
+
+# ----------------------------------------------------------------------------------------------
+# Number formatting
+
+
+def _fmt(value: Any, decimals: int) -> str:
+    """``value`` with a fixed number of decimals; ``none`` for None, ``NaN``/``inf`` as such."""
+    if value is None:
+        return NONE
+    v = float(value)
+    if math.isnan(v):
+        return "NaN"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    text = f"{v:.{decimals}f}"
+    return "0." + "0" * decimals if text == "-0." + "0" * decimals else text
+
+
+def _int(value: Any) -> str:
+    return NONE if value is None else str(int(value))
+
+
+def _finite(value: object) -> TypeGuard[float]:
+    """True for a number that is not None, NaN or infinite."""
+    return isinstance(value, int | float | np.floating | np.integer) and math.isfinite(value)
+
+
+# ----------------------------------------------------------------------------------------------
+# CRS
+
+
+def _crs_label(value: Any) -> str:
+    """The user's CRS string plus pyproj's name of it, when pyproj knows it."""
+    if value is None:
+        return NONE
+    text = str(value)
+    if text.lower() == "ellipsoidal":
+        return "ellipsoidal heights"
+    try:
+        name = pyproj.CRS(text).name
+    except CRSError:
+        return text
+    return text if not name or name == text else f"{text} ({name})"
+
+
+def _is_geographic(value: Any) -> bool:
+    if value is None:
+        return False
+    try:
+        crs = pyproj.CRS(str(value))
+    except CRSError:
+        return False
+    if crs.is_compound and crs.sub_crs_list:
+        crs = crs.sub_crs_list[0]
+    return bool(crs.is_geographic)
+
+
+# ----------------------------------------------------------------------------------------------
+# Plots
+
+
+def _png(fig: Figure) -> str:
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _nice_at_most(x: float) -> float:
+    """The largest of 1, 2, 5 times a power of ten that is <= ``x`` (``x > 0``)."""
+    e = math.floor(math.log10(x))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10.0**e <= x * (1 + 1e-12):
+            return m * 10.0**e
+    return 10.0 ** (e - 1) * 5.0
+
+
+def _point_kind(p: Mapping[str, Any]) -> str:
+    if p.get("role") == "control":
+        return "control" if p.get("used_as_control") else "excluded"
+    return "check"
+
+
+def _plan_view(
+    exterior: Sequence[Mapping[str, Any]],
+    points: Sequence[Mapping[str, Any]],
+    *,
+    unit: str,
+) -> tuple[str, str] | None:
+    """Image centres, control and check points, horizontal residual vectors, dZ as colour.
+
+    Returns the PNG data URI and the caption (which states the vector scale), or None when
+    there is nothing to draw.
+    """
+    cx = np.array([float(e["X"]) for e in exterior], dtype=float)
+    cy = np.array([float(e["Y"]) for e in exterior], dtype=float)
+    px = np.array([float(p["given"]["X"]) for p in points], dtype=float)
+    py = np.array([float(p["given"]["Y"]) for p in points], dtype=float)
+    ok = np.isfinite(cx) & np.isfinite(cy)
+    cx, cy = cx[ok], cy[ok]
+    names = [str(e["image"]) for e, k in zip(exterior, ok, strict=True) if k]
+    if not len(cx) and not len(px):
+        return None
+    res = [p.get("residual") for p in points]
+    has = np.array(
+        [r is not None and all(_finite(r.get(c)) for c in ("dX", "dY", "dZ")) for r in res],
+        dtype=bool,
+    )
+    d = np.zeros((len(points), 3))
+    for i, r in enumerate(res):
+        if has[i] and r is not None:
+            d[i] = [float(r["dX"]), float(r["dY"]), float(r["dZ"])]
+
+    fig = Figure(figsize=(8.0, 7.0))
+    ax = fig.add_subplot()
+    handles: list[Any] = []
+    if len(cx):
+        handles.append(ax.scatter(cx, cy, marker="s", s=22, c="0.45", label="image centre"))
+        if len(cx) <= _MAX_LABELLED_IMAGES:
+            for x, y, n in zip(cx, cy, names, strict=True):
+                ax.annotate(
+                    n,
+                    (x, y),
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                    fontsize=6,
+                    color="0.3",
+                )
+    caption = "No point has a residual."
+    if len(px):
+        kinds = np.array([_point_kind(p) for p in points])
+        # Scales from the points of the adjustment's accuracy (used control and check points);
+        # excluded control points may be far off and are clipped in colour (extended bar).
+        regular = has & (kinds != "excluded")
+        basis = regular if regular.any() else has
+        dz_max = float(np.abs(d[basis, 2]).max()) if basis.any() else 0.0
+        dz_all = float(np.abs(d[has, 2]).max()) if has.any() else 0.0
+        dz_max = dz_max if dz_max > 0 else max(dz_all, 1e-3)
+        norm = Normalize(vmin=-dz_max, vmax=dz_max)
+        style = {
+            "control": ("^", "control point", "k"),
+            "excluded": ("^", "control point, excluded", "red"),
+            "check": ("o", "check point", "k"),
+        }
+        mappable = None
+        for kind, (marker, label, edge) in style.items():
+            sel = (kinds == kind) & has
+            if sel.any():
+                mappable = ax.scatter(
+                    px[sel],
+                    py[sel],
+                    c=d[sel, 2],
+                    cmap="coolwarm",
+                    norm=norm,
+                    marker=marker,
+                    s=70,
+                    edgecolors=edge,
+                    linewidths=1.2,
+                    label=label,
+                    zorder=3,
+                )
+                handles.append(mappable)
+            sel = (kinds == kind) & ~has
+            if sel.any():
+                handles.append(
+                    ax.scatter(
+                        px[sel],
+                        py[sel],
+                        marker=marker,
+                        s=70,
+                        facecolors="none",
+                        edgecolors="0.5",
+                        linewidths=1.2,
+                        label=f"{label}, no residual",
+                        zorder=3,
+                    )
+                )
+        if has.any():
+            horiz = np.hypot(d[:, 0], d[:, 1])
+            allx = np.concatenate([cx, px])
+            ally = np.concatenate([cy, py])
+            extent = max(float(np.ptp(allx)), float(np.ptp(ally)))
+            big_all = float(horiz[has].max())
+            big_regular = float(horiz[basis].max())
+            if big_all > 0 and extent > 0:
+                # The longest regular vector spans at most 12 % of the plot, an excluded one
+                # at most 40 %.
+                factor = _nice_at_most(
+                    min(
+                        0.12 * extent / (big_regular if big_regular > 0 else big_all),
+                        0.40 * extent / big_all,
+                    )
+                )
+                ref = _nice_at_most(big_regular if big_regular > 0 else big_all)
+                q = ax.quiver(
+                    px[has],
+                    py[has],
+                    d[has, 0] * factor,
+                    d[has, 1] * factor,
+                    angles="xy",
+                    scale_units="xy",
+                    scale=1.0,
+                    width=0.004,
+                    color="k",
+                    zorder=4,
+                )
+                key = ax.quiverkey(
+                    q,
+                    0.45,
+                    1.03,
+                    ref * factor,
+                    f"{ref:g} {unit} (residual vectors drawn ×{factor:g})",
+                    labelpos="E",
+                    coordinates="axes",
+                    fontproperties={"size": 8},
+                )
+                key.set_clip_on(False)
+                label = f"horizontal residual, drawn ×{factor:g}"
+                handles.append(
+                    Line2D(
+                        [],
+                        [],
+                        color="k",
+                        marker=r"$\rightarrow$",
+                        markersize=12,
+                        linestyle="None",
+                        label=label,
+                    )
+                )
+                caption = (
+                    f"Horizontal residual vectors (adjusted − given) are drawn {factor:g} times "
+                    f"their true length; the key arrow above the plot is {ref:g} {unit}. "
+                    f"Colour: dZ."
+                )
+            else:
+                caption = "Colour: dZ. No residual vectors drawn (all zero, or a single location)."
+            if mappable is not None:
+                extend = "both" if dz_all > dz_max else "neither"
+                fig.colorbar(mappable, ax=ax, label="dZ [m]", shrink=0.8, extend=extend)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.ticklabel_format(useOffset=False, style="plain")
+    ax.tick_params(labelsize=7)
+    for lab in ax.get_xticklabels():
+        lab.set_rotation(30)
+    ax.set_title("Plan view", loc="left", fontsize=10, pad=12)
+    ax.set_xlabel(f"X (east) [{unit}]")
+    ax.set_ylabel(f"Y (north) [{unit}]")
+    ax.grid(True, color="0.9")
+    ax.legend(
+        handles=handles,
+        fontsize=7,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.1),
+        ncol=3,
+        frameon=False,
+    )
+    return _png(fig), caption
+
+
+def _multiplicity_plot(hist: Mapping[int, int]) -> str | None:
+    if not hist:
+        return None
+    k = sorted(hist)
+    fig = Figure(figsize=(6.5, 3.6))
+    ax = fig.add_subplot()
+    bars = ax.bar(k, [hist[i] for i in k], color="#4a78a8", width=0.8)
+    if len(k) <= 30:
+        ax.bar_label(bars, fontsize=7)
+    ax.set_xlabel("images observing the tie point")
+    ax.set_ylabel("tie points")
+    ax.set_xticks(k if len(k) <= 30 else k[:: max(1, len(k) // 15)])
+    ax.grid(True, axis="y", color="0.9")
+    ax.set_axisbelow(True)
+    return _png(fig)
+
+
+def _sigma_plot(exterior: Sequence[Mapping[str, Any]]) -> str | None:
+    if not exterior:
+        return None
+    n = len(exterior)
+    s = np.array(
+        [
+            [
+                float(e["sigma"][c]) * 1000.0 if _finite(e.get("sigma", {}).get(c)) else 0.0
+                for c in ("X", "Y", "Z")
+            ]
+            for e in exterior
+        ],
+        dtype=float,
+    )
+    fig = Figure(figsize=(max(6.5, min(16.0, 0.3 * n + 2)), 3.8))
+    ax = fig.add_subplot()
+    x = np.arange(n)
+    w = 0.27
+    for i, (c, colour) in enumerate(zip("XYZ", ("#4a78a8", "#e08a3c", "#5a9e5a"), strict=True)):
+        ax.bar(x + (i - 1) * w, s[:, i], width=w, color=colour, label=f"σ{c}")
+    if n <= 60:
+        ax.set_xticks(x, [str(e["image"]) for e in exterior], rotation=90, fontsize=6)
+    else:
+        ax.set_xlabel(f"image (index, {n} images)")
+    ax.set_ylabel("standard deviation [mm]")
+    ax.grid(True, axis="y", color="0.9")
+    ax.set_axisbelow(True)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables
+
+
+def _rmse_rows(summary: Mapping[str, Any], unit: str, dec: int) -> list[dict[str, str]]:
+    rows = []
+    for role in ("control", "check"):
+        s = summary.get(role) or {}
+        rx, ry, rz = s.get("rmse_X"), s.get("rmse_Y"), s.get("rmse_Z")
+        rxy = math.hypot(rx, ry) if _finite(rx) and _finite(ry) else None
+        r3 = math.sqrt(rxy**2 + rz**2) if rxy is not None and _finite(rz) and unit == "m" else None
+        rows.append(
+            {
+                "role": role,
+                "count": _int(s.get("count", 0)),
+                "X": _fmt(rx, dec),
+                "Y": _fmt(ry, dec),
+                "Z": _fmt(rz, 4),
+                "XY": _fmt(rxy, dec),
+                "XYZ": _fmt(r3, 4),
+            }
+        )
+    return rows
+
+
+def _point_rows(
+    points: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], *, cdec: int, rdec: int
+) -> list[dict[str, Any]]:
+    rows = []
+    for p in points:
+        kind = _point_kind(p)
+        role = "control" if kind in ("control", "excluded") else "check"
+        rm = summary.get(role) or {}
+        g = p.get("given") or {}
+        a = p.get("adjusted")
+        r = p.get("residual")
+        cells = []
+        flagged = []
+        for c, dec in (("X", rdec), ("Y", rdec), ("Z", 4)):
+            v = None if r is None else r.get(f"d{c}")
+            limit = rm.get(f"rmse_{c}")
+            flag = (
+                _finite(v)
+                and _finite(limit)
+                and float(limit) > 0
+                and abs(float(v)) > _FLAG_FACTOR * float(limit)
+            )
+            if flag:
+                flagged.append(c)
+            cells.append({"text": _fmt(v, dec), "flag": flag})
+        if kind == "excluded":
+            status = "excluded"
+        elif r is None:
+            status = f"{kind}, not intersected"
+        else:
+            status = kind
+        rows.append(
+            {
+                "name": str(p.get("name")),
+                "status": status,
+                "excluded": kind == "excluded",
+                "images": _int(p.get("images")),
+                "given": [_fmt(g.get(c), cdec if c != "Z" else 3) for c in ("X", "Y", "Z")],
+                "adjusted": [
+                    _fmt(None if a is None else a.get(c), cdec if c != "Z" else 3)
+                    for c in ("X", "Y", "Z")
+                ],
+                "residual": cells,
+                "flags": ", ".join(f"d{c}" for c in flagged),
+            }
+        )
+    return rows
+
+
+def _exterior_rows(
+    exterior: Sequence[Mapping[str, Any]], *, cdec: int, adec: int
+) -> list[dict[str, Any]]:
+    rows = []
+    for e in exterior:
+        sig = e.get("sigma") or {}
+        rows.append(
+            {
+                "image": str(e.get("image")),
+                "values": [_fmt(e.get(c), cdec if c != "Z" else 3) for c in ("X", "Y", "Z")]
+                + [_fmt(e.get(c), adec) for c in ("omega", "phi", "kappa")],
+                "sigmas": [_fmt(sig.get(c), 4) for c in ("X", "Y", "Z")]
+                + [_fmt(sig.get(c), adec) for c in ("omega", "phi", "kappa")],
+            }
+        )
+    return rows
+
+
+def _residual_text(kind: str, residual: Sequence[Any] | None) -> str:
+    if not residual:
+        return NONE
+    vals = [float(v) for v in residual]
+    if kind == "image" and len(vals) == 2:
+        return f"x {vals[0] * 1000:.1f} µm, y {vals[1] * 1000:.1f} µm"
+    if kind == "control":
+        return ", ".join(f"{v:.4f}" for v in vals) + " m"
+    return ", ".join(f"{v:.6g}" for v in vals)
+
+
+def _rejected_rows(rejected: Sequence[Mapping[str, Any]]) -> list[dict[str, str]]:
+    order = sorted(
+        rejected,
+        key=lambda r: (
+            -float(r["normalized_residual"]) if _finite(r.get("normalized_residual")) else 0.0
+        ),
+    )
+    return [
+        {
+            "kind": str(r.get("kind")),
+            "image": NONE if r.get("image") is None else str(r.get("image")),
+            "point": NONE if r.get("point") is None else str(r.get("point")),
+            "w": _fmt(r.get("normalized_residual"), 2),
+            "residual": _residual_text(str(r.get("kind")), r.get("residual")),
+        }
+        for r in order[:_MAX_REJECTED_ROWS]
+    ]
+
+
+_CALIBRATION_COLUMNS = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
+
+
+def _calibration_rows(calibration: Any) -> list[list[str]] | None:
+    if calibration is None:
+        return None
+    rows = []
+    for i, cam in enumerate(calibration):
+        vals = list(cam) if isinstance(cam, Sequence) else [cam]
+        rows.append([str(i)] + [_fmt(v, 5) for v in vals])
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
+# Template
+
+_TEMPLATE_TEXT = """<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>Aerial triangulation report: {{ project_name }}</title>
+<style>
+body { font-family: "DejaVu Sans", Arial, sans-serif; font-size: 13px; color: #222;
+       max-width: 1200px; margin: 1.5em auto; padding: 0 1em; }
+h1 { font-size: 1.6em; margin-bottom: 0.2em; }
+h2 { font-size: 1.2em; border-bottom: 1px solid #bbb; padding-bottom: 0.15em; margin-top: 1.8em; }
+table { border-collapse: collapse; margin: 0.5em 0; }
+th, td { border: 1px solid #ccc; padding: 2px 7px; }
+th { background: #eef1f5; text-align: left; }
+td.n { text-align: right; font-family: "DejaVu Sans Mono", Consolas, monospace;
+       white-space: nowrap; }
+table.kv th { width: 16em; }
+td.flag { background: #ffd7d2; font-weight: bold; }
+tr.excluded td { color: #777; font-style: italic; }
+.warnings { border: 2px solid #c0392b; background: #fdecea; padding: 0.4em 1em; margin: 1em 0; }
+.warnings h2 { color: #c0392b; border: none; margin-top: 0.3em; }
+.ok { color: #2e7d32; }
+.note { color: #555; font-size: 0.92em; }
+figure { margin: 0.8em 0; }
+figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { color: #555; font-size: 0.92em; }
+nav a { margin-right: 0.8em; }
+</style>
+</head>
+<body>
+<header>
+<h1>Aerial triangulation report</h1>
+<table class="kv">
+<tr><th>Project</th><td>{{ project_name }}</td></tr>
+<tr><th>Horizontal CRS</th><td>{{ crs_horizontal }}</td></tr>
+<tr><th>Vertical CRS</th><td>{{ crs_vertical }}</td></tr>
+{% for key, value in crs_other %}<tr><th>CRS {{ key }}</th><td>{{ value }}</td></tr>
+{% endfor %}<tr><th>Angle unit</th><td>{{ angle_unit }}</td></tr>
+</table>
+<nav><a href="#summary">Summary</a><a href="#accuracy">Accuracy</a><a href="#points">Points</a>
+<a href="#exterior">Exterior orientation</a><a href="#interior">Interior orientation</a>
+<a href="#tiepoints">Tie points</a><a href="#rejected">Rejected</a><a href="#timings">Timings</a>
+</nav>
+</header>
+<main>
+{% if warnings %}
+<section class="warnings" id="warnings">
+<h2>Warnings ({{ warnings|length }})</h2>
+<ul>
+{% for w in warnings %}<li>{{ w }}</li>
+{% endfor %}</ul>
+</section>
+{% else %}
+<p class="ok" id="warnings">Warnings: none.</p>
+{% endif %}
+
+<section id="summary">
+<h2>Adjustment summary</h2>
+<table class="kv">
+{% for label, value in summary_rows %}<tr><th>{{ label }}</th><td class="n">{{ value }}</td></tr>
+{% endfor %}</table>
+</section>
+
+<section id="accuracy">
+<h2>Accuracy at control and check points</h2>
+<table>
+<tr><th>role</th><th>points</th><th>RMSE X [{{ unit }}]</th><th>RMSE Y [{{ unit }}]</th>
+<th>RMSE Z [m]</th><th>RMSE XY [{{ unit }}]</th><th>RMSE XYZ [m]</th></tr>
+{% for r in rmse_rows %}<tr><td>{{ r.role }}</td><td class="n">{{ r.count }}</td>
+<td class="n">{{ r.X }}</td><td class="n">{{ r.Y }}</td><td class="n">{{ r.Z }}</td>
+<td class="n">{{ r.XY }}</td><td class="n">{{ r.XYZ }}</td></tr>
+{% endfor %}</table>
+<p class="note">Residual = adjusted − given. Control RMSE over the control points used in the
+adjustment; check points never enter it (their adjusted position is intersected from the
+adjusted images), so the check RMSE measures accuracy.</p>
+{% if plan_view %}
+<figure>
+<img alt="Plan view of image centres, control and check points with residuals"
+ src="{{ plan_view }}">
+<figcaption>Plan view. {{ plan_caption }}</figcaption>
+</figure>
+{% else %}
+<p>Plan view: none (no image centres and no points).</p>
+{% endif %}
+</section>
+
+<section id="points">
+<h2>Control and check points</h2>
+{% if point_rows %}
+<table>
+<tr><th>point</th><th>role</th><th>images</th>
+<th>given X</th><th>given Y</th><th>given Z</th>
+<th>adjusted X</th><th>adjusted Y</th><th>adjusted Z</th>
+<th>dX [{{ unit }}]</th><th>dY [{{ unit }}]</th><th>dZ [m]</th><th>flag</th></tr>
+{% for p in point_rows %}<tr{% if p.excluded %} class="excluded"{% endif %}>
+<td>{{ p.name }}</td><td>{{ p.status }}</td><td class="n">{{ p.images }}</td>
+{% for v in p.given %}<td class="n">{{ v }}</td>{% endfor %}
+{% for v in p.adjusted %}<td class="n">{{ v }}</td>{% endfor %}
+{% for c in p.residual %}<td class="n{% if c.flag %} flag{% endif %}">{{ c.text }}</td>{% endfor %}
+<td>{% if p.flags %}&gt; 3 RMSE: {{ p.flags }}{% endif %}</td></tr>
+{% endfor %}</table>
+<p class="note">Flagged: |residual| &gt; 3 × the RMSE of the point's role (an excluded control
+point, one that was not used in the adjustment, is compared with the control RMSE).
+{% for note in flag_notes %}{{ note }} {% endfor %}</p>
+{% else %}
+<p>Points: none.</p>
+{% endif %}
+</section>
+
+<section id="exterior">
+<h2>Exterior orientation</h2>
+{% if exterior_rows %}
+<table>
+<tr><th>image</th><th>X [{{ unit }}]</th><th>Y [{{ unit }}]</th><th>Z [m]</th>
+<th>omega [{{ angle_unit }}]</th><th>phi [{{ angle_unit }}]</th><th>kappa [{{ angle_unit }}]</th>
+<th>σX [m]</th><th>σY [m]</th><th>σZ [m]</th>
+<th>σomega [{{ angle_unit }}]</th><th>σphi [{{ angle_unit }}]</th>
+<th>σkappa [{{ angle_unit }}]</th></tr>
+{% for e in exterior_rows %}<tr><td>{{ e.image }}</td>
+{% for v in e["values"] %}<td class="n">{{ v }}</td>{% endfor %}
+{% for v in e.sigmas %}<td class="n">{{ v }}</td>{% endfor %}</tr>
+{% endfor %}</table>
+<p class="note">Projection centres in the project CRS; omega, phi, kappa relative to the
+CRS's local axes at the camera station (grid east, grid north, up).</p>
+{% else %}
+<p>Oriented images: none.</p>
+{% endif %}
+{% if sigma_plot %}
+<figure>
+<img alt="Standard deviations of the projection centres per image" src="{{ sigma_plot }}">
+<figcaption>Standard deviations of the projection centres (σX, σY, σZ) per image, in
+millimetres.</figcaption>
+</figure>
+{% endif %}
+</section>
+
+<section id="interior">
+<h2>Interior orientation</h2>
+{% if interior_rows %}
+<table>
+<tr><th>image</th><th>fiducial RMS [px]</th><th>fiducial RMS [mm]</th></tr>
+{% for r in interior_rows %}<tr><td>{{ r[0] }}</td><td class="n">{{ r[1] }}</td>
+<td class="n">{{ r[2] }}</td></tr>
+{% endfor %}</table>
+{% else %}
+<p>Interior orientation residuals: none.</p>
+{% endif %}
+<h3>Self-calibration</h3>
+{% if calibration_rows %}
+<table>
+<tr><th>camera</th>{% for c in calibration_columns %}<th>{{ c }} [mm]</th>{% endfor %}</tr>
+{% for r in calibration_rows %}<tr>{% for v in r %}<td class="n">{{ v }}</td>{% endfor %}</tr>
+{% endfor %}</table>
+<p class="note">K1, K2, K3, P1, P2 in millimetres at the normalising radius
+(k1 = K1 / r0², k2 = K2 / r0⁴, k3 = K3 / r0⁶, p1 = P1 / r0, p2 = P2 / r0).</p>
+{% else %}
+<p>Self-calibration: none (camera parameters held fixed).</p>
+{% endif %}
+</section>
+
+<section id="tiepoints">
+<h2>Tie point multiplicity</h2>
+{% if multiplicity_rows %}
+<table>
+<tr><th>images per point</th>{% for k, v in multiplicity_rows %}<td class="n">{{ k }}</td>
+{% endfor %}</tr>
+<tr><th>tie points</th>{% for k, v in multiplicity_rows %}<td class="n">{{ v }}</td>
+{% endfor %}</tr>
+</table>
+{% else %}
+<p>Tie point multiplicity: none.</p>
+{% endif %}
+{% if multiplicity_plot %}
+<figure>
+<img alt="Histogram of the number of images per tie point" src="{{ multiplicity_plot }}">
+<figcaption>Number of images observing each tie point (observations kept by the
+adjustment).</figcaption>
+</figure>
+{% endif %}
+</section>
+
+<section id="rejected">
+<h2>Rejected observations ({{ rejected_count }})</h2>
+{% if rejected_rows %}
+<table>
+<tr><th>kind</th><th>image</th><th>point</th><th>normalised residual</th><th>residual</th></tr>
+{% for r in rejected_rows %}<tr><td>{{ r.kind }}</td><td>{{ r.image }}</td><td>{{ r.point }}</td>
+<td class="n">{{ r.w }}</td><td class="n">{{ r.residual }}</td></tr>
+{% endfor %}</table>
+{% if rejected_count > rejected_rows|length %}
+<p class="note">The {{ rejected_rows|length }} largest of {{ rejected_count }} are listed.</p>
+{% endif %}
+{% else %}
+<p>Rejected observations: none.</p>
+{% endif %}
+</section>
+
+<section id="timings">
+<h2>Stage timings</h2>
+{% if timing_rows %}
+<table>
+<tr><th>stage</th><th>seconds</th></tr>
+{% for stage, s in timing_rows %}<tr><td>{{ stage }}</td><td class="n">{{ s }}</td></tr>
+{% endfor %}<tr><th>total</th><th class="n">{{ timing_total }}</th></tr>
+</table>
+{% else %}
+<p>Timings: none.</p>
+{% endif %}
+</section>
+</main>
+</body>
+</html>
+"""
+
+_ENV = jinja2.Environment(
+    autoescape=True,
+    undefined=jinja2.StrictUndefined,
+    keep_trailing_newline=True,
+)
+_TEMPLATE = _ENV.from_string(_TEMPLATE_TEXT)
+
+
+def render_report_html(
+    *,
+    project_name: str,
+    crs: dict[str, Any],
+    angle_unit: str,
+    report: dict[str, Any],
+    exterior: list[dict[str, Any]],
+    points: list[dict[str, Any]],
+) -> str:
+    """Render the human report of one adjusted block as a self-contained HTML5 page.
+
+    Parameters
+    ----------
+    project_name : str
+        Shown in the title and the header (escaped).
+    crs : dict
+        ``{"horizontal": "EPSG:25833", "vertical": "ellipsoidal" or "EPSG:8357", ...}``; other
+        keys (e.g. notes on a ballpark vertical step) are listed too.
+    angle_unit : str
+        ``"deg"``, ``"gon"`` or ``"rad"``: the unit of omega, phi, kappa and their sigmas.
+    report : dict
+        The report of the pipeline's report stage (API.md ``results/report``): sigma0,
+        image_sigma_um, redundancy, observations, unknowns, iterations, datum,
+        rms_image_residual_um/_px, tie_points, multiplicity_histogram, rejected_observations,
+        oriented_images, images, summary, interior_orientation, calibration, timings,
+        warnings.
+    exterior : list of dict
+        One per oriented image: image, X, Y, Z, omega, phi, kappa and sigma of each.
+    points : list of dict
+        Control and check points: name, role, used_as_control, given, adjusted (or None),
+        residual ``{dX, dY, dZ}`` = adjusted − given (or None), images.
+
+    Returns
+    -------
+    str
+        The HTML page; the same inputs give the same text.
+
+    Notes
+    -----
+    RMSE values are those of ``report["summary"]``. RMSE XY = sqrt(RMSE_X² + RMSE_Y²) and
+    RMSE XYZ = sqrt(RMSE_XY² + RMSE_Z²). Plan-view residual vectors are drawn at a factor
+    of 1, 2 or 5 × 10^k chosen so that the longest spans at most 12 % of the plot; the figure
+    legend and caption state the factor.
+    """
+    geographic = _is_geographic(crs.get("horizontal"))
+    unit = "deg" if geographic else "m"
+    cdec, rdec = (9, 9) if geographic else (3, 4)
+    adec = _ANGLE_DECIMALS.get(angle_unit, 6)
+    summary: Mapping[str, Any] = report.get("summary") or {}
+
+    oriented = report.get("oriented_images", len(exterior))
+    summary_rows = [
+        ("sigma0 (a posteriori, unit weight)", _fmt(report.get("sigma0"), 3)),
+        ("a priori image sigma [µm]", _fmt(report.get("image_sigma_um"), 2)),
+        ("redundancy", _int(report.get("redundancy"))),
+        (
+            "observations / unknowns",
+            f"{_int(report.get('observations'))} / {_int(report.get('unknowns'))}",
+        ),
+        ("iterations", _int(report.get("iterations"))),
+        ("datum", NONE if report.get("datum") is None else str(report.get("datum"))),
+        ("RMS image residual [µm]", _fmt(report.get("rms_image_residual_um"), 2)),
+        ("RMS image residual [px]", _fmt(report.get("rms_image_residual_px"), 3)),
+        ("tie points", _int(report.get("tie_points"))),
+        ("oriented images", f"{_int(oriented)} / {_int(report.get('images'))}"),
+        ("rejected observations", str(len(report.get("rejected_observations") or []))),
+    ]
+
+    flag_notes = []
+    for role in ("control", "check"):
+        count = int((summary.get(role) or {}).get("count") or 0)
+        if 0 < count < 10:
+            flag_notes.append(
+                f"With {count} {role} point{'s' if count != 1 else ''} no {role} residual can "
+                f"exceed 3 RMSE (the largest possible is √{count} RMSE)."
+            )
+
+    hist_raw = report.get("multiplicity_histogram") or {}
+    hist = {int(k): int(v) for k, v in hist_raw.items()}
+    interior = report.get("interior_orientation") or {}
+    timings = report.get("timings") or {}
+    plan = _plan_view(exterior, points, unit=unit)
+    rejected = report.get("rejected_observations") or []
+
+    return _TEMPLATE.render(
+        project_name=project_name,
+        crs_horizontal=_crs_label(crs.get("horizontal")),
+        crs_vertical=_crs_label(crs.get("vertical")),
+        crs_other=[(k, str(v)) for k, v in crs.items() if k not in ("horizontal", "vertical")],
+        angle_unit=angle_unit,
+        unit=unit,
+        warnings=[str(w) for w in report.get("warnings") or []],
+        summary_rows=summary_rows,
+        rmse_rows=_rmse_rows(summary, unit, rdec),
+        plan_view=None if plan is None else plan[0],
+        plan_caption="" if plan is None else plan[1],
+        point_rows=_point_rows(points, summary, cdec=cdec, rdec=rdec),
+        flag_notes=flag_notes,
+        exterior_rows=_exterior_rows(exterior, cdec=cdec, adec=adec),
+        sigma_plot=_sigma_plot(exterior),
+        interior_rows=[
+            (str(name), _fmt(v.get("rms_px"), 3), _fmt(v.get("rms_mm"), 4))
+            for name, v in interior.items()
+        ],
+        calibration_rows=_calibration_rows(report.get("calibration")),
+        calibration_columns=_CALIBRATION_COLUMNS,
+        multiplicity_rows=[(k, hist[k]) for k in sorted(hist)],
+        multiplicity_plot=_multiplicity_plot(hist),
+        rejected_rows=_rejected_rows(rejected),
+        rejected_count=len(rejected),
+        timing_rows=[(str(k), _fmt(v, 2)) for k, v in timings.items()],
+        timing_total=_fmt(sum(float(v) for v in timings.values() if _finite(v)), 2),
+    )

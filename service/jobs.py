@@ -1,0 +1,270 @@
+"""The job lifecycle on the jobs table, which is the queue (DESIGN.md "Jobs").
+
+- :func:`claim`: the oldest queued job goes to one worker in one conditional UPDATE (``WHERE
+  id = :id AND status = 'queued'``): of two workers racing for it exactly one sees a row count
+  of 1. The claim counts an attempt and starts a lease.
+- :func:`heartbeat`: renews the lease while the worker still owns it, records stage, progress
+  and timings, and answers whether a cancel was asked for (and whether the lease is lost).
+- :func:`requeue_expired`: a running job whose lease ran out (its worker died) goes back to the
+  queue, or is failed with the reason once it has used ``max_attempts`` claims, or is canceled
+  if a cancel was asked for.
+- :func:`succeed`, :func:`fail`, :func:`mark_canceled`: the end of a run, each conditional on
+  the lease, so a worker that lost its job cannot overwrite the state of the one that took it
+  over. :func:`succeed` writes every result row and the status in one transaction.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from .db.models import Image, Job, Result, ResultExterior, ResultPoint
+from .ids import utcnow
+
+
+@dataclass(frozen=True)
+class Beat:
+    owned: bool  # False: the lease is lost (another worker took the job, or it ended)
+    cancel_requested: bool
+
+
+def claim(s: Session, worker: str, *, lease_seconds: float, max_attempts: int) -> Job | None:
+    """Claim the oldest queued job for ``worker``; None when the queue is empty."""
+    requeue_expired(s, max_attempts=max_attempts)
+    for _ in range(20):
+        job_id = s.scalar(
+            select(Job.id).where(Job.status == "queued").order_by(Job.created_at, Job.id).limit(1)
+        )
+        if job_id is None:
+            s.commit()
+            return None
+        now = utcnow()
+        res = s.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued")
+            .values(
+                status="running",
+                lease_owner=worker,
+                lease_expires_at=now + dt.timedelta(seconds=lease_seconds),
+                heartbeat_at=now,
+                attempts=Job.attempts + 1,
+                error=None,
+            )
+        )
+        s.commit()
+        if res.rowcount == 1:  # type: ignore[attr-defined]
+            job = s.get(Job, job_id)
+            assert job is not None
+            s.refresh(job)
+            if job.started_at is None:
+                job.started_at = now
+                s.commit()
+            return job
+    return None
+
+
+def _owned(job_id: str, worker: str) -> Any:
+    return (Job.id == job_id) & (Job.lease_owner == worker) & (Job.status == "running")
+
+
+def heartbeat(
+    s: Session,
+    job_id: str,
+    worker: str,
+    *,
+    lease_seconds: float,
+    stage: str | None = None,
+    progress: float | None = None,
+    timings: dict[str, float] | None = None,
+) -> Beat:
+    now = utcnow()
+    values: dict[str, Any] = {
+        "lease_expires_at": now + dt.timedelta(seconds=lease_seconds),
+        "heartbeat_at": now,
+    }
+    if stage is not None:
+        values["stage"] = stage
+    if progress is not None:
+        values["progress"] = float(min(max(progress, 0.0), 1.0))
+    if timings is not None:
+        values["timings"] = timings
+    res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
+    s.commit()
+    cancel = bool(s.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
+    return Beat(owned=res.rowcount == 1, cancel_requested=cancel)  # type: ignore[attr-defined]
+
+
+def requeue_expired(s: Session, *, max_attempts: int) -> int:
+    """Put jobs of dead workers back in the queue (or fail/cancel them); how many."""
+    now = utcnow()
+    expired = list(
+        s.scalars(select(Job).where(Job.status == "running", Job.lease_expires_at < now))
+    )
+    n = 0
+    for job in expired:
+        base = update(Job).where(
+            Job.id == job.id, Job.status == "running", Job.lease_expires_at < now
+        )
+        lost = (
+            f"its worker ({job.lease_owner}) stopped renewing the lease in stage "
+            f"{job.stage or 'ingest'}"
+        )
+        if job.cancel_requested:
+            values: dict[str, Any] = {
+                "status": "canceled",
+                "finished_at": now,
+                "lease_owner": None,
+                "error": {"code": "canceled", "message": f"canceled; {lost}", "stage": job.stage},
+            }
+        elif job.attempts >= max_attempts:
+            values = {
+                "status": "failed",
+                "finished_at": now,
+                "lease_owner": None,
+                "error": {
+                    "code": "lease_expired",
+                    "message": f"gave up after {job.attempts} attempt(s): {lost}",
+                    "stage": job.stage,
+                },
+            }
+        else:
+            values = {"status": "queued", "lease_owner": None, "lease_expires_at": None}
+        res = s.execute(base.values(**values))
+        n += res.rowcount  # type: ignore[attr-defined]
+    s.commit()
+    return n
+
+
+def fail(
+    s: Session,
+    job_id: str,
+    worker: str,
+    *,
+    code: str,
+    message: str,
+    stage: str | None,
+    timings: dict[str, float] | None = None,
+) -> bool:
+    values: dict[str, Any] = {
+        "status": "failed",
+        "finished_at": utcnow(),
+        "lease_owner": None,
+        "error": {"code": code, "message": message, "stage": stage},
+    }
+    if timings is not None:
+        values["timings"] = timings
+    res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
+    s.commit()
+    return bool(res.rowcount == 1)  # type: ignore[attr-defined]
+
+
+def mark_canceled(
+    s: Session,
+    job_id: str,
+    worker: str,
+    *,
+    stage: str | None,
+    timings: dict[str, float] | None = None,
+) -> bool:
+    values: dict[str, Any] = {
+        "status": "canceled",
+        "finished_at": utcnow(),
+        "lease_owner": None,
+        "error": {"code": "canceled", "message": f"canceled during stage {stage}", "stage": stage},
+    }
+    if timings is not None:
+        values["timings"] = timings
+    res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
+    s.commit()
+    return bool(res.rowcount == 1)  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True)
+class JobResults:
+    """What a succeeded run hands to :func:`succeed` (plain values of the pipeline's output)."""
+
+    crs: dict[str, Any]
+    angle_unit: str
+    report: dict[str, Any]
+    interior: dict[str, Any]
+    exterior: list[dict[str, Any]]
+    points: list[dict[str, Any]]
+    tie_points_file: str
+    tie_points_count: int
+
+
+def succeed(
+    s: Session, job_id: str, worker: str, results: JobResults, timings: dict[str, float]
+) -> bool:
+    """Write every result row and the succeeded status in one transaction (or nothing, when
+    the worker no longer owns the job)."""
+    job = s.scalar(select(Job).where(_owned(job_id, worker)).with_for_update())
+    if job is None:
+        s.rollback()
+        return False
+    image_ids = dict(
+        s.execute(select(Image.name, Image.id).where(Image.project_id == job.project_id))
+        .tuples()
+        .all()
+    )
+    s.add(
+        Result(
+            job_id=job_id,
+            crs=results.crs,
+            angle_unit=results.angle_unit,
+            report=results.report,
+            interior=results.interior,
+            tie_points_file=results.tie_points_file,
+            tie_points_count=results.tie_points_count,
+            created_at=utcnow(),
+        )
+    )
+    s.flush()
+    s.add_all(
+        ResultExterior(
+            job_id=job_id,
+            image=e["image"],
+            image_id=image_ids.get(e["image"]),
+            X=e["X"],
+            Y=e["Y"],
+            Z=e["Z"],
+            omega=e["omega"],
+            phi=e["phi"],
+            kappa=e["kappa"],
+            sigma=e["sigma"],
+        )
+        for e in results.exterior
+    )
+    s.add_all(
+        ResultPoint(
+            job_id=job_id,
+            name=p["name"],
+            role=p["role"],
+            used_as_control=p["used_as_control"],
+            given=p["given"],
+            adjusted=p["adjusted"],
+            residual=p["residual"],
+            images=p["images"],
+        )
+        for p in results.points
+    )
+    job.status, job.finished_at, job.lease_owner = "succeeded", utcnow(), None
+    job.progress, job.stage, job.timings, job.error = 1.0, "report", timings, None
+    s.commit()
+    return True
+
+
+def release(s: Session, job_id: str, worker: str) -> bool:
+    """Give a running job back to the queue (its worker is shutting down); it resumes after its
+    last finished stage on the next claim."""
+    res = s.execute(
+        update(Job)
+        .where(_owned(job_id, worker))
+        .values(status="queued", lease_owner=None, lease_expires_at=None)
+    )
+    s.commit()
+    return bool(res.rowcount == 1)  # type: ignore[attr-defined]

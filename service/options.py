@@ -1,0 +1,91 @@
+"""A job's options (API.md "Jobs"): the schema clients see in the OpenAPI document, with the
+defaults that work on an ordinary block. The worker turns them into the pipeline's typed
+options (``workers.worker.pipeline_options``); a test checks that the defaults agree."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Options(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class InteriorJobOptions(_Options):
+    transform: Literal["affine", "similarity", "projective"] = Field(
+        "affine", description="2D transform from scan pixels to the fiducial frame."
+    )
+    fiducial_threshold_um: float = Field(
+        10.0,
+        gt=0,
+        description="A fiducial mark off by more than this (and a quarter pixel) "
+        "is rejected and named.",
+    )
+    distortion_interpolation: Literal["linear", "cubic"] = Field(
+        "cubic", description="Interpolation of the protocol's radial distortion table."
+    )
+    distortion_use: Literal["mean", "per_diagonal"] = Field(
+        "mean", description="The table's mean row, or each semi-diagonal by azimuth."
+    )
+    scan_rotation_deg: Literal[0, 90, 180, 270] | None = Field(
+        0,
+        description="How the film lies on the scanner (None: detect; refused when the "
+        "fiducial layout is symmetric).",
+    )
+
+
+class MatchingJobOptions(_Options):
+    strategy: Literal["exhaustive", "sequential", "spatial"] = Field(
+        "exhaustive",
+        description="Image pairs: all, strip order, or nearest by approximate (GNSS) position.",
+    )
+    max_image_size: int | None = Field(
+        None, gt=0, description="Longest side for SIFT in px (None: full resolution)."
+    )
+    max_features: int = Field(8192, ge=100, le=100000, description="SIFT features per image.")
+    sequential_overlap: int = Field(
+        6, ge=1, le=100, description="Neighbours in sequential matching."
+    )
+
+
+class AdjustmentJobOptions(_Options):
+    image_sigma_um: float | None = Field(
+        None,
+        gt=0,
+        description="A priori sigma of tie point measurements in um (None: half a "
+        "pixel of each image).",
+    )
+    robust: Literal["none", "huber", "cauchy"] = Field("none", description="Robust loss.")
+    blunder_detection: bool = Field(
+        True, description="Data snooping (Baarda) with named rejections."
+    )
+    self_calibration: list[Literal["focal", "principal_point", "radial", "decentring"]] = Field(
+        default_factory=list, description="Camera parameter groups to estimate (per camera)."
+    )
+    max_iterations: int = Field(100, ge=1, le=1000)
+
+
+class JobOptions(_Options):
+    interior: InteriorJobOptions = Field(default_factory=lambda: InteriorJobOptions())
+    matching: MatchingJobOptions = Field(default_factory=lambda: MatchingJobOptions())
+    adjustment: AdjustmentJobOptions = Field(default_factory=lambda: AdjustmentJobOptions())
+    min_points_per_image: int = Field(
+        30, ge=3, description="An image registered with fewer 3D points is not oriented."
+    )
+    control_observation_tolerance_px: float = Field(
+        5.0,
+        gt=0,
+        description="A control measurement this far off the intersection of its "
+        "other measurements is dropped and named.",
+    )
+    control_tolerance_m: float = Field(
+        0.5,
+        gt=0,
+        description="Leave-one-out tolerance of a control point in the 7-parameter "
+        "fit (plus 5 robust spreads of the others).",
+    )
+    default_gnss_sigma_m: float = Field(
+        0.5, gt=0, description="Sigma of a GNSS position given without sigma_position_m."
+    )

@@ -1,0 +1,227 @@
+"""Files of the service: the only module of the core that touches the filesystem.
+
+Layout under the data folder (DESIGN.md "Data and storage")::
+
+    projects/<project_id>/images/<image_id>.<tif|jpg|png>   images as uploaded
+    projects/<project_id>/uploads/.<random>.part             uploads in flight
+    projects/<project_id>/jobs/<job_id>/                     a job's work folder and results
+
+Every path is built from ids made by the service and a suffix chosen from the file's content;
+no name from a client ever reaches the filesystem. An upload streams into a temporary file in
+the project's folder while its SHA-256 and size are taken, is decoded once to check that it is an
+image, and is renamed into place only then (:meth:`Storage.commit`), so a crash leaves either no
+file or a whole one. A stray ``.part`` file is removed by :meth:`Storage.sweep_uploads`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import secrets
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import InvalidInput, PayloadTooLarge
+
+IMAGE_NAME_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
+_BAD_NAME = re.compile(r"[\x00-\x1f\x7f/\\]")
+
+
+def check_image_name(name: str, *, loc: list[str | int] | None = None) -> str:
+    """A client's image name: a plain file name with an image suffix (it names the image in
+    results and in control measurements; it is never used as a path)."""
+    loc = loc or ["files"]
+    if not name or len(name) > 255:
+        raise InvalidInput(f"image name {name!r}: must be 1 to 255 characters", loc=loc)
+    if _BAD_NAME.search(name) or name in (".", "..") or name != name.strip():
+        raise InvalidInput(
+            f"image name {name!r}: must be a plain file name (no folders, control characters "
+            "or surrounding spaces)",
+            loc=loc,
+        )
+    if not name.lower().endswith(IMAGE_NAME_SUFFIXES):
+        raise InvalidInput(
+            f"image name {name!r}: must end in .tif, .tiff, .jpg, .jpeg or .png", loc=loc
+        )
+    return name
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    format: str  # "tiff", "jpeg", "png"
+    suffix: str
+    width: int
+    height: int
+
+
+def _format(head: bytes) -> tuple[str, str] | None:
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return "tiff", ".tif"
+    if head[:3] == b"\xff\xd8\xff":
+        return "jpeg", ".jpg"
+    if head[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png", ".png"
+    return None
+
+
+def _jpeg_size(path: Path) -> tuple[int, int] | None:
+    """Width and height from a JPEG's start-of-frame segment (ITU-T T.81, B.2.2)."""
+    with path.open("rb") as fh:
+        fh.seek(2)
+        while True:
+            b = fh.read(1)
+            while b and b != b"\xff":
+                b = fh.read(1)
+            while b == b"\xff":
+                b = fh.read(1)
+            if not b:
+                return None
+            marker = b[0]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                continue
+            seg = fh.read(2)
+            if len(seg) < 2:
+                return None
+            length = int.from_bytes(seg, "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                sof = fh.read(5)
+                if len(sof) < 5:
+                    return None
+                return int.from_bytes(sof[3:5], "big"), int.from_bytes(sof[1:3], "big")
+            fh.seek(length - 2, os.SEEK_CUR)
+
+
+def inspect_image(path: Path, *, name: str) -> ImageInfo:
+    """Decode the file once and return its format and size; :class:`InvalidInput` naming the
+    file when it is empty, truncated or not a TIFF, JPEG or PNG image."""
+    import cv2  # imported here: the API starts without loading OpenCV until an upload
+
+    size = path.stat().st_size
+    if size == 0:
+        raise InvalidInput(f"{name}: the file is empty", loc=["files", name])
+    with path.open("rb") as fh:
+        head = fh.read(16)
+        fh.seek(max(size - 16, 0))
+        tail = fh.read(16)
+    kind = _format(head)
+    if kind is None:
+        raise InvalidInput(f"{name}: not a TIFF, JPEG or PNG image", loc=["files", name])
+    fmt, suffix = kind
+    if fmt == "jpeg" and b"\xff\xd9" not in tail:
+        raise InvalidInput(f"{name}: truncated JPEG (no end-of-image marker)", loc=["files", name])
+    if fmt == "png" and b"IEND" not in tail:
+        raise InvalidInput(f"{name}: truncated PNG (no IEND chunk)", loc=["files", name])
+    if fmt == "jpeg":
+        wh = _jpeg_size(path)
+        img = cv2.imread(str(path), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+        if wh is None or img is None or img.shape[:2] != (-(-wh[1] // 8), -(-wh[0] // 8)):
+            raise InvalidInput(f"{name}: the JPEG image cannot be decoded", loc=["files", name])
+        return ImageInfo(fmt, suffix, wh[0], wh[1])
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise InvalidInput(
+            f"{name}: the {fmt.upper()} image cannot be decoded (damaged or truncated)",
+            loc=["files", name],
+        )
+    return ImageInfo(fmt, suffix, int(img.shape[1]), int(img.shape[0]))
+
+
+class Upload:
+    """A file streaming into a temporary name: size limit, SHA-256 and size on the way."""
+
+    def __init__(self, path: Path, *, name: str, limit: int) -> None:
+        self.path = path
+        self.name = name
+        self.limit = limit
+        self.bytes = 0
+        self.sha256 = ""
+        self._hash = hashlib.sha256()
+        self._fh = path.open("xb")
+
+    def write(self, chunk: bytes) -> None:
+        self.bytes += len(chunk)
+        if self.bytes > self.limit:
+            self.abort()
+            raise PayloadTooLarge(
+                f"{self.name}: larger than the upload limit of {self.limit} bytes"
+            )
+        self._hash.update(chunk)
+        self._fh.write(chunk)
+
+    def finish(self) -> str:
+        """Flush to disk; the hex SHA-256."""
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        self.sha256 = self._hash.hexdigest()
+        return self.sha256
+
+    def abort(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+        self.path.unlink(missing_ok=True)
+
+
+class Storage:
+    """The data folder's files (see the module docstring)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root).resolve()
+
+    def ensure(self) -> None:
+        (self.root / "projects").mkdir(parents=True, exist_ok=True)
+
+    def path(self, rel: str) -> Path:
+        """The absolute path of a stored relative path; refuses one that leaves the folder."""
+        p = (self.root / rel).resolve()
+        if not p.is_relative_to(self.root):
+            raise ValueError(f"stored path {rel!r} leaves the data folder")
+        return p
+
+    def project_rel(self, project_id: str) -> str:
+        return f"projects/{project_id}"
+
+    def image_rel(self, project_id: str, image_id: str, suffix: str) -> str:
+        return f"projects/{project_id}/images/{image_id}{suffix}"
+
+    def job_rel(self, project_id: str, job_id: str) -> str:
+        return f"projects/{project_id}/jobs/{job_id}"
+
+    def begin_upload(self, project_id: str, *, name: str, limit: int) -> Upload:
+        folder = self.path(f"projects/{project_id}/uploads")
+        folder.mkdir(parents=True, exist_ok=True)
+        return Upload(folder / f".{secrets.token_hex(12)}.part", name=name, limit=limit)
+
+    def commit(self, upload: Upload, rel: str) -> None:
+        """Rename a finished upload into place (atomic on one filesystem) and sync the folder."""
+        dest = self.path(rel)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(upload.path, dest)
+        fd = os.open(dest.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def delete(self, rel: str) -> None:
+        self.path(rel).unlink(missing_ok=True)
+
+    def delete_tree(self, rel: str) -> None:
+        shutil.rmtree(self.path(rel), ignore_errors=True)
+
+    def sweep_uploads(self) -> int:
+        """Remove uploads left in flight by a crash; the number removed."""
+        n = 0
+        for p in (self.root / "projects").glob("*/uploads/.*.part"):
+            p.unlink(missing_ok=True)
+            n += 1
+        return n
+
+    def check(self) -> None:
+        """Raise OSError unless the folder is writable (for /readyz)."""
+        self.ensure()
+        probe = self.root / "projects" / f".ready-{secrets.token_hex(4)}"
+        probe.write_bytes(b"ok")
+        probe.unlink()

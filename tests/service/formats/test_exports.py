@@ -1,0 +1,186 @@
+"""Tie point exports: each file read back by an independent reader.
+
+LAS is read with laspy (coordinates within 0.5 mm, the rounding bound of scale 0.001 m);
+PLY is parsed with numpy from the PLY specification (doubles bit for bit); CSV with the csv
+module (repr round-trips exactly).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import laspy
+import numpy as np
+import pyproj
+import pytest
+
+from service.formats.exports import tie_points_csv, tie_points_las, tie_points_ply
+
+
+def _block(n: int = 500, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """Tie points of a UTM 33N block near 460 km E, 5550 km N with sub-mm digits."""
+    rng = np.random.default_rng(seed)
+    xyz = np.column_stack(
+        [
+            rng.uniform(460_000.0, 462_500.0, n),
+            rng.uniform(5_550_000.0, 5_551_800.0, n),
+            rng.uniform(180.0, 420.0, n),
+        ]
+    )
+    images = rng.integers(2, 12, n)
+    return xyz, images
+
+
+# --- CSV -------------------------------------------------------------------------------------
+
+
+def test_csv_round_trip_exact() -> None:
+    xyz, images = _block(50)
+    ids = np.arange(10, 60)
+    rows = list(csv.reader(io.StringIO(tie_points_csv(ids=ids, xyz=xyz, images=images))))
+    assert rows[0] == ["id", "X", "Y", "Z", "images"]
+    assert len(rows) == 51
+    got = np.array([[float(v) for v in r[1:4]] for r in rows[1:]])
+    assert np.array_equal(got, xyz)  # repr reads back bit for bit
+    assert [int(r[0]) for r in rows[1:]] == ids.tolist()
+    assert [int(r[4]) for r in rows[1:]] == images.tolist()
+
+
+def test_csv_empty_is_header_only() -> None:
+    text = tie_points_csv(
+        ids=np.zeros(0, np.int64), xyz=np.zeros((0, 3)), images=np.zeros(0, np.int64)
+    )
+    assert text == "id,X,Y,Z,images\n"
+
+
+# --- LAS -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("crs", ["EPSG:25833", "EPSG:5514+8357", None])
+def test_las_read_back(crs: str | None) -> None:
+    xyz, images = _block()
+    if crs == "EPSG:5514+8357":  # Krovak East North: negative coordinates near Prague
+        xyz = xyz - np.array([1_203_000.0, 6_593_000.0, 0.0])
+        assert (xyz[:, :2] < 0).all()
+    las = laspy.read(io.BytesIO(tie_points_las(xyz=xyz, images=images, crs=crs)))
+    assert str(las.header.version) == "1.4"
+    assert las.header.point_format.id == 6
+    assert las.header.point_count == len(xyz)
+    got = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+    assert np.abs(got - xyz).max() <= 0.0005 + 1e-9
+    assert np.allclose(las.header.scales, 0.001)
+    assert np.array_equal(las.header.offsets, np.floor(xyz.min(axis=0)))
+    assert np.array_equal(np.asarray(las["images"]), images)
+    assert las["images"].dtype == np.uint16
+    if crs is None:
+        assert las.header.parse_crs() is None
+    else:
+        assert las.header.parse_crs() == pyproj.CRS(crs)
+        assert las.header.global_encoding.wkt
+
+
+def test_las_crs_as_wkt_and_compound() -> None:
+    xyz, images = _block(20)
+    wkt = pyproj.CRS("EPSG:25833").to_wkt()
+    las = laspy.read(io.BytesIO(tie_points_las(xyz=xyz, images=images, crs=wkt)))
+    assert las.header.parse_crs() == pyproj.CRS("EPSG:25833")
+    compound = pyproj.CRS("EPSG:25833+5773")
+    las = laspy.read(io.BytesIO(tie_points_las(xyz=xyz, images=images, crs=compound.to_wkt())))
+    parsed = las.header.parse_crs()
+    assert parsed == compound
+    assert parsed.is_compound
+
+
+def test_las_empty_is_valid() -> None:
+    data = tie_points_las(xyz=np.zeros((0, 3)), images=np.zeros(0, np.int64), crs="EPSG:25833")
+    las = laspy.read(io.BytesIO(data))
+    assert las.header.point_count == 0
+    assert len(las.points) == 0
+    assert las.header.parse_crs() == pyproj.CRS("EPSG:25833")
+    assert "images" in las.point_format.extra_dimension_names
+
+
+def test_las_geographic_keeps_millimetres() -> None:
+    rng = np.random.default_rng(3)
+    lonlat = np.column_stack(
+        [rng.uniform(14.40, 14.45, 30), rng.uniform(50.05, 50.08, 30), rng.uniform(200, 300, 30)]
+    )
+    las = laspy.read(io.BytesIO(tie_points_las(xyz=lonlat, images=np.full(30, 3), crs="EPSG:4326")))
+    got = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+    # 0.5e-8 deg of latitude is 0.56 mm on the ground.
+    assert np.abs(got[:, :2] - lonlat[:, :2]).max() <= 0.5e-8 + 1e-12
+    assert np.abs(got[:, 2] - lonlat[:, 2]).max() <= 0.0005 + 1e-9
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"xyz": np.array([[1.0, 2.0, np.nan]]), "images": np.array([2])}, "xyz"),
+        ({"xyz": np.array([[1.0, np.inf, 3.0]]), "images": np.array([2])}, "xyz"),
+        ({"xyz": np.zeros((4, 2)), "images": np.full(4, 2)}, "xyz"),
+        ({"xyz": np.zeros(3), "images": np.full(1, 2)}, "xyz"),
+        ({"xyz": np.zeros((4, 3)), "images": np.full(3, 2)}, "images"),
+        ({"xyz": np.zeros((2, 3)), "images": np.array([2.0, 3.0])}, "images"),
+        ({"xyz": np.zeros((2, 3)), "images": np.array([2, -1])}, "images"),
+        ({"xyz": np.zeros((2, 3)), "images": np.array([2, 70_000])}, "images"),
+        ({"xyz": np.array([[0.0, 0.0, 0.0], [3e6, 0.0, 0.0]]), "images": np.array([2, 2])}, "xyz"),
+    ],
+)
+def test_las_refuses_bad_input(kwargs: dict[str, np.ndarray], name: str) -> None:
+    with pytest.raises(ValueError, match=rf"^{name}: "):
+        tie_points_las(crs=None, **kwargs)
+
+
+def test_las_refuses_unknown_crs() -> None:
+    with pytest.raises(ValueError, match=r"^crs: "):
+        tie_points_las(xyz=np.zeros((1, 3)), images=np.array([2]), crs="EPSG:999999")
+
+
+# --- PLY -------------------------------------------------------------------------------------
+
+
+def _parse_ply(data: bytes) -> tuple[list[str], np.ndarray]:
+    """An independent reader of the PLY this project writes: ASCII header, packed body."""
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
+    types = {"double": "<f8", "uint": "<u4"}
+    props = [line.split() for line in header if line.startswith("property")]
+    dtype = np.dtype([(p[2], types[p[1]]) for p in props])
+    assert len(data) - end == count * dtype.itemsize
+    return header, np.frombuffer(data, dtype=dtype, count=count, offset=end)
+
+
+def test_ply_exact_doubles() -> None:
+    xyz, images = _block(300)
+    xyz[0] = [5e6 + 0.0001, -5e6 - 0.0007, 1234.5678]  # float32 would lose these digits
+    header, body = _parse_ply(tie_points_ply(xyz=xyz, images=images))
+    assert header[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert header[-1] == "end_header"
+    assert [h for h in header if h.startswith("property")] == [
+        "property double x",
+        "property double y",
+        "property double z",
+        "property uint images",
+    ]
+    assert len(body) == 300
+    got = np.column_stack([body["x"], body["y"], body["z"]])
+    assert np.array_equal(got, xyz)
+    assert np.array_equal(body["images"], images)
+
+
+def test_ply_empty() -> None:
+    header, body = _parse_ply(tie_points_ply(xyz=np.zeros((0, 3)), images=np.zeros(0, np.int64)))
+    assert "element vertex 0" in header
+    assert len(body) == 0
+
+
+def test_ply_and_csv_refuse_nan() -> None:
+    bad = np.array([[1.0, 2.0, 3.0], [np.nan, 2.0, 3.0]])
+    with pytest.raises(ValueError, match=r"^xyz: .*row 1"):
+        tie_points_ply(xyz=bad, images=np.array([2, 2]))
+    with pytest.raises(ValueError, match=r"^xyz: "):
+        tie_points_csv(ids=np.array([1, 2]), xyz=bad, images=np.array([2, 2]))
+    with pytest.raises(ValueError, match=r"^ids: "):
+        tie_points_csv(ids=np.array([1]), xyz=bad[:1].repeat(2, 0), images=np.array([2, 2]))

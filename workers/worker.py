@@ -1,0 +1,409 @@
+"""The worker process: claim a job, run the pipeline on it, record the outcome (DESIGN.md "Jobs").
+
+One job at a time per process. While a job runs, a heartbeat thread renews the lease, writes
+stage, progress and timings into the job's row, and reads the cancel flag, which the pipeline
+sees through its ``cancelled`` hook (between stages, and inside pycolmap through its
+CancellationToken). A worker that dies (SIGKILL, power) stops renewing the lease; the job goes
+back to the queue and the next claim resumes after its last finished stage, because every stage
+leaves its output in the job's work folder (:mod:`workers.store`).
+
+The job's inputs are written once, at the first start, as a block folder in its work folder
+(``block/``, the layout of :mod:`workers.block`; images are hard links to the stored files), so
+a resumed attempt sees exactly the inputs of the first, whatever changed in the project since.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+import shutil
+import socket
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+
+from service import jobs as joblife
+from service import repository as repo
+from service.config import Settings
+from service.db import Camera, Database, Image, Job, Observation, Point, Project, open_database
+from service.formats.tables import (
+    ImageObservation,
+    PointRecord,
+    write_observations_csv,
+    write_points_csv,
+)
+from service.options import JobOptions
+from service.storage import Storage
+
+from .block import read_block
+from .errors import Cancelled, PipelineError
+from .options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
+from .pipeline import run_pipeline
+from .store import StageStore, atomic_write_bytes, atomic_write_text
+
+log = logging.getLogger("aerotri.worker")
+
+
+def pipeline_options(options: dict[str, Any]) -> PipelineOptions:
+    """The job's options (validated by :class:`service.options.JobOptions`) as the pipeline's
+    typed options."""
+    o = JobOptions.model_validate(options)
+    adj = o.adjustment.model_dump()
+    adj["self_calibration"] = tuple(adj["self_calibration"])
+    return PipelineOptions(
+        interior=InteriorOptions(**o.interior.model_dump()),
+        matching=MatchingOptions(**o.matching.model_dump()),
+        adjustment=AdjustmentSettings(**adj),
+        min_points_per_image=o.min_points_per_image,
+        control_observation_tolerance_px=o.control_observation_tolerance_px,
+        control_tolerance_m=o.control_tolerance_m,
+    )
+
+
+# ----------------------------------------------------------------------------- the block
+
+
+def _link(src: Path, dest: Path) -> None:
+    try:
+        os.link(src, dest)
+    except OSError:
+        shutil.copyfile(src, dest)
+
+
+def write_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
+    """Write the project's inputs as a block folder (once; ``.complete`` marks it whole)."""
+    if (folder / ".complete").exists():
+        return
+    if folder.exists():
+        shutil.rmtree(folder)
+    (folder / "images").mkdir(parents=True)
+    with db.session() as s:
+        project = s.get(Project, job.project_id)
+        assert project is not None
+        images = list(s.scalars(select(Image).where(Image.project_id == project.id)))
+        cameras = {
+            c.id: c for c in s.scalars(select(Camera).where(Camera.project_id == project.id))
+        }
+        points = list(s.scalars(select(Point).where(Point.project_id == project.id)))
+        obs = list(s.scalars(select(Observation).where(Observation.project_id == project.id)))
+    atomic_write_text(
+        folder / "project.json",
+        json.dumps(
+            {
+                "crs": {"horizontal": project.crs_horizontal, "vertical": project.crs_vertical},
+                "angle_unit": project.angle_unit,
+                "allow_ballpark_vertical": project.allow_ballpark_vertical,
+            }
+        ),
+    )
+    used = sorted({i.camera_id for i in images})
+    if len(used) == 1:
+        atomic_write_text(folder / "camera.json", json.dumps(cameras[used[0]].body))
+    else:
+        (folder / "cameras").mkdir()
+        for cid in used:
+            atomic_write_text(folder / "cameras" / f"{cid}.json", json.dumps(cameras[cid].body))
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["image", "camera"])
+        for im in images:
+            w.writerow([im.name, im.camera_id])
+        atomic_write_text(folder / "image_cameras.csv", buf.getvalue())
+    for im in images:
+        _link(storage.path(im.path), folder / "images" / im.name)
+    image_name = {i.id: i.name for i in images}
+    point_name = {p.id: p.name for p in points}
+    atomic_write_text(
+        folder / "points.csv",
+        write_points_csv(
+            [
+                PointRecord(
+                    p.name,
+                    p.role,  # type: ignore[arg-type]
+                    p.X,
+                    p.Y,
+                    p.Z,
+                    p.components,  # type: ignore[arg-type]
+                    p.sigma_xy_m if p.sigma_xy_m is not None else 0.02,
+                    p.sigma_z_m if p.sigma_z_m is not None else 0.02,
+                )
+                for p in points
+            ]
+        ),
+    )
+    atomic_write_text(
+        folder / "observations.csv",
+        write_observations_csv(
+            [
+                ImageObservation(
+                    image_name[o.image_id],
+                    point_name[o.point_id],
+                    o.col,
+                    o.row,
+                    o.sigma_px if o.sigma_px is not None else 0.5,
+                )
+                for o in obs
+            ]
+        ),
+    )
+    fid = [(im.name, m, xy) for im in images if im.fiducials for m, xy in im.fiducials.items()]
+    if fid:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["image", "mark", "col", "row"])
+        for name, mark, xy in fid:
+            w.writerow([name, mark, repr(float(xy[0])), repr(float(xy[1]))])
+        atomic_write_text(folder / "fiducials.csv", buf.getvalue())
+    approx = [im for im in images if im.approximate]
+    if approx:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        cols = ["X", "Y", "Z", "sigma_position_m", "omega", "phi", "kappa", "sigma_angle"]
+        w.writerow(["image", *cols])
+        for im in approx:
+            a = dict(im.approximate or {})
+            a.setdefault(
+                "sigma_position_m", JobOptions.model_validate(job.options).default_gnss_sigma_m
+            )
+            w.writerow([im.name, *("" if a.get(c) is None else repr(float(a[c])) for c in cols)])
+        atomic_write_text(folder / "approximate.csv", buf.getvalue())
+    atomic_write_text(folder / ".complete", "")
+
+
+# ----------------------------------------------------------------------------- results
+
+
+def collect_results(
+    workdir: Path, crs: dict[str, Any], angle_unit: str, data_root: Path
+) -> joblife.JobResults:
+    """The finished pipeline's output as result rows, and the tie points file."""
+    store = StageStore(workdir)
+    adj, arrays = store.load("adjust")
+    rep, _ = store.load("report")
+    interior = store.load("interior")[0]["images"]
+    names = [e["image"] for e in adj["exterior"]]
+    xyz = arrays.get("tie_points", np.zeros((0, 3)))
+    tp = arrays.get("tie_obs_point", np.zeros(0, np.int64))
+    ti = arrays.get("tie_obs_image", np.zeros(0, np.int64))
+    counts = np.bincount(tp, minlength=len(xyz)) if len(xyz) else np.zeros(0, np.int64)
+    keep = counts >= 2
+    new_index = np.cumsum(keep) - 1
+    sel = keep[tp] if len(tp) else np.zeros(0, bool)
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        xyz=xyz[keep],
+        images=counts[keep].astype(np.int64),
+        obs_point=new_index[tp[sel]].astype(np.int64),
+        obs_image=ti[sel].astype(np.int64),
+        image_names=np.array(names, dtype=str),
+    )
+    tie_file = workdir / "results" / "tie_points.npz"
+    atomic_write_bytes(tie_file, buf.getvalue())
+    report = {k: v for k, v in rep.items() if not k.startswith("_")}
+    return joblife.JobResults(
+        crs=crs,
+        angle_unit=angle_unit,
+        report=report,
+        interior={"images": interior},
+        exterior=adj["exterior"],
+        points=adj["points"],
+        tie_points_file=str(tie_file.relative_to(data_root)),
+        tie_points_count=int(keep.sum()),
+    )
+
+
+# ----------------------------------------------------------------------------- one job
+
+
+class _Beat(threading.Thread):
+    """Renews the lease and writes progress; sets ``cancel`` when asked to stop."""
+
+    def __init__(self, db: Database, settings: Settings, job_id: str, worker: str) -> None:
+        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
+        self.db, self.settings, self.job_id, self.worker = db, settings, job_id, worker
+        self.stage: str | None = None
+        self.progress = 0.0
+        self.timings: dict[str, float] = {}
+        self.cancel = threading.Event()
+        self.lost = threading.Event()
+        self.done = threading.Event()
+        self._written: tuple[str | None, float] = ("", -1.0)
+        self._stage_t0 = time.perf_counter()
+
+    def update(self, stage: str, fraction: float) -> None:
+        if stage != self.stage:
+            now = time.perf_counter()
+            if self.stage is not None:
+                self.timings.setdefault(self.stage, round(now - self._stage_t0, 3))
+            self.stage, self._stage_t0 = stage, now
+        self.progress = fraction
+
+    def run(self) -> None:
+        last = 0.0
+        while not self.done.wait(0.25):
+            changed = (self.stage, round(self.progress, 2)) != self._written
+            if not changed and time.monotonic() - last < self.settings.heartbeat_seconds:
+                continue
+            try:
+                self.beat()
+            except Exception:  # the database is busy or away: try again on the next tick
+                log.exception("heartbeat of job %s failed", self.job_id)
+                continue
+            last = time.monotonic()
+
+    def beat(self) -> None:
+        with self.db.session() as s:
+            b = joblife.heartbeat(
+                s,
+                self.job_id,
+                self.worker,
+                lease_seconds=self.settings.lease_seconds,
+                stage=self.stage,
+                progress=self.progress,
+                timings=dict(self.timings),
+            )
+        self._written = (self.stage, round(self.progress, 2))
+        if not b.owned:
+            self.lost.set()
+            self.cancel.set()
+        elif b.cancel_requested:
+            self.cancel.set()
+
+
+def run_job(
+    db: Database,
+    storage: Storage,
+    settings: Settings,
+    job: Job,
+    worker: str,
+    shutdown: threading.Event | None = None,
+) -> str:
+    """Run one claimed job to its end; the status it ended with (``released`` when
+    ``shutdown`` was set: the job went back to the queue)."""
+    workdir = storage.path(job.workdir)
+    beat = _Beat(db, settings, job.id, worker)
+    beat.start()
+    shutdown = shutdown or threading.Event()
+
+    def stop_requested() -> bool:
+        return beat.cancel.is_set() or shutdown.is_set()
+
+    try:
+        with db.session() as s:
+            project = s.get(Project, job.project_id)
+            assert project is not None
+            crs = {"horizontal": project.crs_horizontal, "vertical": project.crs_vertical}
+            unit = project.angle_unit
+        beat.update("ingest", 0.0)
+        try:
+            options = pipeline_options(job.options)
+            write_block(db, storage, job, workdir / "block")
+            inputs = read_block(workdir / "block")
+            result = run_pipeline(inputs, workdir, options, beat.update, stop_requested)
+            results = collect_results(workdir, crs, unit, storage.root)
+        except Cancelled as exc:
+            if beat.lost.is_set():
+                return "lost"
+            if shutdown.is_set() and not beat.cancel.is_set():
+                with db.session() as s:
+                    joblife.release(s, job.id, worker)
+                return "released"
+            with db.session() as s:
+                joblife.mark_canceled(
+                    s, job.id, worker, stage=exc.stage or beat.stage, timings=beat.timings
+                )
+            return "canceled"
+        except PipelineError as exc:
+            with db.session() as s:
+                joblife.fail(
+                    s,
+                    job.id,
+                    worker,
+                    code=exc.code,
+                    message=str(exc.args[0]) if exc.args else exc.code,
+                    stage=exc.stage or beat.stage,
+                    timings=beat.timings,
+                )
+            return "failed"
+        except Exception as exc:  # a bug: the job fails with its reason, the worker goes on
+            log.exception("job %s failed unexpectedly", job.id)
+            with db.session() as s:
+                joblife.fail(
+                    s,
+                    job.id,
+                    worker,
+                    code="internal_error",
+                    message=f"{type(exc).__name__}: {exc}",
+                    stage=beat.stage,
+                    timings=beat.timings,
+                )
+            return "failed"
+        timings = {k: round(float(v), 3) for k, v in result.timings.items()}
+        with db.session() as s:
+            ok = joblife.succeed(s, job.id, worker, results, timings)
+        return "succeeded" if ok else "lost"
+    finally:
+        beat.done.set()
+        beat.join()
+
+
+def _aerotri_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("aerotri")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+
+
+def run_worker(
+    settings: Settings, *, stop: threading.Event | None = None, max_jobs: int | None = None
+) -> int:
+    """Claim and run jobs until ``stop`` is set (or ``max_jobs`` ran); the number run."""
+    stop = stop or threading.Event()
+    db = open_database(settings.url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    storage = Storage(settings.data_dir)
+    storage.ensure()
+    me = worker_name()
+    from . import colmap
+
+    versions = {"aerotri": _aerotri_version(), **colmap.colmap_versions()}
+    n = 0
+    seen = 0.0
+    try:
+        while not stop.is_set() and (max_jobs is None or n < max_jobs):
+            if time.monotonic() - seen > 10 * settings.poll_seconds:
+                with db.session() as s:
+                    repo.report_worker(s, me, versions=versions if not seen else None)
+                seen = time.monotonic()
+            with db.session() as s:
+                job = joblife.claim(
+                    s, me, lease_seconds=settings.lease_seconds, max_attempts=settings.max_attempts
+                )
+            if job is None:
+                stop.wait(settings.poll_seconds)
+                continue
+            log.info("job %s claimed by %s (attempt %d)", job.id, me, job.attempts)
+            with db.session() as s:
+                repo.report_worker(s, me, job_id=job.id)
+            status = run_job(db, storage, settings, job, me, stop)
+            with db.session() as s:
+                repo.report_worker(s, me)
+            log.info("job %s: %s", job.id, status)
+            n += 1
+    finally:
+        db.dispose()
+    return n
