@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 lint: install
 	$(BIN)/ruff check api cli service workers tests bench
 	$(BIN)/ruff format --check api cli service workers tests bench
+	sh -n scripts/demo.sh
 	$(BIN)/lint-imports
 
 typecheck: install
@@ -34,12 +35,15 @@ bench: install
 	$(BIN)/python bench/interior.py
 	$(BIN)/python bench/bundle.py --images 50 200 1000 --runs 3
 	$(BIN)/python bench/pipeline.py --runs 3
+	$(BIN)/python bench/api.py --runs 3
 
-demo:
-	@echo "make demo arrives with issue 6 (the service); see README.md." && exit 1
+# A small synthetic block end to end through the REST API on the embedded SQLite default.
+demo: install
+	BIN=$(BIN) sh scripts/demo.sh
 
-serve:
-	@echo "make serve arrives with issue 6 (the service); see README.md." && exit 1
+# The service on ./aerotri-data (or AEROTRI_DATA_DIR): API on :8000 and one worker.
+serve: install
+	$(BIN)/aerotri serve --host $${AEROTRI_HOST:-127.0.0.1} --port $${AEROTRI_PORT:-8000} --workers $${AEROTRI_WORKERS:-1}
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

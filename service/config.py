@@ -40,6 +40,12 @@ class Settings(BaseSettings):
         default=3, ge=1, description="Claims of one job before a lost lease fails it."
     )
     poll_seconds: float = Field(default=1.0, gt=0, description="Idle worker's queue poll.")
+    cancel_grace_seconds: float = Field(
+        default=5.0,
+        gt=0,
+        description="A canceled job whose stage has not stopped by then is ended by restarting "
+        "its worker process (its work folder is consistent at every instant).",
+    )
     events_poll_seconds: float = Field(
         default=0.5, gt=0, description="How often the events stream looks at the job row."
     )

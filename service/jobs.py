@@ -208,7 +208,6 @@ def succeed(
         return False
     image_ids = dict(
         s.execute(select(Image.name, Image.id).where(Image.project_id == job.project_id))
-        .tuples()
         .all()
     )
     s.add(

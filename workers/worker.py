@@ -249,7 +249,12 @@ class _Beat(threading.Thread):
 
     def run(self) -> None:
         last = 0.0
+        canceled_at: float | None = None
         while not self.done.wait(0.25):
+            if self.cancel.is_set() and not self.lost.is_set():
+                canceled_at = canceled_at or time.monotonic()
+                if time.monotonic() - canceled_at > self.settings.cancel_grace_seconds:
+                    self.hard_stop()
             changed = (self.stage, round(self.progress, 2)) != self._written
             if not changed and time.monotonic() - last < self.settings.heartbeat_seconds:
                 continue
@@ -259,6 +264,26 @@ class _Beat(threading.Thread):
                 log.exception("heartbeat of job %s failed", self.job_id)
                 continue
             last = time.monotonic()
+
+    def hard_stop(self) -> None:
+        """The stage did not stop within the grace period (a pycolmap call that finishes its
+        queue first): record the cancel and end this process; its supervisor (aerotri serve,
+        systemd, docker) starts another. Nothing is half-written: every stage file is atomic."""
+        log.warning(
+            "job %s: the stage %s did not stop within %.0f s of the cancel: ending "
+            "the worker process",
+            self.job_id,
+            self.stage,
+            self.settings.cancel_grace_seconds,
+        )
+        try:
+            with self.db.session() as s:
+                joblife.mark_canceled(
+                    s, self.job_id, self.worker, stage=self.stage, timings=dict(self.timings)
+                )
+        finally:
+            logging.shutdown()
+            os._exit(3)
 
     def beat(self) -> None:
         with self.db.session() as s:

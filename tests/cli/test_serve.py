@@ -1,0 +1,267 @@
+"""``aerotri serve`` end to end: a real server with one worker process, a synthetic film block
+pushed through the REST API, the accuracy of the pipeline issue read from the results
+endpoints, and crash safety: a worker killed with SIGKILL in the middle of a stage (the job is
+claimed again and resumes after its last finished stage), the server killed (everything is
+there after a restart), a running job canceled (it stops within seconds and says so)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from cli.submit import Client, upload_block
+
+pytestmark = pytest.mark.slow
+
+ENV = {
+    "AEROTRI_LEASE_SECONDS": "4",
+    "AEROTRI_HEARTBEAT_SECONDS": "0.5",
+    "AEROTRI_POLL_SECONDS": "0.2",
+    "AEROTRI_EVENTS_POLL_SECONDS": "0.2",
+    "AEROTRI_CANCEL_GRACE_SECONDS": "3",
+}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    def __init__(self, data: Path, log: Path) -> None:
+        self.data, self.log = data, log
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        env = {**os.environ, **ENV, "AEROTRI_DATA_DIR": str(self.data)}
+        with self.log.open("ab") as fh:
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "cli.main",
+                    "serve",
+                    "--port",
+                    str(self.port),
+                    "--workers",
+                    "1",
+                ],
+                env=env,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+            )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            assert self.proc.poll() is None, self.log.read_text()[-3000:]
+            time.sleep(0.3)
+        raise AssertionError("server did not become ready")
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+
+def _worker_pids(data: Path) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            cmd = (p / "cmdline").read_bytes().split(b"\0")
+            env = (p / "environ").read_bytes()
+        except OSError:
+            continue
+        if b"worker" in cmd and f"AEROTRI_DATA_DIR={data}".encode() in env:
+            out.append(int(p.name))
+    return out
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, Client, Path]]:
+    from workers.synth import write_block
+
+    root = tmp_path_factory.mktemp("serve")
+    block = root / "block"
+    write_block(block, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000)
+    key = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "keys",
+            "create",
+            "test",
+            "--data-dir",
+            str(root / "data"),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    server = Server(root / "data", root / "serve.log")
+    server.start()
+    client = Client(server.url, key)
+    try:
+        yield server, client, block
+    finally:
+        client.http.close()
+        if server.proc and server.proc.poll() is None:
+            server.proc.terminate()
+            server.proc.wait(30)
+        for pid in _worker_pids(root / "data"):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _wait(c: Client, job_id: str, until: Any, timeout: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job: dict[str, Any] = c.call("GET", f"/v1/jobs/{job_id}")
+        if until(job):
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} did not get there in {timeout} s: {job}")
+
+
+def _rows(text: str) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(text)))
+
+
+@pytest.fixture(scope="module")
+def first_job(service: tuple[Server, Client, Path]) -> dict[str, Any]:
+    """Upload, start, kill the worker in the middle of feature matching or mapping, finish."""
+    server, c, block = service
+    pid, ids = upload_block(c, block, "film 2x4")
+    job = c.call("POST", f"/v1/projects/{pid}/jobs", headers={"Idempotency-Key": "first"})
+    workdir = server.data / "projects" / pid / "jobs" / job["id"]
+    running = _wait(c, job["id"], lambda j: j["stage"] in ("matching", "sfm"), 240)
+    done_before = {p.name: p.stat().st_mtime_ns for p in (workdir / "stages").glob("*.json")}
+    workers = _worker_pids(server.data)
+    assert len(workers) == 1
+    os.kill(workers[0], signal.SIGKILL)
+    final = _wait(c, job["id"], lambda j: j["status"] in ("succeeded", "failed", "canceled"), 400)
+    done_after = {p.name: p.stat().st_mtime_ns for p in (workdir / "stages").glob("*.json")}
+    return {
+        "project": pid,
+        "images": ids,
+        "killed_in": running["stage"],
+        "job": final,
+        "before": done_before,
+        "after": done_after,
+        "block": block,
+    }
+
+
+def test_killed_worker_job_is_claimed_again_and_resumes(first_job: dict[str, Any]) -> None:
+    job = first_job["job"]
+    assert job["status"] == "succeeded", job
+    assert job["attempts"] == 2
+    # Stages finished before the kill were not run again: their files are the same files.
+    before, after = first_job["before"], first_job["after"]
+    assert {"ingest.json", "interior.json", "features.json"} <= set(before)
+    assert all(after[name] == t for name, t in before.items())
+    assert set(job["timings"]) >= {"ingest", "interior", "features", "sfm", "adjust"}
+
+
+def test_accuracy_from_the_results_endpoints(
+    service: tuple[Server, Client, Path], first_job: dict[str, Any]
+) -> None:
+    _, c, block = service
+    jid = first_job["job"]["id"]
+    truth = json.loads((block / "truth" / "block.json").read_text())
+    gsd = float(truth["gsd_m"])
+    eo = c.call("GET", f"/v1/jobs/{jid}/results/exterior-orientation")
+    assert len(eo["items"]) == 8  # every image oriented
+    t = {r["image"]: r for r in _rows((block / "truth" / "exterior.csv").read_text())}
+    err = [np.linalg.norm([e[k] - float(t[e["image"]][k]) for k in "XYZ"]) for e in eo["items"]]
+    assert np.median(err) <= 1.0 * gsd
+    pts = c.call("GET", f"/v1/jobs/{jid}/results/points")
+    check = pts["summary"]["check"]
+    assert check["count"] >= 4
+    assert max(check["rmse_X"], check["rmse_Y"]) <= 1.0 * gsd
+    assert check["rmse_Z"] <= 1.5 * gsd
+    for p in pts["items"]:  # residual = adjusted - given
+        if p["residual"]:
+            assert p["residual"]["dX"] == pytest.approx(p["adjusted"]["X"] - p["given"]["X"])
+    csv_rows = _rows(
+        c.call("GET", f"/v1/jobs/{jid}/results/exterior-orientation", params={"format": "csv"})
+    )
+    assert [r["image"] for r in csv_rows] == [e["image"] for e in eo["items"]]
+    opk = c.call("GET", f"/v1/jobs/{jid}/results/exterior-orientation", params={"format": "opk"})
+    assert len([ln for ln in opk.splitlines() if not ln.startswith("#")]) == 8
+    rep = c.call("GET", f"/v1/jobs/{jid}/results/report")
+    assert rep["oriented_images"] == 8
+    assert 0.5 < rep["sigma0"] < 2.0
+    html = c.call("GET", f"/v1/jobs/{jid}/results/report", params={"format": "html"})
+    assert "data:image/png;base64," in html
+    tp = c.call("GET", f"/v1/jobs/{jid}/results/tie-points", params={"limit": 5})
+    assert len(tp["items"]) == 5
+    assert all(len(i["images"]) >= 2 for i in tp["items"])
+
+
+def test_a_running_job_is_canceled_within_seconds(
+    service: tuple[Server, Client, Path], first_job: dict[str, Any]
+) -> None:
+    _, c, _ = service
+    job = c.call(
+        "POST",
+        f"/v1/projects/{first_job['project']}/jobs",
+        json={"options": {"matching": {"strategy": "sequential"}}},
+    )
+    _wait(c, job["id"], lambda j: j["stage"] in ("features", "matching", "sfm"), 120)
+    t0 = time.monotonic()
+    assert c.http.post(f"/v1/jobs/{job['id']}/cancel").status_code == 202
+    final = _wait(c, job["id"], lambda j: j["status"] != "running", 30)
+    assert time.monotonic() - t0 < 10
+    assert final["status"] == "canceled"
+    assert final["error"]["code"] == "canceled"
+    assert final["error"]["stage"]
+
+
+def test_everything_is_there_after_the_server_is_killed(
+    service: tuple[Server, Client, Path], first_job: dict[str, Any]
+) -> None:
+    server, c, block = service
+    jid = first_job["job"]["id"]
+    eo = c.call("GET", f"/v1/jobs/{jid}/results/exterior-orientation")
+    server.kill()
+    deadline = time.monotonic() + 10  # its worker notices and stops
+    while _worker_pids(server.data) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _worker_pids(server.data)
+    server.start()
+    projects = c.call("GET", "/v1/projects")["items"]
+    assert first_job["project"] in [p["id"] for p in projects]
+    images = c.call("GET", f"/v1/projects/{first_job['project']}/images")["items"]
+    import hashlib
+
+    for im in images:
+        data = (block / "images" / im["name"]).read_bytes()
+        assert im["sha256"] == hashlib.sha256(data).hexdigest()
+        assert im["bytes"] == len(data)
+    assert len(images) == 8
+    assert c.call("GET", f"/v1/jobs/{jid}/results/exterior-orientation") == eo
+    info = c.call("GET", "/v1/info")
+    assert info["queue"] == {"queued": 0, "running": 0}

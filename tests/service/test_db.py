@@ -1,0 +1,72 @@
+"""The store: the Alembic migrations build exactly the models' schema, SQLite runs with WAL,
+foreign keys and a busy timeout, times come back timezone-aware UTC, and migrating is
+idempotent (on SQLite and PostgreSQL)."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import text
+
+from service.config import Settings
+from service.db import Database, Project
+from service.db.models import Base
+from service.ids import is_id, new_id, rfc3339, utcnow
+
+
+def test_migrations_build_the_models_schema(database: Database) -> None:
+    with database.engine.connect() as conn:
+        ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+        diff = compare_metadata(ctx, Base.metadata)
+    assert diff == []
+    database.migrate()  # a second time changes nothing
+    with database.engine.connect() as conn:
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+
+
+def test_sqlite_pragmas(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    db = Database(f"sqlite:///{tmp_path / 'a.db'}", busy_timeout_ms=1234)
+    with db.engine.connect() as conn:
+        assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"
+        assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
+        assert conn.execute(text("PRAGMA busy_timeout")).scalar() == 1234
+    db.dispose()
+
+
+def test_times_are_utc_aware_on_every_backend(database: Database) -> None:
+    t = dt.datetime(2026, 12, 14, 5, 6, 7, 123456, tzinfo=dt.timezone(dt.timedelta(hours=2)))
+    with database.session() as s:
+        s.add(
+            Project(
+                id="01J00000000000000000000000",
+                name="t",
+                crs_horizontal="EPSG:25833",
+                crs_vertical="ellipsoidal",
+                angle_unit="deg",
+                allow_ballpark_vertical=False,
+                created_at=t,
+            )
+        )
+        s.commit()
+    with database.session() as s:
+        p = s.get(Project, "01J00000000000000000000000")
+        assert p is not None
+        assert p.created_at == t
+        assert p.created_at.utcoffset() == dt.timedelta(0)
+        assert rfc3339(p.created_at) == "2026-12-14T03:06:07.123456Z"
+
+
+def test_ids_sort_by_creation_and_settings_default_to_sqlite_in_the_data_dir(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    ids = [new_id() for _ in range(2000)]
+    assert ids == sorted(ids)
+    assert len(set(ids)) == 2000
+    assert all(map(is_id, ids))
+    assert not is_id("../etc/passwd")
+    assert utcnow().tzinfo is not None
+    s = Settings(data_dir=tmp_path)
+    assert s.url == f"sqlite:///{tmp_path.resolve() / 'aerotri.db'}"
+    assert Settings(data_dir=tmp_path, database_url="postgresql+psycopg://x/y").url.startswith(
+        "postgresql"
+    )
