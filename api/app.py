@@ -77,6 +77,17 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
             for name, sub in schema.pop("$defs", {}).items():
                 comps.setdefault(name, sub)
             comps.setdefault(model.__name__, schema)
+        # Every error is sent as application/problem+json (api/problems.py), also FastAPI's own
+        # 422 of request validation, which it documents as application/json HTTPValidationError.
+        problem_body = {problems.PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+        for ops in doc.get("paths", {}).values():
+            for op in ops.values():
+                responses = op.get("responses", {})
+                if "requestBody" in op and "415" not in responses:
+                    responses["415"] = {"description": "Unsupported media type", "content": {}}
+                for code, resp in responses.items():
+                    if code.startswith("4") and "content" in resp:
+                        resp["content"] = dict(problem_body)
         app.openapi_schema = doc
         return doc
 

@@ -68,7 +68,17 @@ def install(app: FastAPI) -> None:
         return problem(exc.status, exc.title, exc.detail, exc.slug, exc.errors, headers)
 
     @app.exception_handler(RequestValidationError)
-    async def request_invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def request_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # A JSON body sent under another Content-Type reaches the model as bytes: say 415.
+        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        body_error = any(tuple(e.get("loc", ()))[:1] == ("body",) for e in exc.errors())
+        if body_error and media and media != "application/json" and not media.endswith("+json"):
+            return problem(
+                415,
+                "Unsupported media type",
+                f"Content-Type {media!r}: send application/json",
+                "unsupported-media-type",
+            )
         detail, items = validation_errors(exc.errors())
         return problem(422, "Invalid input", detail, "invalid-input", items)
 

@@ -9,13 +9,15 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
 from service.options import JobOptions
 
 T = TypeVar("T")
 
 AngleUnit = Literal["deg", "gon", "rad"]
+#: A JSON number (an integer too), never a boolean or a string; NaN and infinity are refused.
+Num = StrictFloat
 
 
 class In(BaseModel):
@@ -100,15 +102,15 @@ class ProjectPublic(BaseModel):
 
 # ----------------------------------------------------------------------------- cameras
 
-XY = dict[str, float] | list[float]
+XY = dict[str, Num] | list[Num]
 
 
 class RadialIn(In):
-    radius_mm: list[float] | None = None
-    distortion_um: list[float] | dict[str, list[float]] | None = None
-    k1: float | None = None
-    k2: float | None = None
-    k3: float | None = None
+    radius_mm: list[Num] | None = None
+    distortion_um: list[Num] | dict[str, list[Num]] | None = None
+    k1: Num | None = None
+    k2: Num | None = None
+    k3: Num | None = None
 
 
 class CameraCreate(In):
@@ -116,15 +118,15 @@ class CameraCreate(In):
 
     name: str = Field(..., min_length=1, max_length=200)
     kind: Literal["film", "digital"]
-    focal_mm: float = Field(..., gt=0)
+    focal_mm: Num = Field(..., gt=0)
     principal_point_mm: XY
-    fiducials_mm: dict[str, list[float]] | None = None
+    fiducials_mm: dict[str, list[Num]] | None = None
     fiducial_centre_mm: XY | None = None
     corner_intersection_mm: XY | None = None
-    pixel_size_um: float | None = Field(None, gt=0)
-    sensor_px: list[int] | None = None
+    pixel_size_um: Num | None = Field(None, gt=0)
+    sensor_px: list[StrictInt] | None = None
     radial_distortion: RadialIn | None = None
-    decentring: dict[str, float] | None = Field(None, examples=[{"p1": 0.0, "p2": 0.0}])
+    decentring: dict[str, Num] | None = Field(None, examples=[{"p1": 0.0, "p2": 0.0}])
     calibration_date: dt.date | None = None
     serial: str | None = None
     lens: str | None = None
@@ -161,21 +163,21 @@ class ImageList(BaseModel):
 
 
 class FiducialsIn(In):
-    marks: dict[str, list[float]] = Field(
+    marks: dict[str, list[Num]] = Field(
         ...,
         description="Mark id -> [col, row] in pixels (centre of the top-left pixel at (0.5, 0.5)).",
     )
 
 
 class ApproximateIn(In):
-    X: float
-    Y: float
-    Z: float
-    omega: float | None = None
-    phi: float | None = None
-    kappa: float | None = None
-    sigma_position_m: float | None = Field(None, gt=0)
-    sigma_angle: float | None = Field(None, gt=0)
+    X: Num
+    Y: Num
+    Z: Num
+    omega: Num | None = None
+    phi: Num | None = None
+    kappa: Num | None = None
+    sigma_position_m: Num | None = Field(None, gt=0)
+    sigma_angle: Num | None = Field(None, gt=0)
 
 
 # ----------------------------------------------------------------------------- points
@@ -184,12 +186,12 @@ class ApproximateIn(In):
 class PointIn(In):
     name: str = Field(..., min_length=1, max_length=200)
     role: Literal["control", "check"]
-    X: float
-    Y: float
-    Z: float
+    X: Num
+    Y: Num
+    Z: Num
     components: Literal["xyz", "xy", "z"] = "xyz"
-    sigma_xy_m: float = Field(0.02, gt=0)
-    sigma_z_m: float = Field(0.02, gt=0)
+    sigma_xy_m: Num = Field(0.02, gt=0)
+    sigma_z_m: Num = Field(0.02, gt=0)
 
 
 class PointsIn(In):
@@ -212,9 +214,9 @@ class PointPublic(Out):
 class ObservationIn(In):
     image: str = Field(..., min_length=1, description="The image's name.")
     point: str = Field(..., min_length=1, description="The point's name.")
-    col: float
-    row: float
-    sigma_px: float = Field(0.5, gt=0)
+    col: Num
+    row: Num
+    sigma_px: Num = Field(0.5, gt=0)
 
 
 class ObservationsIn(In):

@@ -439,6 +439,10 @@ def set_fiducials(
                 f"(it has {', '.join(sorted(known))})",
                 loc=loc,
             )
+        if len(xy) != 2:
+            raise InvalidInput(
+                f"marks.{mark}: expected [col, row], got {len(xy)} value(s)", loc=loc
+            )
         col, row = (_finite(v, loc) for v in xy)
         if not (0 <= col <= img.width and 0 <= row <= img.height):
             raise InvalidInput(
@@ -627,7 +631,7 @@ def names_of(s: Session, ids: Iterable[str], model: Any) -> dict[str, str]:
     ids = list(set(ids))
     if not ids:
         return {}
-    return dict(s.execute(select(model.id, model.name).where(model.id.in_(ids))).tuples().all())
+    return dict(s.execute(select(model.id, model.name).where(model.id.in_(ids))).all())
 
 
 # ----------------------------------------------------------------------------- jobs
@@ -743,13 +747,9 @@ def cancel_job(s: Session, job_id: str) -> Job:
 
 
 def queue_depth(s: Session) -> dict[str, int]:
-    rows = (
-        s.execute(
-            select(Job.status, func.count()).where(Job.status.in_(ACTIVE)).group_by(Job.status)
-        )
-        .tuples()
-        .all()
-    )
+    rows = s.execute(
+        select(Job.status, func.count()).where(Job.status.in_(ACTIVE)).group_by(Job.status)
+    ).all()
     out = {"queued": 0, "running": 0}
     out.update({k: int(v) for k, v in rows})
     return out
@@ -833,6 +833,12 @@ def import_gcp_list(s: Session, project_id: str, text: str) -> tuple[int, int, l
         raise InvalidInput(
             f"gcp_list.txt line 1: PROJ cannot read the CRS {gcp.crs!r}", loc=["body", "line 1"]
         ) from exc
+    if src.is_geocentric:
+        raise InvalidInput(
+            f"gcp_list.txt line 1: the CRS {gcp.crs!r} is geocentric; give the points in a "
+            "projected or geographic CRS",
+            loc=["body", "line 1"],
+        )
     dst = CRS.from_user_input(p.crs_horizontal)
     warnings: list[str] = []
     coords: dict[str, tuple[float, float, float, int]] = {}

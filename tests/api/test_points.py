@@ -1,0 +1,215 @@
+"""Control points and their image measurements: JSON and CSV upserts, list, delete, and the
+OpenDroneMap gcp_list.txt import (0.5 px shift, CRS transform)."""
+
+from __future__ import annotations
+
+import pytest
+from pyproj import Transformer
+
+from tests.api.conftest import PROJECT_BODY, Block, Env, assert_problem, files_part, image_bytes
+
+CSV = {"Content-Type": "text/csv"}
+
+
+def test_points_json_upsert_by_name(env: Env, block: Block) -> None:
+    old = block.points["101"]
+    assert old["X"] == 460000.0
+    assert old["components"] == "xyz"
+    assert old["sigma_xy_m"] == 0.02
+    assert old["sigma_z_m"] == 0.02
+    assert block.points["104"]["components"] == "xy"
+    assert block.points["104"]["sigma_xy_m"] == 0.05
+    r = env.post(
+        f"{block.base}/points",
+        json={
+            "items": [
+                {"name": "101", "role": "check", "X": 1.5, "Y": 2.5, "Z": 3.5, "sigma_z_m": 0.1},
+                {"name": "N1", "role": "control", "X": 10, "Y": 20, "Z": 30, "components": "z"},
+            ]
+        },
+    )
+    assert r.status_code == 200, r.text
+    items = {p["name"]: p for p in r.json()["items"]}
+    assert items["101"]["id"] == old["id"]  # updated, not a new point
+    assert (items["101"]["role"], items["101"]["X"], items["101"]["sigma_z_m"]) == (
+        "check",
+        1.5,
+        0.1,
+    )
+    assert items["N1"]["components"] == "z"
+    listed = env.get(f"{block.base}/points").json()
+    assert len(listed["items"]) == 6
+    assert listed["next_cursor"] is None
+    # the measurements of the updated point stay
+    assert env.get(block.base).json()["counts"]["observations"] == 15
+
+
+def test_points_csv(env: Env, block: Block) -> None:
+    text = (
+        "name,role,X,Y,Z,components,sigma_xy_m,sigma_z_m\n"
+        "# a comment line\n"
+        "102,check,1.25,2.5,3.75,xyz,0.01,0.03\n"
+        "C9,control,460001.5,5550002.25,301.125,,,\n"
+    )
+    r = env.post(f"{block.base}/points", content=text.encode(), headers=CSV)
+    assert r.status_code == 200, r.text
+    items = {p["name"]: p for p in r.json()["items"]}
+    assert items["102"]["id"] == block.points["102"]["id"]
+    assert (items["102"]["role"], items["102"]["Z"], items["102"]["sigma_xy_m"]) == (
+        "check",
+        3.75,
+        0.01,
+    )
+    assert (items["C9"]["X"], items["C9"]["Y"], items["C9"]["Z"]) == (460001.5, 5550002.25, 301.125)
+    assert items["C9"]["components"] == "xyz"
+    assert env.get(block.base).json()["counts"]["points"] == 6
+
+
+def test_observations_json_and_csv(env: Env, block: Block) -> None:
+    assert len(block.observations) == 15
+    o = block.observations[0]
+    assert (o["image"], o["point"], o["col"], o["row"], o["sigma_px"]) == (
+        "a.png",
+        "101",
+        5.0,
+        4.0,
+        0.5,
+    )
+    assert o["image_id"] == block.images["a.png"]["id"]
+    assert o["point_id"] == block.points["101"]["id"]
+    # JSON update by (image, point)
+    r = env.post(
+        f"{block.base}/observations",
+        json={
+            "items": [{"image": "a.png", "point": "101", "col": 7.25, "row": 8.5, "sigma_px": 0.3}]
+        },
+    )
+    assert r.status_code == 200, r.text
+    (u,) = r.json()["items"]
+    assert u["id"] == o["id"]
+    assert (u["col"], u["row"], u["sigma_px"]) == (7.25, 8.5, 0.3)
+    # CSV: one update, one new (new point first)
+    env.post(
+        f"{block.base}/points",
+        json={"items": [{"name": "N", "role": "control", "X": 1, "Y": 2, "Z": 3}]},
+    )
+    text = "image,point,col,row,sigma_px\nb.jpg,101,1.5,2.5,\nc.tif,N,63.5,47.5,0.25\n"
+    r = env.post(f"{block.base}/observations", content=text.encode(), headers=CSV)
+    assert r.status_code == 200, r.text
+    got = {(i["image"], i["point"]): i for i in r.json()["items"]}
+    assert got[("b.jpg", "101")]["col"] == 1.5
+    assert got[("b.jpg", "101")]["sigma_px"] == 0.5
+    assert got[("c.tif", "N")]["row"] == 47.5
+    assert got[("c.tif", "N")]["sigma_px"] == 0.25
+    assert env.get(block.base).json()["counts"]["observations"] == 16
+    # paging
+    p1 = env.get(f"{block.base}/observations", params={"limit": 10}).json()
+    p2 = env.get(
+        f"{block.base}/observations", params={"limit": 10, "cursor": p1["next_cursor"]}
+    ).json()
+    assert len(p1["items"]) == 10
+    assert len(p2["items"]) == 6
+    assert p2["next_cursor"] is None
+    assert {i["id"] for i in p1["items"]}.isdisjoint({i["id"] for i in p2["items"]})
+
+
+def test_delete_point_and_observation(env: Env, block: Block) -> None:
+    o = block.observations[1]
+    assert env.delete(f"{block.base}/observations/{o['id']}").status_code == 204
+    assert_problem(env.delete(f"{block.base}/observations/{o['id']}"), 404, o["id"])
+    assert env.get(block.base).json()["counts"]["observations"] == 14
+    p = block.points["103"]
+    assert env.delete(f"{block.base}/points/{p['id']}").status_code == 204
+    assert_problem(env.delete(f"{block.base}/points/{p['id']}"), 404, p["id"])
+    counts = env.get(block.base).json()["counts"]
+    assert counts["points"] == 4
+    assert counts["observations"] == 11
+    names = {i["point"] for i in env.get(f"{block.base}/observations").json()["items"]}
+    assert "103" not in names
+
+
+def test_gcp_list_same_crs(env: Env, block: Block) -> None:
+    text = (
+        "EPSG:25833\n"
+        "460010.0 5550020.0 301.5 10 20 a.png G1\n"
+        "460010.0 5550020.0 301.5 11.25 21.75 b.jpg G1\n"
+        "# comment\n"
+        "\n"
+        "460100.5 5550200.25 299.0 0 0 c.tif G2\n"
+        "460300.0 5550300.0 298.0 30 40 a.png\n"
+    )
+    r = env.post(
+        f"{block.base}/imports/gcp-list",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert r.status_code == 201, r.text
+    assert r.json() == {"points": 3, "observations": 4, "warnings": []}
+    pts = {p["name"]: p for p in env.get(f"{block.base}/points").json()["items"]}
+    assert (pts["G1"]["X"], pts["G1"]["Y"], pts["G1"]["Z"]) == (460010.0, 5550020.0, 301.5)
+    assert pts["G1"]["role"] == "control"
+    unnamed = [n for n in pts if n not in block.points and n not in ("G1", "G2")]
+    assert len(unnamed) == 1
+    obs = {
+        (o["image"], o["point"]): o for o in env.get(f"{block.base}/observations").json()["items"]
+    }
+    # ODM's (0, 0) is the centre of the top-left pixel; ours is (0.5, 0.5)
+    assert (obs[("a.png", "G1")]["col"], obs[("a.png", "G1")]["row"]) == (10.5, 20.5)
+    assert (obs[("b.jpg", "G1")]["col"], obs[("b.jpg", "G1")]["row"]) == (11.75, 22.25)
+    assert (obs[("c.tif", "G2")]["col"], obs[("c.tif", "G2")]["row"]) == (0.5, 0.5)
+    assert (obs[("a.png", unnamed[0])]["col"], obs[("a.png", unnamed[0])]["row"]) == (30.5, 40.5)
+
+
+def test_gcp_list_other_crs_is_transformed(env: Env, block: Block) -> None:
+    lon, lat, h = 14.5, 50.1, 250.0
+    text = f"EPSG:4326\n{lon} {lat} {h} 10 20 a.png G1\n"
+    r = env.post(
+        f"{block.base}/imports/gcp-list",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["points"] == 1
+    assert r.json()["observations"] == 1
+    assert any("EPSG:4326" in w and "EPSG:25833" in w for w in r.json()["warnings"])
+    e, n = Transformer.from_crs("EPSG:4326", "EPSG:25833", always_xy=True).transform(lon, lat)
+    g1 = next(p for p in env.get(f"{block.base}/points").json()["items"] if p["name"] == "G1")
+    assert g1["X"] == pytest.approx(e, abs=1e-6)
+    assert g1["Y"] == pytest.approx(n, abs=1e-6)
+    assert g1["Z"] == h  # heights as given
+    assert 400000 < g1["X"] < 500000
+    assert 5_500_000 < g1["Y"] < 5_600_000
+
+
+def test_gcp_list_utm_zone_of_another_datum(env: Env) -> None:
+    """A WGS 84 / UTM 33N file into an ETRS89 / UTM 33N project: PROJ's transformation."""
+    pid = env.post("/v1/projects", json=PROJECT_BODY).json()["id"]
+    cam = env.post(
+        f"/v1/projects/{pid}/cameras",
+        json={
+            "name": "d",
+            "kind": "digital",
+            "focal_mm": 10,
+            "principal_point_mm": [0, 0],
+            "pixel_size_um": 3,
+            "sensor_px": [64, 48],
+        },
+    ).json()["id"]
+    env.post(
+        f"/v1/projects/{pid}/images",
+        files=[files_part("x.png", image_bytes())],
+        data={"camera_id": cam},
+    )
+    text = "EPSG:32633\n460000 5550000 300 1 2 x.png P\n"
+    r = env.post(
+        f"/v1/projects/{pid}/imports/gcp-list",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert r.status_code == 201, r.text
+    e, n = Transformer.from_crs("EPSG:32633", "EPSG:25833", always_xy=True).transform(
+        460000, 5550000
+    )
+    (p,) = env.get(f"/v1/projects/{pid}/points").json()["items"]
+    assert p["X"] == pytest.approx(e, abs=1e-6)
+    assert p["Y"] == pytest.approx(n, abs=1e-6)
