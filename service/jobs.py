@@ -207,8 +207,7 @@ def succeed(
         s.rollback()
         return False
     image_ids = dict(
-        s.execute(select(Image.name, Image.id).where(Image.project_id == job.project_id))
-        .all()
+        s.execute(select(Image.name, Image.id).where(Image.project_id == job.project_id)).all()
     )
     s.add(
         Result(

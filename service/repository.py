@@ -476,6 +476,11 @@ def set_approximate(s: Session, project_id: str, image_id: str, body: dict[str, 
 # ----------------------------------------------------------------------------- points
 
 
+def _at(source: str, index: int, line: int | None) -> str:
+    """Where an item is: ``points CSV line 4`` for a file, ``items[2]`` for a JSON body."""
+    return f"{source} line {line}" if line is not None else f"{source}[{index}]"
+
+
 def _point_check(i: int, p: PointRecord, where: str) -> None:
     for k in ("X", "Y", "Z"):
         _finite(getattr(p, k), ["body", "items", i, k])
@@ -506,7 +511,7 @@ def upsert_points(
         raise InvalidInput(f"{source}: no points given", loc=["body", "items"])
     seen: set[str] = set()
     for i, p in enumerate(points):
-        where = f"{source}[{i}] (point {p.name!r})"
+        where = f"{_at(source, i, p.line)} (point {p.name!r})"
         if not p.name or len(p.name) > 200:
             raise InvalidInput(
                 f"{where}: name must be 1 to 200 characters", loc=["body", "items", i, "name"]
@@ -566,7 +571,7 @@ def upsert_observations(
     points = {r.name: r for r in s.scalars(select(Point).where(Point.project_id == project_id))}
     seen: set[tuple[str, str]] = set()
     for i, o in enumerate(items):
-        where = f"{source}[{i}] (image {o.image!r}, point {o.point!r})"
+        where = f"{_at(source, i, o.line)} (image {o.image!r}, point {o.point!r})"
         loc: list[str | int] = ["body", "items", i]
         img = images.get(o.image)
         if img is None:

@@ -58,12 +58,14 @@ def obs_public(s: Session, rows: list[Observation]) -> list[ObservationPublic]:
 async def upsert_points(project_id: str, request: Request, s: SessionDep) -> Page[PointPublic]:
     """Add or update (by name) control and check points, as JSON ``{items}`` or as CSV; a
     wrong field, line or point is named and nothing is stored."""
+    source = "items"
     if json_or_csv(request) == "csv":
+        source = "points CSV"
         records = repo.points_from_csv(await read_text(request, "points CSV"))
     else:
         body = await read_json(request, PointsIn)
         records = [PointRecord(**i.model_dump()) for i in body.items]
-    rows = repo.upsert_points(s, project_id, records)
+    rows = repo.upsert_points(s, project_id, records, source)
     return Page(items=[point_public(p) for p in rows], next_cursor=None)
 
 
@@ -95,12 +97,14 @@ async def upsert_observations(
 ) -> Page[ObservationPublic]:
     """Add or update (by image and point) image measurements of points, as JSON or CSV, in
     pixels (centre of the top-left pixel at (0.5, 0.5))."""
+    source = "items"
     if json_or_csv(request) == "csv":
+        source = "observations CSV"
         records = repo.observations_from_csv(await read_text(request, "observations CSV"))
     else:
         body = await read_json(request, ObservationsIn)
         records = [ImageObservation(**i.model_dump()) for i in body.items]
-    rows = repo.upsert_observations(s, project_id, records)
+    rows = repo.upsert_observations(s, project_id, records, source)
     return Page(items=obs_public(s, rows), next_cursor=None)
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 __all__ = [
@@ -56,6 +56,8 @@ class PointRecord:
     components: Components = "xyz"
     sigma_xy_m: float = 0.02
     sigma_z_m: float = 0.02
+    #: The CSV line it was read from (for messages), None when it did not come from a file.
+    line: int | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,8 @@ class ImageObservation:
     col: float
     row: float
     sigma_px: float = 0.5
+    #: The CSV line it was read from (for messages), None when it did not come from a file.
+    line: int | None = field(default=None, compare=False)
 
 
 _POINT_REQUIRED = ("name", "role", "X", "Y", "Z")
@@ -156,6 +160,7 @@ def read_points_csv(*, text: str, source: str = "points.csv") -> list[PointRecor
                 Y=_number(source, line, "Y", r["Y"]),
                 Z=_number(source, line, "Z", r["Z"]),
                 components=comp,  # type: ignore[arg-type]
+                line=line,
                 **kw,
             )
         )
@@ -188,6 +193,7 @@ def read_observations_csv(*, text: str, source: str = "observations.csv") -> lis
                 point=r["point"],
                 col=_number(source, line, "col", r["col"]),
                 row=_number(source, line, "row", r["row"]),
+                line=line,
                 **kw,
             )
         )
