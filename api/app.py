@@ -19,7 +19,7 @@ from service.db import Database, open_database
 from service.storage import Storage
 
 from . import problems
-from .deps import require_key
+from .deps import KeyCache, require_key
 from .routes import cameras, images, jobs, points, projects, results, service
 from .routes._common import EXTRA_SCHEMAS
 
@@ -52,6 +52,7 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         storage.ensure()
         storage.sweep_uploads()
         app.state.db, app.state.storage, app.state.settings = db, storage, settings
+        app.state.keys = KeyCache(settings.key_cache_seconds)
         try:
             yield
         finally:

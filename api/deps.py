@@ -3,16 +3,19 @@ settings, the API key, paging."""
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from service import repository as repo
 from service.config import Settings
-from service.db import ApiKey, Database
+from service.db import Database
 from service.storage import Storage
 
 
@@ -45,13 +48,53 @@ DatabaseDep = Annotated[Database, Depends(get_db)]
 _bearer = HTTPBearer(auto_error=False, description="An API key (`aerotri keys create NAME`).")
 
 
-def require_key(
+class KeyCache:
+    """Keys found valid in the last ``ttl`` seconds, by their hash: a status request then
+    costs no key query. A revoked key stops working within ``ttl`` (5 s) on every process."""
+
+    def __init__(self, ttl: float = 5.0) -> None:
+        self.ttl = ttl
+        self._seen: dict[str, tuple[float, str]] = {}
+        self._lock = threading.Lock()
+
+    def lookup(self, key: str | None) -> str | None:
+        """The key's id when it was found valid within ``ttl``; None: ask :meth:`check`."""
+        if not key:
+            return None
+        with self._lock:
+            hit = self._seen.get(repo.key_digest(key))
+        if hit is not None and time.monotonic() - hit[0] < self.ttl:
+            return hit[1]
+        return None
+
+    def check(self, db: Database, key: str | None) -> str:
+        """The key's id; :class:`~service.errors.Unauthorized` for a missing or bad key."""
+        if not key:
+            with db.session() as s:
+                return repo.authenticate(s, None).id
+        digest = repo.key_digest(key)
+        now = time.monotonic()
+        with db.session() as s:
+            key_id = repo.authenticate(s, key).id
+        with self._lock:
+            if len(self._seen) > 10000:
+                self._seen.clear()
+            self._seen[digest] = (now, key_id)
+        return key_id
+
+
+async def require_key(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> ApiKey:
-    """The caller's API key from ``Authorization: Bearer <key>`` (401 without a valid one)."""
-    with get_db(request).session() as s:
-        return repo.authenticate(s, credentials.credentials if credentials else None)
+) -> str:
+    """The id of the caller's API key from ``Authorization: Bearer <key>`` (401 without a
+    valid one). A key seen valid lately is answered from memory, on the event loop."""
+    cache: KeyCache = request.app.state.keys
+    key = credentials.credentials if credentials else None
+    hit = cache.lookup(key)
+    if hit is not None:
+        return hit
+    return await run_in_threadpool(cache.check, get_db(request), key)
 
 
 Limit = Annotated[int, Query(ge=1, le=repo.MAX_LIMIT, description="Items per page.")]

@@ -187,7 +187,9 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port.")] = 8000,
     data_dir: DataDir = None,
-    workers: Annotated[int, typer.Option("--workers", help="Worker processes.", min=0)] = 1,
+    workers: Annotated[
+        int, typer.Option("--workers", help="Worker processes.", min=0, envvar="AEROTRI_WORKERS")
+    ] = 1,
 ) -> None:
     """Run the REST API and N workers on one data folder. Creates a first API key when none
     exists and prints it once."""

@@ -50,6 +50,12 @@ class Settings(BaseSettings):
         default=0.5, gt=0, description="How often the events stream looks at the job row."
     )
     sqlite_busy_timeout_ms: int = Field(default=30000, ge=0)
+    key_cache_seconds: float = Field(
+        default=5.0,
+        ge=0,
+        description="An API key found valid is trusted this long without a query (0: always "
+        "ask the database); a revoked key stops working within this time.",
+    )
 
     @field_validator("data_dir")
     @classmethod

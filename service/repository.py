@@ -95,6 +95,11 @@ def _finite(value: float, loc: list[str | int]) -> float:
 # ----------------------------------------------------------------------------- API keys
 
 
+def key_digest(key: str) -> str:
+    """The stored form of a key (SHA-256 hex)."""
+    return _hash_key(key)
+
+
 def _hash_key(key: str) -> str:
     # Keys are 256 random bits, so one SHA-256 is as strong as a slow password hash here.
     return hashlib.sha256(key.encode()).hexdigest()

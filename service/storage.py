@@ -20,7 +20,12 @@ import os
 import re
 import secrets
 import shutil
+import threading
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
 from .errors import InvalidInput, PayloadTooLarge
@@ -93,11 +98,51 @@ def _jpeg_size(path: Path) -> tuple[int, int] | None:
             fh.seek(length - 2, os.SEEK_CUR)
 
 
-def inspect_image(path: Path, *, name: str) -> ImageInfo:
-    """Decode the file once and return its format and size; :class:`InvalidInput` naming the
-    file when it is empty, truncated or not a TIFF, JPEG or PNG image."""
-    import cv2  # imported here: the API starts without loading OpenCV until an upload
+def _decode_size(path: str, fmt: str) -> tuple[int, int] | None:
+    """In the decoding process: decode once, the (width, height) of the result or None.
 
+    A JPEG is decoded at an eighth of its size (libjpeg's DCT scaling: it still reads every
+    entropy-coded block, so a damaged file fails), everything else in full."""
+    import cv2
+
+    flag = cv2.IMREAD_REDUCED_GRAYSCALE_8 if fmt == "jpeg" else cv2.IMREAD_UNCHANGED
+    img = cv2.imread(path, flag)
+    if img is None or img.size == 0:
+        return None
+    return int(img.shape[1]), int(img.shape[0])
+
+
+_decoder: ProcessPoolExecutor | None = None
+_decoder_lock = threading.Lock()
+
+
+def _decode_isolated(
+    path: Path, fmt: str, decode: Callable[[str, str], tuple[int, int] | None] | None = None
+) -> tuple[int, int] | str | None:
+    """Run :func:`_decode_size` in a separate process (one at a time).
+
+    The server's memory stays flat whatever the image (OpenCV holds about two copies of a
+    large TIFF while decoding it: 4.2 GB for a 2 GB file, measured by bench/api.py), and a
+    decoder that crashes on a hostile file takes down that process, not the server: then
+    ``"crashed"`` is returned and the next call starts a new process."""
+    global _decoder
+    with _decoder_lock:
+        if _decoder is None:
+            _decoder = ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"))
+        pool = _decoder
+    try:
+        return pool.submit(decode or _decode_size, str(path), fmt).result()
+    except BrokenProcessPool:
+        with _decoder_lock:
+            if _decoder is pool:
+                _decoder = None
+        return "crashed"
+
+
+def inspect_image(path: Path, *, name: str) -> ImageInfo:
+    """Decode the file once (in a separate process) and return its format and size;
+    :class:`InvalidInput` naming the file when it is empty, truncated or not a TIFF, JPEG or
+    PNG image that OpenCV can decode."""
     size = path.stat().st_size
     if size == 0:
         raise InvalidInput(f"{name}: the file is empty", loc=["files", name])
@@ -113,19 +158,24 @@ def inspect_image(path: Path, *, name: str) -> ImageInfo:
         raise InvalidInput(f"{name}: truncated JPEG (no end-of-image marker)", loc=["files", name])
     if fmt == "png" and b"IEND" not in tail:
         raise InvalidInput(f"{name}: truncated PNG (no IEND chunk)", loc=["files", name])
-    if fmt == "jpeg":
-        wh = _jpeg_size(path)
-        img = cv2.imread(str(path), cv2.IMREAD_REDUCED_GRAYSCALE_8)
-        if wh is None or img is None or img.shape[:2] != (-(-wh[1] // 8), -(-wh[0] // 8)):
-            raise InvalidInput(f"{name}: the JPEG image cannot be decoded", loc=["files", name])
-        return ImageInfo(fmt, suffix, wh[0], wh[1])
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
+    decoded = _decode_isolated(path, fmt)
+    if decoded == "crashed":
         raise InvalidInput(
-            f"{name}: the {fmt.upper()} image cannot be decoded (damaged or truncated)",
+            f"{name}: the image decoder failed on this file (damaged or hostile data)",
             loc=["files", name],
         )
-    return ImageInfo(fmt, suffix, int(img.shape[1]), int(img.shape[0]))
+    if fmt == "jpeg":
+        wh = _jpeg_size(path)
+        if wh is None or decoded is None or decoded != (-(-wh[0] // 8), -(-wh[1] // 8)):
+            raise InvalidInput(f"{name}: the JPEG image cannot be decoded", loc=["files", name])
+        return ImageInfo(fmt, suffix, wh[0], wh[1])
+    if decoded is None or isinstance(decoded, str):
+        raise InvalidInput(
+            f"{name}: the {fmt.upper()} image cannot be decoded (damaged, truncated, or over "
+            "OpenCV's limit of 2^30 pixels)",
+            loc=["files", name],
+        )
+    return ImageInfo(fmt, suffix, decoded[0], decoded[1])
 
 
 class Upload:

@@ -92,8 +92,14 @@ def list_jobs(
 
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic, responses=problems(404))
-def get_job(job_id: str, s: SessionDep) -> JobPublic:
-    return public(repo.get_job(s, job_id))
+async def get_job(job_id: str, db: DatabaseDep) -> JobPublic:
+    """The job's status, stage, progress, attempts, timings and error (one query)."""
+
+    def load() -> JobPublic:
+        with db.session() as s:
+            return public(repo.get_job(s, job_id))
+
+    return await run_in_threadpool(load)
 
 
 @router.post(

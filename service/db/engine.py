@@ -41,6 +41,9 @@ class Database:
             # One connection per thread; the API's threadpool and the worker's heartbeat thread
             # each get their own (SQLite serialises writers itself, waiting up to busy_timeout).
             kwargs["connect_args"] = {"check_same_thread": False, "timeout": busy_timeout_ms / 1e3}
+        # As many connections as the API's threadpool has threads (40), so that a burst of
+        # requests does not queue for a connection.
+        kwargs["pool_size"], kwargs["max_overflow"] = 20, 30
         self.engine: Engine = create_engine(url, **kwargs)
         if self.is_sqlite:
             event.listen(self.engine, "connect", _sqlite_pragmas(busy_timeout_ms))
@@ -60,9 +63,12 @@ class Database:
 
     def migrate(self) -> None:
         """Apply the Alembic migrations up to head (idempotent)."""
+        import logging
+
         from alembic import command
         from alembic.config import Config
 
+        logging.getLogger("alembic").setLevel(logging.WARNING)
         cfg = Config()
         cfg.set_main_option("script_location", str(MIGRATIONS))
         with self.engine.begin() as conn:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from service import repository as repo
@@ -79,6 +80,11 @@ def test_keys(env: Env, block: Block) -> None:
     assert env.client.get(url, headers=ok).status_code == 200
     with env.db.session() as s:
         assert repo.revoke_api_key(s, row.id) == 1
+    # A key found valid is trusted for key_cache_seconds (5 s by default) without a query.
+    cache = env.client.app.state.keys  # type: ignore[attr-defined]
+    assert env.client.get(url, headers=ok).status_code == 200
+    cache.ttl = 0.2
+    time.sleep(0.3)
     assert_problem(env.client.get(url, headers=ok), 401, "revoked")
     assert env.get(url).status_code == 200  # the first key still works
 
