@@ -288,12 +288,17 @@ def write_tiff(path: Path, target_bytes: float) -> tuple[int, int]:
 
 
 def _decode(path: str) -> None:
-    """Subprocess: time the service's decode check of ``path``; its own peak RSS."""
-    from service.storage import inspect_image
+    """Subprocess: time the service's decode itself (service.storage._decode_size, which the
+    service runs in its decoding process) on ``path``; this process's peak RSS is that of the
+    decoding process."""
+    from service.storage import _decode_size, inspect_image
 
+    inspect_image(Path(path), name=Path(path).name)  # the check as the service runs it
     t0 = time.perf_counter()
-    info = inspect_image(Path(path), name=Path(path).name)
+    wh = _decode_size(path, "tiff")
     dt = time.perf_counter() - t0
+    assert wh is not None
+    info = type("Info", (), {"width": wh[0], "height": wh[1]})
     peak = proc_status(os.getpid(), "VmHWM")
     print(json.dumps({"time": dt, "peak": peak, "width": info.width, "height": info.height}))
 
@@ -646,8 +651,8 @@ def upload_bench(args: argparse.Namespace, tmp: Path, env: dict[str, str]) -> No
     print(f"    streaming (server wrote all bytes)  {strm:7.2f} s  {gb / strm:6.2f} GB/s")
     print(f"    then fsync + decode check + db      {aft:7.2f} s")
     print(
-        f"    decode check alone (inspect_image, separate process) {dec['time']:.2f} s, "
-        f"its peak RSS {dec['peak'] / 1e9:.2f} GB"
+        f"    decode check alone (the decoding process's work) {dec['time']:.2f} s, "
+        f"peak RSS of the decoding process {dec['peak'] / 1e9:.2f} GB (not the server's)"
     )
     print(f"  baseline: loopback TCP copy + fsync   {b:7.2f} s  {gb / b:6.2f} GB/s")
     print(f"  reference: bare uvicorn, body discarded {u:5.2f} s  {gb / u:6.2f} GB/s")
