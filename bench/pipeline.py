@@ -35,9 +35,10 @@ from workers.pipeline import run_pipeline  # noqa: E402
 from workers.synth import write_block  # noqa: E402
 
 
-def bare_pycolmap(block: Path, work: Path, max_features: int, size: int) -> float:
-    """Seconds for extract + exhaustive match + incremental mapping, camera fixed."""
+def bare_pycolmap(block: Path, work: Path, max_features: int, size: int) -> dict[str, float]:
+    """Seconds for extract, exhaustive match and incremental mapping, camera fixed."""
     db = work / "database.db"
+    times: dict[str, float] = {}
     t0 = time.perf_counter()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
@@ -52,7 +53,9 @@ def bare_pycolmap(block: Path, work: Path, max_features: int, size: int) -> floa
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
+    times["extract"] = time.perf_counter() - t0
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    times["match"] = time.perf_counter() - t0 - times["extract"]
     opts = pycolmap.IncrementalPipelineOptions()
     opts.ba_refine_focal_length = False
     opts.ba_refine_principal_point = False
@@ -60,7 +63,8 @@ def bare_pycolmap(block: Path, work: Path, max_features: int, size: int) -> floa
     opts.structure_less_registration_fallback = False
     (work / "sparse").mkdir()
     pycolmap.incremental_mapping(db, block / "images", work / "sparse", opts)
-    return time.perf_counter() - t0
+    times["map"] = time.perf_counter() - t0 - times["extract"] - times["match"]
+    return times
 
 
 def main() -> None:
@@ -83,7 +87,9 @@ def main() -> None:
         )
         inputs = read_block(block)
         options = PipelineOptions(matching=MatchingOptions(max_features=args.max_features))
-        ours, base, stages = [], [], []
+        ours: list[float] = []
+        stages: list[dict[str, float]] = []
+        bare: list[dict[str, float]] = []
         for r in range(args.runs):
             work = Path(tmp) / f"ours{r}"
             t0 = time.perf_counter()
@@ -92,7 +98,7 @@ def main() -> None:
             stages.append(result.timings)
             bw = Path(tmp) / f"bare{r}"
             bw.mkdir()
-            base.append(bare_pycolmap(block, bw, args.max_features, args.scan_px))
+            bare.append(bare_pycolmap(block, bw, args.max_features, args.scan_px))
             shutil.rmtree(work)
             shutil.rmtree(bw)
     print(
@@ -101,7 +107,18 @@ def main() -> None:
     )
     for name in stages[0]:
         print(f"  {name:10s} {statistics.median(s[name] for s in stages):8.2f} s")
-    o, b = statistics.median(ours), statistics.median(base)
+    for name in bare[0]:
+        print(f"  bare {name:7s} {statistics.median(s[name] for s in bare):8.2f} s")
+    pairs = (("features", "extract"), ("matching", "match"), ("sfm", "map"))
+    for ours_stage, bare_step in pairs:
+        d = statistics.median(
+            s[ours_stage] - b[bare_step] for s, b in zip(stages, bare, strict=True)
+        )
+        print(f"  {ours_stage} - bare {bare_step}: {d:+.2f} s")
+    extra = [n for n in stages[0] if n not in {p[0] for p in pairs}]
+    fixed = statistics.median(sum(s[n] for n in extra) for s in stages)
+    print(f"  ours' own stages ({', '.join(extra)}): {fixed:.2f} s")
+    o, b = statistics.median(ours), statistics.median(sum(x.values()) for x in bare)
     print(f"ours (whole pipeline)            {o:8.2f} s")
     print(f"bare pycolmap (extract+match+map) {b:8.2f} s")
     print(f"ratio ours / bare pycolmap        {o / b:8.2f}  (goal <= 1.15)")

@@ -4,7 +4,11 @@ The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
 
     project.json       {"crs": {"horizontal": "EPSG:25833", "vertical": "ellipsoidal"},
                         "angle_unit": "deg", "allow_ballpark_vertical": false}
-    camera.txt         calibration protocol in the seed's layout, or camera.json (API.md body)
+    camera.txt         calibration protocol in the seed's layout, or camera.json (API.md body):
+                       one camera for every image; or, for several cameras:
+    cameras/           <camera name>.json (API.md camera body) or <camera name>.txt (the
+                       seed's protocol layout), one file per camera, and
+    image_cameras.csv  image,camera: every image with the name of its camera
     images/            the images
     points.csv         name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]
     observations.csv   image,point,col,row[,sigma_px]
@@ -14,6 +18,10 @@ The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
                        "approximate-orientation"); with it the control may be fewer than 3
 
 Every error names the file and, where it applies, the line, the image or the point.
+
+A single camera file gives the camera name ``camera``. ``BlockInputs.camera`` is that single
+camera; on a block of several cameras it raises (:class:`InputError`), so that code that does
+not yet look up each image's camera (``camera_of``) fails loudly instead of using the wrong one.
 """
 
 from __future__ import annotations
@@ -55,21 +63,71 @@ class ApproximateOrientation:
     sigma_angle: float | None = None
 
 
+#: The camera name of a block with one camera file (camera.txt / camera.json).
+SINGLE_CAMERA = "camera"
+
+
 @dataclass(frozen=True)
 class BlockInputs:
-    """Everything a pipeline run needs, validated for form (not yet for geometry)."""
+    """Everything a pipeline run needs, validated for form (not yet for geometry).
+
+    ``cameras`` maps camera names to calibrations, ``image_camera`` every image file name to
+    its camera's name (with one camera it may be left empty: every image is that camera's).
+    """
 
     root: Path
     crs_horizontal: str
     crs_vertical: str
     angle_unit: str
     allow_ballpark_vertical: bool
-    camera: CameraCalibration
+    cameras: dict[str, CameraCalibration]
     images: tuple[str, ...]  # file names in images/, sorted
     points: tuple[PointRecord, ...]
     observations: tuple[ImageObservation, ...]
     fiducials: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
     approximate: dict[str, ApproximateOrientation] = field(default_factory=dict)
+    image_camera: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            raise InputError("the block has no camera", stage="ingest", code="no_camera")
+        mapping = dict(self.image_camera)
+        if not mapping and len(self.cameras) == 1:
+            only = next(iter(self.cameras))
+            mapping = {n: only for n in self.images}
+        missing = [n for n in self.images if n not in mapping]
+        if missing:
+            raise InputError(
+                f"image_cameras.csv: no camera for {len(missing)} image(s): "
+                + ", ".join(missing[:10]),
+                stage="ingest",
+            )
+        unknown = sorted({c for c in mapping.values() if c not in self.cameras})
+        if unknown:
+            raise InputError(
+                f"image_cameras.csv: unknown camera(s) {', '.join(unknown)}", stage="ingest"
+            )
+        object.__setattr__(self, "image_camera", mapping)
+
+    @property
+    def camera(self) -> CameraCalibration:
+        """The camera of a single-camera block; raises on a block of several cameras."""
+        if len(self.cameras) != 1:
+            raise InputError(
+                f"the block has {len(self.cameras)} cameras ({', '.join(sorted(self.cameras))}): "
+                "there is no single camera, use camera_of(image)",
+                stage="ingest",
+            )
+        return next(iter(self.cameras.values()))
+
+    def camera_of(self, image: str) -> CameraCalibration:
+        """The calibration of an image's camera."""
+        return self.cameras[self.image_camera[image]]
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        """The cameras that images use, sorted (the adjustment's camera order)."""
+        return tuple(sorted(set(self.image_camera.values())))
 
     @property
     def image_dir(self) -> Path:
@@ -119,27 +177,112 @@ def _project(root: Path) -> dict[str, Any]:
     }
 
 
-def _camera(root: Path) -> CameraCalibration:
-    txt, js = root / "camera.txt", root / "camera.json"
+def _calibration_file(path: Path, label: str) -> CameraCalibration:
+    """One calibration file: ``.txt`` in the seed's protocol layout, ``.json`` the API.md
+    camera body. ``label`` is the path named in errors (e.g. ``cameras/rmk.json``)."""
     try:
-        if txt.exists():
-            return read_protocol_text(text=_read(txt))
-        if js.exists():
-            try:
-                data = json.loads(_read(js))
-            except json.JSONDecodeError as exc:
-                raise InputError(
-                    f"camera.json line {exc.lineno}: {exc.msg}", stage="ingest"
-                ) from exc
-            return CameraCalibration.from_dict(data)
+        if path.suffix == ".txt":
+            return read_protocol_text(text=_read(path))
+        try:
+            data = json.loads(_read(path))
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{label} line {exc.lineno}: {exc.msg}", stage="ingest") from exc
+        return CameraCalibration.from_dict(data)
     except CalibrationError as exc:
-        name = "camera.txt" if txt.exists() else "camera.json"
-        raise InputError(f"{name}: {exc}", stage="ingest") from exc
-    raise InputError(
-        "camera.txt or camera.json: the block has no calibration protocol",
-        stage="ingest",
-        code="no_camera",
-    )
+        raise InputError(f"{label}: {exc}", stage="ingest") from exc
+    except InputError as exc:
+        if str(exc).startswith(path.name):  # _read names the bare file name
+            raise InputError(label + str(exc)[len(path.name) :], stage="ingest") from exc
+        raise
+
+
+def _cameras(
+    root: Path, images: tuple[str, ...]
+) -> tuple[dict[str, CameraCalibration], dict[str, str]]:
+    """The block's cameras and each image's camera name (module docstring)."""
+    txt, js, folder = root / "camera.txt", root / "camera.json", root / "cameras"
+    single = [p for p in (txt, js) if p.exists()]
+    if folder.exists():
+        if single:
+            raise InputError(
+                f"{single[0].name} and cameras/: give either one camera file or the cameras/ "
+                "folder with image_cameras.csv",
+                stage="ingest",
+            )
+        return _camera_folder(root, images)
+    if not single:
+        raise InputError(
+            "camera.txt or camera.json: the block has no calibration protocol",
+            stage="ingest",
+            code="no_camera",
+        )
+    cal = _calibration_file(single[0], single[0].name)  # camera.txt first, as before
+    return {SINGLE_CAMERA: cal}, {n: SINGLE_CAMERA for n in images}
+
+
+def _camera_folder(
+    root: Path, images: tuple[str, ...]
+) -> tuple[dict[str, CameraCalibration], dict[str, str]]:
+    folder = root / "cameras"
+    if not folder.is_dir():
+        raise InputError("cameras: not a folder", stage="ingest")
+    cameras: dict[str, CameraCalibration] = {}
+    for path in sorted(folder.iterdir()):
+        if path.name.startswith(".") or path.suffix not in (".json", ".txt"):
+            continue
+        name = path.stem
+        if name in cameras:
+            raise InputError(
+                f"cameras/{path.name}: camera {name!r} is given twice (cameras/{name}.json and "
+                f"cameras/{name}.txt)",
+                stage="ingest",
+            )
+        cameras[name] = _calibration_file(path, f"cameras/{path.name}")
+    if not cameras:
+        raise InputError(
+            "cameras/: no <camera name>.json or <camera name>.txt calibration protocol",
+            stage="ingest",
+            code="no_camera",
+        )
+    path = root / "image_cameras.csv"
+    if not path.exists():
+        raise InputError(
+            "image_cameras.csv: missing (with cameras/, it names each image's camera)",
+            stage="ingest",
+        )
+    reader = csv.DictReader(io.StringIO(_read(path)))
+    if reader.fieldnames is None or [f.strip() for f in reader.fieldnames] != ["image", "camera"]:
+        raise InputError("image_cameras.csv line 1: header must be image,camera", stage="ingest")
+    image_set = set(images)
+    mapping: dict[str, str] = {}
+    for row in reader:
+        line = reader.line_num
+        image, cam = (row.get("image") or "").strip(), (row.get("camera") or "").strip()
+        if image not in image_set:
+            raise InputError(
+                f"image_cameras.csv line {line}: unknown image {image!r} (not in images/)",
+                stage="ingest",
+            )
+        if image in mapping:
+            raise InputError(
+                f"image_cameras.csv line {line}: image {image!r} given twice", stage="ingest"
+            )
+        if cam not in cameras:
+            raise InputError(
+                f"image_cameras.csv line {line}: unknown camera {cam!r} for image {image!r} "
+                f"(cameras/ holds {', '.join(cameras)})",
+                stage="ingest",
+            )
+        mapping[image] = cam
+    missing = [n for n in images if n not in mapping]
+    if missing:
+        raise InputError(
+            f"image_cameras.csv: {len(missing)} image(s) of images/ not listed: "
+            + ", ".join(missing[:10])
+            + (" ..." if len(missing) > 10 else ""),
+            stage="ingest",
+        )
+    return cameras, mapping
 
 
 def _fiducials(root: Path, images: set[str]) -> dict[str, dict[str, tuple[float, float]]]:
@@ -228,7 +371,10 @@ def read_block(root: Path | str) -> BlockInputs:
     if not root.is_dir():
         raise InputError(f"{root.name}: not a folder", stage="ingest")
     project = _project(root)
-    camera = _camera(root)
+    if not (root / "cameras").exists() and not any(
+        (root / n).exists() for n in ("camera.txt", "camera.json")
+    ):
+        _cameras(root, ())  # the missing calibration is named before the images are looked at
     image_dir = root / "images"
     if not image_dir.is_dir():
         raise InputError("images/: missing from the block folder", stage="ingest")
@@ -237,6 +383,7 @@ def read_block(root: Path | str) -> BlockInputs:
     )
     if len(images) < 2:
         raise InputError(f"images/: {len(images)} image(s), at least 2 needed", stage="ingest")
+    cameras, image_camera = _cameras(root, images)
     try:
         points = tuple(read_points_csv(text=_read(root / "points.csv")))
         observations = tuple(read_observations_csv(text=_read(root / "observations.csv")))
@@ -261,10 +408,11 @@ def read_block(root: Path | str) -> BlockInputs:
         crs_vertical=project["vertical"],
         angle_unit=project["angle_unit"],
         allow_ballpark_vertical=project["allow_ballpark_vertical"],
-        camera=camera,
+        cameras=cameras,
         images=images,
         points=points,
         observations=observations,
         fiducials=_fiducials(root, image_set),
         approximate=_approximate(root, image_set),
+        image_camera=image_camera,
     )

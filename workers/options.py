@@ -27,13 +27,20 @@ class MatchingOptions:
     max_image_size: int | None = None  # None: full resolution
     max_features: int = 8192
     sequential_overlap: int = 6
+    #: Spatial: each image is paired with this many nearest images (projection centres from
+    #: the GNSS positions of approximate.csv) ...
+    spatial_neighbours: int = 10
+    #: ... no further apart than this (metres in the adjustment frame; None: no limit).
+    spatial_max_distance_m: float | None = None
 
 
 @dataclass(frozen=True)
 class AdjustmentSettings:
     """The bundle adjustment (service.photogrammetry.bundle)."""
 
-    image_sigma_um: float | None = None  # None: half a pixel of each image
+    #: Sigma of the tie point measurements; None: estimated from the block (a variance
+    #: component, starting from half a pixel of each image; workers/stages/adjust.py).
+    image_sigma_um: float | None = None
     robust: Literal["none", "huber", "cauchy"] = "none"
     blunder_detection: bool = True
     self_calibration: tuple[Literal["focal", "principal_point", "radial", "decentring"], ...] = ()

@@ -21,6 +21,7 @@ The folder (input of ``aerotri process``)::
     project.json       {"crs": {"horizontal", "vertical"}, "angle_unit": "deg"}
     camera.txt         film: the protocol in the seed's text layout
     camera.json        digital: the API.md camera body
+    cameras/, image_cameras.csv  instead, for a mixed digital block (``second_camera_px``)
     images/            one TIFF (film) or JPEG (digital) per image
     points.csv         name,role,X,Y,Z,components,sigma_xy_m,sigma_z_m
     observations.csv   image,point,col,row,sigma_px   (top-left pixel centre at (0.5, 0.5))
@@ -36,12 +37,13 @@ columns hold these file names. The folder is written under a temporary name next
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -186,6 +188,12 @@ class SynthOptions:
         Paint a white target with a dark ring at every control and check point.
     image_format : {"tif", "jpg"}, optional
         Default: TIFF for film, JPEG (quality 95) for digital.
+    second_camera_px : int, optional
+        Digital only: a mixed block. The images of the odd strips are taken by a second
+        camera ``B``, the same lens on a sensor of this many pixels on the long side (another
+        pixel size and image size); the first camera is ``A``. The folder then has
+        ``cameras/A.json``, ``cameras/B.json`` and ``image_cameras.csv`` instead of
+        ``camera.json``.
     """
 
     seed: int = 0
@@ -211,6 +219,7 @@ class SynthOptions:
     blur_px: float = 0.5
     targets: bool = True
     image_format: Literal["tif", "jpg"] | None = None
+    second_camera_px: int | None = None
 
     def __post_init__(self) -> None:
         if self.camera not in ("film", "digital"):
@@ -219,6 +228,13 @@ class SynthOptions:
             raise ShapeMismatch(f"scan_px: expected 200..20000 pixels, got {self.scan_px}")
         if not float(self.noise_px) >= 0:
             raise ShapeMismatch(f"noise_px: must be >= 0, got {self.noise_px}")
+        if self.second_camera_px is not None:
+            if self.camera != "digital":
+                raise ShapeMismatch("second_camera_px: only for camera 'digital'")
+            if not 200 <= int(self.second_camera_px) <= 20000:
+                raise ShapeMismatch(
+                    f"second_camera_px: expected 200..20000 pixels, got {self.second_camera_px}"
+                )
         if self.image_format not in (None, "tif", "jpg"):
             raise ShapeMismatch(f"image_format: expected 'tif' or 'jpg', got {self.image_format!r}")
         if self.centre is None and self.crs not in DEFAULT_CENTRES:
@@ -267,6 +283,12 @@ class BlockPlan:
         File names.
     point_names : dict point index -> name
         Control ``C01..``, check ``K01..``.
+    cameras : dict camera name -> CameraCalibration
+        With ``second_camera_px``: ``A`` (= ``calibration``) and ``B``; otherwise empty.
+    image_camera : tuple of str
+        The camera name of every image (with ``cameras``), else empty.
+    image_sizes : tuple of (width, height)
+        Every image's size (``image_size`` unless the block has two cameras).
     """
 
     options: SynthOptions
@@ -281,6 +303,13 @@ class BlockPlan:
     shift: NDArray[np.float64]
     image_names: tuple[str, ...]
     point_names: dict[int, str]
+    cameras: dict[str, CameraCalibration] = field(default_factory=dict)
+    image_camera: tuple[str, ...] = ()
+    image_sizes: tuple[tuple[int, int], ...] = ()
+
+    def size_of(self, i: int) -> tuple[int, int]:
+        """Image ``i``'s (width, height)."""
+        return self.image_sizes[i] if self.image_sizes else self.image_size
 
     @property
     def control(self) -> NDArray[np.int64]:
@@ -418,6 +447,34 @@ def plan_block(options: SynthOptions) -> BlockPlan:
             distortion=distortion,
         )
         interiors = [io] * k
+    cameras: dict[str, CameraCalibration] = {}
+    image_camera: tuple[str, ...] = ()
+    sizes: tuple[tuple[int, int], ...] = ()
+    if o.second_camera_px is not None:
+        pixel_b = max(_SENSOR_MM) / int(o.second_camera_px)
+        base = _digital_calibration(pixel_b)
+        cal_b = dataclasses.replace(base, name=base.name + " B")
+        assert cal_b.sensor_px is not None
+        io_b = InteriorOrientation.digital(
+            width=cal_b.sensor_px[0],
+            height=cal_b.sensor_px[1],
+            pixel_size_mm=pixel_b,
+            principal_point_mm=pp,
+            distortion=distortion_from_calibration(
+                calibration=cal_b, interpolation=None, tol_mm=1e-6
+            ),
+        )
+        calibration = dataclasses.replace(calibration, name=calibration.name + " A")
+        cameras = {"A": calibration, "B": cal_b}
+        odd = np.asarray(block.strip) % 2 == 1
+        image_camera = tuple("B" if b else "A" for b in odd)
+        interiors = [io_b if b else io for b, io in zip(odd, interiors, strict=True)]
+        sizes = tuple(
+            (int(cal_b.sensor_px[0]), int(cal_b.sensor_px[1]))
+            if b
+            else (int(size[0]), int(size[1]))
+            for b in odd
+        )
     roles = np.asarray(block.problem.point_role)
     names = {
         int(p): f"C{j + 1:02d}" for j, p in enumerate(np.flatnonzero(roles == PointRole.CONTROL))
@@ -447,6 +504,9 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         shift=shift,
         image_names=tuple(f"{n}.{o.format}" for n in block.problem.image_names),
         point_names=names,
+        cameras=cameras,
+        image_camera=image_camera,
+        image_sizes=sizes,
     )
 
 
@@ -556,7 +616,6 @@ def _write(
     marked = np.concatenate([ctl, chk])
     true_pts = np.asarray(block.true_points)
     names = plan.point_names
-    w, h = plan.image_size
     (out / "images").mkdir()
     (out / "truth").mkdir()
     texture = ground_texture(
@@ -568,6 +627,7 @@ def _write(
     params = [cv2.IMWRITE_JPEG_QUALITY, 95] if opts.format == "jpg" else []
     for i in range(k_images):  # a loop over the images
         t0 = time.perf_counter()
+        w, h = plan.size_of(i)
         img = render_image(
             shape=(h, w),
             interior=plan.interiors[i],
@@ -640,7 +700,8 @@ def _write(
             px[here] = plan.interiors[i].ideal_mm_to_pixel(true_mm[here])
     obs_rng = np.random.default_rng(np.random.SeedSequence([int(opts.seed), 5, 2]))
     px += obs_rng.normal(0.0, 1.0, px.shape) * float(opts.noise_px)
-    inside = (px[:, 0] > 0) & (px[:, 0] < w) & (px[:, 1] > 0) & (px[:, 1] < h)
+    wh = np.array([plan.size_of(i) for i in range(k_images)], dtype=np.float64)[o_img]
+    inside = (px[:, 0] > 0) & (px[:, 0] < wh[:, 0]) & (px[:, 1] > 0) & (px[:, 1] < wh[:, 1])
     sigma_px = max(float(opts.noise_px), _MIN_SIGMA_PX)
     measured = [
         ImageObservation(
@@ -656,7 +717,17 @@ def _write(
     (out / "observations.csv").write_text(write_observations_csv(measured), "utf-8")
 
     # ---- camera, project, block.json
-    if opts.camera == "film":
+    if plan.cameras:
+        (out / "cameras").mkdir()
+        for cam_name, cal in plan.cameras.items():
+            body = json.dumps(cal.to_dict(), indent=2) + "\n"
+            (out / "cameras" / f"{cam_name}.json").write_text(body, "utf-8")
+        _csv(
+            out / "image_cameras.csv",
+            ["image", "camera"],
+            [[plan.image_names[i], plan.image_camera[i]] for i in range(k_images)],
+        )
+    elif opts.camera == "film":
         text = write_protocol_text(calibration=plan.calibration)
         (out / "camera.txt").write_text(text, "utf-8")
     else:
@@ -679,7 +750,7 @@ def _write(
         "camera": opts.camera,
         "camera_name": plan.calibration.name,
         "image_format": opts.format,
-        "image_size": [w, h],
+        "image_size": list(plan.image_size),
         "pixel_size_mm": plan.pixel_mm,
         "gsd_m": block.gsd_m,
         "flying_height_m": block.flying_height_m,
@@ -715,6 +786,7 @@ def _write(
             {
                 "name": plan.image_names[i],
                 "strip": int(block.strip[i]),
+                **({"camera": plan.image_camera[i]} if plan.image_camera else {}),
                 **({"scan": plan.scans[i]} if plan.scans else {}),
             }
             for i in range(k_images)

@@ -77,3 +77,93 @@ def test_unknown_crs_is_named(tmp_path: Path) -> None:
     (d / "project.json").write_text(json.dumps({"crs": {"horizontal": "EPSG:99999"}}))
     with pytest.raises(InputError, match=r"project.json: .*EPSG:99999"):
         read_block(d).project_crs()
+
+
+def _two_cameras(tmp: Path) -> Path:
+    """The block of _block with cameras/ (one .txt, one .json) and image_cameras.csv."""
+    d = _block(tmp)
+    (d / "cameras").mkdir()
+    (d / "camera.txt").rename(d / "cameras" / "rmk.txt")
+    digital = {
+        "name": "frame camera",
+        "kind": "digital",
+        "focal_mm": 35.0,
+        "principal_point_mm": [0.0, 0.0],
+        "pixel_size_um": 6.0,
+        "sensor_px": [30, 20],
+    }
+    (d / "cameras" / "dmc.json").write_text(json.dumps(digital))
+    (d / "image_cameras.csv").write_text("image,camera\na.tif,rmk\nb.tif,dmc\n")
+    return d
+
+
+def test_reads_a_block_of_two_cameras(tmp_path: Path) -> None:
+    b = read_block(_two_cameras(tmp_path))
+    assert b.image_camera == {"a.tif": "rmk", "b.tif": "dmc"}
+    assert b.camera_of("a.tif").focal_mm == pytest.approx(152.135)
+    assert b.camera_of("b.tif").kind == "digital"
+    assert b.camera_names == ("dmc", "rmk")
+    with pytest.raises(InputError, match=r"2 cameras \(dmc, rmk\).*camera_of"):
+        _ = b.camera
+
+
+def test_a_single_camera_file_is_the_camera_of_every_image(tmp_path: Path) -> None:
+    b = read_block(_block(tmp_path))
+    assert b.image_camera == {"a.tif": "camera", "b.tif": "camera"}
+    assert b.camera is b.camera_of("b.tif")
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: (d / "image_cameras.csv").unlink(), "image_cameras.csv: missing"),
+        (
+            lambda d: (d / "image_cameras.csv").write_text("image,cam\na.tif,rmk\n"),
+            "image_cameras.csv line 1: header must be image,camera",
+        ),
+        (
+            lambda d: (d / "image_cameras.csv").write_text(
+                "image,camera\na.tif,rmk\nb.tif,zeiss\n"
+            ),
+            r"image_cameras.csv line 3: unknown camera 'zeiss' for image 'b.tif'",
+        ),
+        (
+            lambda d: (d / "image_cameras.csv").write_text("image,camera\na.tif,rmk\n"),
+            r"image_cameras.csv: 1 image\(s\) of images/ not listed: b.tif",
+        ),
+        (
+            lambda d: (d / "image_cameras.csv").write_text(
+                "image,camera\na.tif,rmk\nc.tif,rmk\nb.tif,dmc\n"
+            ),
+            "image_cameras.csv line 3: unknown image 'c.tif'",
+        ),
+        (
+            lambda d: (d / "image_cameras.csv").write_text(
+                "image,camera\na.tif,rmk\na.tif,dmc\nb.tif,dmc\n"
+            ),
+            "image_cameras.csv line 3: image 'a.tif' given twice",
+        ),
+        (
+            lambda d: (d / "cameras" / "dmc.json").write_text('{"name": "x", "kind": "digital"}'),
+            "cameras/dmc.json: ",
+        ),
+        (lambda d: (d / "cameras" / "dmc.json").write_text("{"), "cameras/dmc.json line 1"),
+        (
+            lambda d: shutil.copy(d / "cameras" / "rmk.txt", d / "cameras" / "dmc.txt"),
+            "camera 'dmc' is given twice",
+        ),
+        (
+            lambda d: shutil.copy(d / "cameras" / "rmk.txt", d / "camera.txt"),
+            "camera.txt and cameras/: give either one",
+        ),
+        (
+            lambda d: [p.unlink() for p in (d / "cameras").iterdir()],
+            "cameras/: no <camera name>.json",
+        ),
+    ],
+)
+def test_bad_camera_folders_are_named(tmp_path: Path, change, message: str) -> None:  # type: ignore[no-untyped-def]
+    d = _two_cameras(tmp_path)
+    change(d)
+    with pytest.raises(InputError, match=message):
+        read_block(d)

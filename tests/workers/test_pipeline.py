@@ -8,6 +8,7 @@ Accuracy targets (issue 5): every image oriented; check point RMSE <= 1 GSD hori
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import shutil
@@ -20,10 +21,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 from workers.block import read_block
 from workers.errors import InputError
-from workers.options import MatchingOptions, PipelineOptions
+from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import STAGES, run_pipeline
 from workers.synth import write_block
 
@@ -51,6 +53,21 @@ def _accuracy(block: Path, workdir: Path) -> dict[str, float]:
     t = {r["image"]: r for r in _rows(block / "truth" / "exterior.csv")}
     e = {r["image"]: r for r in _rows(workdir / "results" / "exterior.csv")}
     centre = [np.linalg.norm([float(e[n][c]) - float(t[n][c]) for c in "XYZ"]) for n in e]
+    # Exterior orientation error over its reported sigma, RMS over the images per element.
+    cols = ("X", "Y", "Z", "omega", "phi", "kappa")
+    ratio = [
+        float(
+            np.sqrt(
+                np.mean(
+                    [
+                        ((float(e[n][c]) - float(t[n][c])) / float(e[n][f"sigma_{c}"])) ** 2
+                        for n in e
+                    ]
+                )
+            )
+        )
+        for c in cols
+    ]
     chk = rep["summary"]["check"]
     return {
         "oriented": rep["oriented_images"],
@@ -59,7 +76,17 @@ def _accuracy(block: Path, workdir: Path) -> dict[str, float]:
         "check_z": chk["rmse_Z"] / gsd,
         "centre": float(np.median(centre)) / gsd,
         "check_count": chk["count"],
+        "sigma0": rep["sigma0"],
+        "eo_error_over_sigma": float(np.median(ratio)),
     }
+
+
+def _assert_precision_honest(acc: dict[str, float]) -> None:
+    """The reported sigmas fit the errors against the truth: with the tie sigma fixed at half
+    a pixel (SIFT is good to ~0.15 px here) the median ratio over X..kappa was 2.4-5.6 and
+    sigma0 0.28; a few images share one datum error, so the ratio scatters about 1."""
+    assert 0.8 < acc["sigma0"] < 1.25, acc
+    assert acc["eo_error_over_sigma"] < 2.0, acc
 
 
 def _assert_accurate(acc: dict[str, float]) -> None:
@@ -87,20 +114,37 @@ def film_run(film_block: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
 def test_film_block_end_to_end(film_block: Path, film_run: Path) -> None:
     acc = _accuracy(film_block, film_run)
     _assert_accurate(acc)
+    _assert_precision_honest(acc)
     rep = json.loads((film_run / "results" / "report.json").read_text())
-    assert 0.1 < rep["sigma0"] < 2.0
     assert rep["tie_points"] > 1000
     opk = (film_run / "results" / "exterior.opk").read_text().splitlines()
     assert len(opk) == 1 + acc["images"]
 
 
+def _write_gnss(block: Path, sigma_m: float, imu: bool, seed: int) -> None:
+    """approximate.csv from the truth plus Gaussian noise of ``sigma_m`` (and 0.01 deg)."""
+    rng = np.random.default_rng(seed)
+    head = "image,X,Y,Z,sigma_position_m" + (",omega,phi,kappa,sigma_angle" if imu else "")
+    lines = [head]
+    for t in _rows(block / "truth" / "exterior.csv"):
+        xyz = [float(t[c]) + rng.normal(0, sigma_m) for c in "XYZ"]
+        row = [t["image"], *map(repr, xyz), repr(sigma_m)]
+        if imu:
+            ang = [float(t[c]) + rng.normal(0, 0.01) for c in ("omega", "phi", "kappa")]
+            row += [*map(repr, ang), "0.01"]
+        lines.append(",".join(row))
+    (block / "approximate.csv").write_text("\n".join(lines) + "\n")
+
+
 @pytest.mark.parametrize(
-    ("camera", "strips", "images_per_strip", "scan_px"),
-    [("film", 3, 5, 1000), ("digital", 2, 4, 1200)],
+    ("camera", "strips", "images_per_strip", "scan_px", "strategy"),
+    [("film", 3, 5, 1000, "spatial"), ("digital", 2, 4, 1200, "exhaustive")],
 )
 def test_more_blocks_end_to_end(
-    camera: str, strips: int, images_per_strip: int, scan_px: int, tmp_path: Path
+    camera: str, strips: int, images_per_strip: int, scan_px: int, strategy: str, tmp_path: Path
 ) -> None:
+    """The 3 x 5 film block with navigation-grade GNSS (2 m) and spatial pairs: each image
+    with its 10 nearest, fewer pairs than the 105 of exhaustive matching."""
     block = tmp_path / "block"
     write_block(
         block,
@@ -110,8 +154,46 @@ def test_more_blocks_end_to_end(
         camera=camera,
         scan_px=scan_px,
     )
-    run_pipeline(read_block(block), tmp_path / "work", OPTIONS)
-    _assert_accurate(_accuracy(block, tmp_path / "work"))
+    if strategy == "spatial":
+        _write_gnss(block, 2.0, imu=False, seed=6)
+    options = dataclasses.replace(
+        OPTIONS, matching=dataclasses.replace(OPTIONS.matching, strategy=strategy)
+    )
+    run_pipeline(read_block(block), tmp_path / "work", options)
+    acc = _accuracy(block, tmp_path / "work")
+    _assert_accurate(acc)
+    _assert_precision_honest(acc)
+    matching = json.loads((tmp_path / "work" / "stages" / "matching.json").read_text())
+    n = strips * images_per_strip
+    assert matching["strategy"] == strategy
+    if strategy == "spatial":
+        assert matching["pairs_tried"] < n * (n - 1) // 2, matching
+    else:
+        assert matching["pairs_tried"] == n * (n - 1) // 2, matching
+
+
+def test_spatial_without_every_position_falls_back_to_exhaustive(
+    film_block: Path, film_run: Path, tmp_path: Path
+) -> None:
+    block = tmp_path / "block"
+    shutil.copytree(film_block, block)
+    _write_gnss(block, 2.0, imu=False, seed=7)
+    lines = (block / "approximate.csv").read_text().splitlines()
+    dropped = lines.pop(3).split(",")[0]
+    (block / "approximate.csv").write_text("\n".join(lines) + "\n")
+    work = tmp_path / "work"
+    shutil.copytree(film_run, work)
+    for f in (work / "stages").glob("*"):
+        if f.stem not in ("ingest", "interior", "features"):
+            f.unlink()
+    options = dataclasses.replace(OPTIONS, matching=MatchingOptions(strategy="spatial"))
+    run_pipeline(read_block(block), work, options, stop_after="matching")
+    meta = json.loads((work / "stages" / "matching.json").read_text())
+    assert meta["strategy"] == "exhaustive"
+    assert meta["pairs_tried"] == 28
+    assert any(
+        "'spatial' needs a GNSS position" in w and dropped in w for w in meta["_warnings"]
+    ), meta["_warnings"]
 
 
 def test_wrong_control_point_is_found_and_named(
@@ -251,13 +333,7 @@ def test_gnss_positions_fix_the_datum_without_control(
     _write_rows(block / "points.csv", rows)
     obs = [r for r in _rows(block / "observations.csv") if r["point"] in {p["name"] for p in rows}]
     _write_rows(block / "observations.csv", obs)
-    rng = np.random.default_rng(5)
-    lines = ["image,X,Y,Z,sigma_position_m,omega,phi,kappa,sigma_angle"]
-    for t in _rows(block / "truth" / "exterior.csv"):
-        xyz = [float(t[c]) + rng.normal(0, 0.1) for c in "XYZ"]
-        ang = [float(t[c]) + rng.normal(0, 0.01) for c in ("omega", "phi", "kappa")]
-        lines.append(",".join([t["image"], *map(repr, xyz), "0.1", *map(repr, ang), "0.01"]))
-    (block / "approximate.csv").write_text("\n".join(lines) + "\n")
+    _write_gnss(block, 0.1, imu=True, seed=5)
     work = tmp_path / "work"
     shutil.copytree(film_run, work)
     for f in (work / "stages").glob("*"):
@@ -270,3 +346,46 @@ def test_gnss_positions_fix_the_datum_without_control(
     # The GNSS centres are good to 0.1 m: the adjusted ones stay within a few decimetres.
     assert acc["centre"] * json.loads((block / "truth" / "block.json").read_text())["gsd_m"] < 0.5
     assert result.report["summary"]["control"]["count"] == 0
+
+
+def test_block_of_two_cameras_end_to_end(tmp_path: Path) -> None:
+    """A mixed digital block: strip 0 by camera A (1200 px), strip 1 by camera B (the same
+    lens on a 900 px sensor: another pixel size). Each image must go through its own camera
+    (through A's pixel size B's images would be 33 % too large and nothing would fit)."""
+    block = tmp_path / "block"
+    write_block(
+        block,
+        seed=4,
+        strips=2,
+        images_per_strip=4,
+        camera="digital",
+        scan_px=1200,
+        second_camera_px=900,
+    )
+    inputs = read_block(block)
+    assert inputs.camera_names == ("A", "B")
+    work = tmp_path / "work"
+    run_pipeline(inputs, work, OPTIONS)
+    acc = _accuracy(block, work)
+    _assert_accurate(acc)
+    interior = json.loads((work / "stages" / "interior.json").read_text())["images"]
+    assert {n: e["camera"] for n, e in interior.items()} == inputs.image_camera
+    assert {e["width"] for e in interior.values()} == {1200, 900}
+    adj = json.loads((work / "stages" / "adjust.json").read_text())
+    assert adj["calibration_cameras"] == ["A", "B"]
+    # Self-calibration: one group of parameters per camera (rerun from the adjustment).
+    for f in (work / "stages").glob("*"):
+        if f.stem in ("adjust", "report"):
+            f.unlink()
+    options = dataclasses.replace(
+        OPTIONS, adjustment=AdjustmentSettings(self_calibration=("radial",))
+    )
+    run_pipeline(inputs, work, options)
+    adj = json.loads((work / "stages" / "adjust.json").read_text())
+    assert adj["calibration_cameras"] == ["A", "B"]
+    cal = np.asarray(adj["calibration"])
+    assert cal.shape == (2, 8)
+    # K1..K3 estimated per camera, f and principal point held at each protocol's values.
+    assert not np.allclose(cal[0, 3:6], cal[1, 3:6], rtol=0, atol=1e-9)
+    assert_allclose(cal[:, 0], [inputs.cameras[c].focal_mm for c in "AB"])
+    _assert_accurate(_accuracy(block, work))

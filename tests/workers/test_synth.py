@@ -83,20 +83,29 @@ def interiors_of(folder: Path) -> dict[str, InteriorOrientation]:
             )
             for im in info["images"]
         }
-    cal = CameraCalibration.from_dict(json.loads((folder / "camera.json").read_text()))
-    assert cal.sensor_px is not None
-    assert cal.pixel_size_mm is not None
-    io = InteriorOrientation.digital(
-        width=cal.sensor_px[0],
-        height=cal.sensor_px[1],
-        pixel_size_mm=cal.pixel_size_mm,
-        principal_point_mm=cal.principal_point_mm,
-        distortion=distortion_from_calibration(calibration=cal, interpolation=None),
-    )
-    return {im["name"]: io for im in info["images"]}
+    if (folder / "cameras").exists():  # a mixed block: cameras/<name>.json, image_cameras.csv
+        _, rows = read_csv(folder / "image_cameras.csv")
+        cams = {r["image"]: folder / "cameras" / f"{r['camera']}.json" for r in rows}
+    else:
+        cams = {im["name"]: folder / "camera.json" for im in info["images"]}
+    out = {}
+    for name, path in cams.items():
+        cal = CameraCalibration.from_dict(json.loads(path.read_text()))
+        assert cal.sensor_px is not None
+        assert cal.pixel_size_mm is not None
+        out[name] = InteriorOrientation.digital(
+            width=cal.sensor_px[0],
+            height=cal.sensor_px[1],
+            pixel_size_mm=cal.pixel_size_mm,
+            principal_point_mm=cal.principal_point_mm,
+            distortion=distortion_from_calibration(calibration=cal, interpolation=None),
+        )
+    return out
 
 
 def focal_of(folder: Path) -> float:
+    if (folder / "cameras").exists():
+        return float(json.loads((folder / "cameras" / "A.json").read_text())["focal_mm"])
     if (folder / "camera.txt").exists():
         return read_protocol_text(text=(folder / "camera.txt").read_text("utf-8")).focal_mm
     return float(json.loads((folder / "camera.json").read_text())["focal_mm"])
@@ -206,6 +215,30 @@ def test_measurements_are_noisy_projections_of_the_truth(
     assert np.abs(res.mean(axis=0)).max() < 4 * 0.3 / np.sqrt(m / 2)
     rms = float(np.sqrt(np.mean(res**2)))
     assert 0.3 * (1 - 4 / np.sqrt(2 * m)) < rms < 0.3 * (1 + 4 / np.sqrt(2 * m))
+
+
+def test_a_mixed_block_of_two_digital_cameras(tmp_path: Path) -> None:
+    """second_camera_px: strip 1 by camera B (the same lens, 450 px): its own files, image
+    size and pixel size, and its measurements are projections through B's interior."""
+    folder = tmp_path / "mixed"
+    write_block(folder, **{**DIGITAL, "second_camera_px": 450})
+    assert not (folder / "camera.json").exists()
+    block = read_block(folder)
+    assert block.camera_names == ("A", "B")
+    for name in block.images:
+        cam = block.camera_of(name)
+        img = cv2.imread(str(folder / "images" / name), cv2.IMREAD_UNCHANGED)
+        assert cam.sensor_px == (img.shape[1], img.shape[0])
+        assert block.image_camera[name] == ("B" if name.startswith("S01") else "A")
+    assert block.cameras["A"].sensor_px == (600, 400)
+    assert block.cameras["B"].sensor_px == (450, 300)
+    assert block.cameras["A"].focal_mm == block.cameras["B"].focal_mm
+    res = observation_residuals(folder)
+    m = res.size
+    rms = float(np.sqrt(np.mean(res**2)))
+    assert 0.3 * (1 - 4 / np.sqrt(2 * m)) < rms < 0.3 * (1 + 4 / np.sqrt(2 * m))
+    with pytest.raises(ShapeMismatch, match="second_camera_px: only for camera 'digital'"):
+        SynthOptions(second_camera_px=450)
 
 
 def test_truth_round_trips_to_simulate(film_dir: Path) -> None:

@@ -54,8 +54,9 @@ def absolute(ctx: StageContext) -> None:
     names: list[str] = meta["images"]
     index = {n: i for i, n in enumerate(names)}
     C, R = model_poses(arr)
-    f = inputs.camera.focal_mm
-    pp = inputs.camera.principal_point_mm
+    # Each image's own camera (BlockInputs.camera_of): f and principal point per image.
+    f = np.array([inputs.camera_of(n).focal_mm for n in names])
+    pp = np.array([inputs.camera_of(n).principal_point_mm for n in names])
     ios = interior_orientations(ctx)
     interior_meta = ctx.load("interior")[0]["images"]
     mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in names}
@@ -155,7 +156,7 @@ def absolute(ctx: StageContext) -> None:
     # by the SfM model's own deformation, about a GSD: the tolerance is never below 3 GSD.
     first = fit_similarity3d(source=src, target=local, weights=W)
     height = float(np.median(first.apply(C)[:, 2]) - np.median(first.apply(arr["points"])[:, 2]))
-    gsd = float(np.median(list(mm_px.values()))) / f * abs(height)
+    gsd = float(np.median([mm_px[n] / f[index[n]] for n in names])) * abs(height)
     tolerance = max(opts.control_tolerance_m, 3.0 * gsd)
     keep = np.ones(len(given), dtype=bool)
     excluded: list[dict[str, Any]] = []

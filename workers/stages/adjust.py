@@ -2,18 +2,38 @@
 results back in the project CRS with omega-phi-kappa relative to grid east/north/up.
 
 Tie points (from the SfM, in ideal mm) and the control/check measurements (tested in stage 6)
-enter with their sigmas (``image_sigma_um``, default half a pixel of each image; the user's
-``sigma_px`` for measured points). Control points excluded by stage 6 stay in the block as tie
-points. Output orientation: ``R_out = M R_local`` with ``M`` the station rotation of
-service.crs.LocalFrame (CONVENTIONS.md, the last Rotation bullet); the angles' covariance is
-propagated through that map numerically (central differences).
+enter with their sigmas (``image_sigma_um``; the user's ``sigma_px`` for measured points).
+
+With ``image_sigma_um`` None (the default) the tie points' sigma is *estimated*: a first
+adjustment with half a pixel, then the tie group's variance factor ``s`` from its residuals
+and redundancy numbers (variance component estimation, Foerstner 1979; Koch, "Parameter
+estimation and hypothesis testing in linear models", sec. 3.7; here trimmed at the data
+snooping's critical value, :func:`variance_factor`), and the final adjustment with ``s`` times
+half a pixel, warm-started from the first, repeated while the factor of the tie observations
+that data snooping kept is more than 5 % off 1 (``adjustment_runs`` in the output).
+
+Without it the tie points, which dominate the redundancy, set the a posteriori sigma0
+alone: SIFT on sharp imagery is good to 0.1-0.2 px, so sigma0 came out near 0.3 and scaled
+the covariance of the whole block by 0.1, although the datum rests on the control
+measurements whose sigma (``sigma_px``) was right: the exterior orientation sigmas were 2-6
+times too small (measured on synthetic blocks against the truth; the same with error-free
+tie points carrying 0.14 px noise, so it is not a SIFT bias). The variance factor of the
+control/check measurements is reported, not applied:
+``sigma_px`` is the user's statement, and sigma0 tests it.
+
+Control points excluded by stage 6 stay in the block as tie points. Output orientation:
+``R_out = M R_local`` with ``M`` the station rotation of service.crs.LocalFrame (CONVENTIONS.md,
+the last Rotation bullet); the angles' covariance is propagated through that map numerically
+(central differences).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
+from scipy.special import ndtri
 
 from service.crs import LocalFrame
 from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
@@ -33,6 +53,40 @@ from .interior import interior_orientations
 def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
     R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
     return np.stack(angles_from_matrix(M @ R), axis=-1)
+
+
+def variance_factor(
+    residuals_mm: np.ndarray,
+    sigma_mm: np.ndarray,
+    redundancy: np.ndarray,
+    trim: float | None = None,
+) -> float | None:
+    """The variance factor ``s`` of one group of image observations (module docstring).
+
+    The whitened residuals ``x = (v / sigma) / sqrt(r)`` ((m, 2) components) have the
+    standard deviation ``s``: ``s = sqrt(sum (v/sigma)^2 / sum r)``. With ``trim`` (the data
+    snooping's critical value) the sums run over ``|x| <= trim s`` only, by fixed-point
+    iteration from the robust start ``1.4826 median |x|`` (the normal distribution's MAD
+    factor): what data snooping would leave, estimated before it. None when fewer than 10
+    components have a redundancy number above 0.05.
+    """
+    u = np.asarray(residuals_mm, dtype=np.float64) / np.asarray(sigma_mm, dtype=np.float64)[:, None]
+    r = np.asarray(redundancy, dtype=np.float64)
+    ok = r > 0.05
+    if int(ok.sum()) < 10:
+        return None
+    u, r = u[ok], r[ok]
+    if trim is None:
+        return float(np.sqrt(np.sum(u**2) / np.sum(r)))
+    x = np.abs(u) / np.sqrt(r)
+    s = float(1.4826 * np.median(x))
+    for _ in range(50):
+        keep = x <= trim * s
+        new = float(np.sqrt(np.sum(u[keep] ** 2) / np.sum(r[keep])))
+        if abs(new - s) <= 1e-6 * s:
+            break
+        s = new
+    return s
 
 
 def adjust(ctx: StageContext) -> None:
@@ -108,39 +162,102 @@ def adjust(ctx: StageContext) -> None:
         R_out = rotation_matrix(*to_radians(g.angles, unit))  # type: ignore[arg-type]
         imu_ang[q] = np.stack(angles_from_matrix(M.T @ R_out))
         imu_sig[q] = float(to_radians(g.sigma_angle, unit))  # type: ignore[arg-type]
-    problem = problem_from_arrays(
-        image_camera=np.zeros(len(names), dtype=np.int64),
-        position=ab["C"],
-        angles=np.stack(angles_from_matrix(ab["R"]), axis=-1),
-        focal_mm=[inputs.camera.focal_mm],
-        principal_point_mm=[inputs.camera.principal_point_mm],
-        points=initial,
-        point_role=role,
-        obs_image=oi,
-        obs_point=np.concatenate(obs_p).astype(np.int64),
-        obs_mm=np.vstack(obs_mm),
-        obs_sigma_mm=np.concatenate(obs_s),
-        obs_mm_per_px=mm_px[oi],
-        control_xyz=given,
-        control_sigma_m=sigma,
-        gnss_image=np.asarray(g_img, dtype=np.int64),
-        gnss_xyz=g_xyz,
-        gnss_sigma_m=g_sig,
-        imu_image=np.asarray([i for i, _ in imu], dtype=np.int64),
-        imu_angles=imu_ang,
-        imu_sigma_rad=imu_sig,
-        image_names=names,
-        point_names=point_names,
+    obs_sigma = np.concatenate(obs_s)
+    # One camera of the adjustment (and one self-calibration group) per camera of the block
+    # that an oriented image uses, in name order.
+    cam_names = sorted({inputs.image_camera[n] for n in names})
+    image_camera = np.array([cam_names.index(inputs.image_camera[n]) for n in names])
+    is_tie = np.concatenate(obs_p) < n_tie
+
+    def build(position: Any, angles: Any, points: Any, obs_sig: np.ndarray) -> Any:
+        return problem_from_arrays(
+            image_camera=image_camera,
+            position=position,
+            angles=angles,
+            focal_mm=[inputs.cameras[c].focal_mm for c in cam_names],
+            principal_point_mm=[inputs.cameras[c].principal_point_mm for c in cam_names],
+            points=points,
+            point_role=role,
+            obs_image=oi,
+            obs_point=np.concatenate(obs_p).astype(np.int64),
+            obs_mm=np.vstack(obs_mm),
+            obs_sigma_mm=obs_sig,
+            obs_mm_per_px=mm_px[oi],
+            control_xyz=given,
+            control_sigma_m=sigma,
+            gnss_image=np.asarray(g_img, dtype=np.int64),
+            gnss_xyz=g_xyz,
+            gnss_sigma_m=g_sig,
+            imu_image=np.asarray([i for i, _ in imu], dtype=np.int64),
+            imu_angles=imu_ang,
+            imu_sigma_rad=imu_sig,
+            image_names=names,
+            point_names=point_names,
+        )
+
+    settings = AdjustmentOptions(
+        robust=opts.robust,
+        blunder_detection=opts.blunder_detection,
+        self_calibration=opts.self_calibration,
+        max_iterations=opts.max_iterations,
     )
-    result = bundle_adjust(
-        problem,
-        AdjustmentOptions(
-            robust=opts.robust,
-            blunder_detection=opts.blunder_detection,
-            self_calibration=opts.self_calibration,
-            max_iterations=opts.max_iterations,
-        ),
-    )
+    angles0 = np.stack(angles_from_matrix(ab["R"]), axis=-1)
+    tie_factor: float | None = None
+    runs = 0  # bundle adjustments run
+    if opts.image_sigma_um is None and n_tie:
+        # The tie sigma estimated (module docstring): a first adjustment for the residuals
+        # and redundancy numbers (no rejections, no covariance), then the final one.
+        first = bundle_adjust(
+            build(ab["C"], angles0, initial, obs_sigma),
+            dataclasses.replace(
+                settings, blunder_detection=True, max_rejections=0, compute_covariance=False
+            ),
+        )
+        sel = first.used & is_tie
+        n_tests = 2 * int(first.used.sum()) + int(np.isfinite(sigma).sum())
+        crit = settings.critical_value or max(3.29, float(-ndtri(settings.alpha / (2 * n_tests))))
+        tie_factor = variance_factor(
+            first.residuals_mm[sel], obs_sigma[sel], first.redundancy_numbers[sel], trim=crit
+        )
+        runs += 1
+        if tie_factor is not None:
+            tie_sigma = tie_sigma * tie_factor
+            obs_sigma = np.where(is_tie, obs_sigma * tie_factor, obs_sigma)
+            problem = build(first.position, first.angles, first.points, obs_sigma)
+        else:
+            problem = build(ab["C"], angles0, initial, obs_sigma)
+    else:
+        problem = build(ab["C"], angles0, initial, obs_sigma)
+    result = bundle_adjust(problem, settings)
+    runs += 1
+    # Then the non-robust factor over the tie observations kept by data snooping, until it
+    # is within 5 % of 1 (one or two more adjustments, each warm-started).
+    for _ in range(3 if tie_factor is not None else 0):
+        sel = result.used & is_tie
+        f_ = variance_factor(
+            result.residuals_mm[sel], obs_sigma[sel], result.redundancy_numbers[sel]
+        )
+        if f_ is None or abs(f_ - 1.0) < 0.05:
+            break
+        assert tie_factor is not None
+        tie_factor *= f_
+        tie_sigma = tie_sigma * f_
+        obs_sigma = np.where(is_tie, obs_sigma * f_, obs_sigma)
+        problem = build(result.position, result.angles, result.points, obs_sigma)
+        result = bundle_adjust(problem, settings)
+        runs += 1
+    # The a posteriori sigma0 of each group (relative to its a priori sigma): about 1 for
+    # both when the stochastic model fits (the tie group's by construction when estimated).
+    factors: dict[str, float | None] = {"tie": None, "control_measurements": None}
+    if result.redundancy_numbers.any():
+        for key, group in (("tie", is_tie), ("control_measurements", ~is_tie)):
+            sel = result.used & group
+            f_ = variance_factor(
+                result.residuals_mm[sel],
+                obs_sigma[sel],
+                result.redundancy_numbers[sel],
+            )
+            factors[key] = f_
     ctx.warnings.extend(result.warnings)
     # Back to the project CRS.
     C_out = frame.from_local(enu=result.position)
@@ -243,13 +360,22 @@ def adjust(ctx: StageContext) -> None:
             "multiplicity_histogram": {str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
             "rejected_observations": rejections,
             "image_sigma_um": float(np.median(np.atleast_1d(tie_sigma)) * 1000),
+            "image_sigma_estimated": tie_factor is not None,
+            "tie_sigma_factor": tie_factor,
+            "adjustment_runs": runs,
+            "variance_factors": factors,
             "adjustment_timings": result.timings,
             "calibration": None if result.calibration is None else result.calibration.tolist(),
+            "calibration_cameras": cam_names,
         },
         {
             "tie_points_local": result.points[:n_tie],
             "tie_points": frame.from_local(enu=result.points[:n_tie])
             if n_tie
             else np.zeros((0, 3)),
+            # The tracks that the adjustment kept: tie point index and image index (into
+            # ``exterior``) of every used tie observation.
+            "tie_obs_point": problem.obs_point[tie_used].astype(np.int64),
+            "tie_obs_image": problem.obs_image[tie_used].astype(np.int64),
         },
     )

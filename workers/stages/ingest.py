@@ -39,12 +39,13 @@ def ingest(ctx: StageContext) -> None:
     for p in control:
         if p.name not in measured:
             ctx.warnings.append(f"control point '{p.name}' is measured in no image")
-    if inputs.camera.kind == "digital" and inputs.camera.sensor_px is not None:
-        w, h = inputs.camera.sensor_px
-        for name, (iw, ih) in sizes.items():
-            if (iw, ih) != (w, h):
-                raise InputError(
-                    f"images/{name}: {iw} x {ih} px, but the camera's sensor is {w} x {h}",
-                    stage="ingest",
-                )
+    for name, (iw, ih) in sizes.items():
+        cam = inputs.camera_of(name)
+        if cam.kind == "digital" and cam.sensor_px is not None and (iw, ih) != cam.sensor_px:
+            w, h = cam.sensor_px
+            raise InputError(
+                f"images/{name}: {iw} x {ih} px, but the sensor of its camera "
+                f"'{inputs.image_camera[name]}' is {w} x {h}",
+                stage="ingest",
+            )
     ctx.save({"sizes": sizes})

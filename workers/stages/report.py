@@ -130,6 +130,9 @@ def report(ctx: StageContext) -> None:
             for n, e in interior.items()
         },
         "calibration": adj["calibration"],
+        "calibration_cameras": adj.get("calibration_cameras"),
+        "image_sigma_estimated": adj.get("image_sigma_estimated", False),
+        "variance_factors": adj.get("variance_factors"),
         "timings": timings,
         "warnings": warnings,
     }

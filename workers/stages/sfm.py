@@ -5,9 +5,11 @@ keypoint is mapped through its image's exact interior orientation (fiducial tran
 distortion, stage 2) to ideal image mm and written back as pixels of a *virtual* distortion-
 free pinhole image of the same size, ``col = x'/p + W/2``, ``row = H/2 - y'/p`` (``p`` the
 image's mean scan pixel), with the camera ``PINHOLE(f/p, f/p, W/2 + x0/p, H/2 - y0/p)`` held
-fixed. COLMAP's geometric verification, mapping and its poses are then exact in our image
-frame (CONVENTIONS.md: ``R = R_cw^T diag(1, -1, -1)``), whatever the scan's rotation,
-shrinkage or the lens distortion; only the approximation-free conversion back to mm remains.
+fixed: one COLMAP camera per image (its own camera's f and principal point, its own scan
+pixel), so a block of several cameras needs nothing more. COLMAP's geometric verification,
+mapping and its poses are then exact in our image frame (CONVENTIONS.md:
+``R = R_cw^T diag(1, -1, -1)``), whatever the scan's rotation, shrinkage or the lens
+distortion; only the approximation-free conversion back to mm remains.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
+from service.crs import LocalFrame
 
 from .. import colmap
 from ..errors import StageFailed
@@ -24,9 +28,9 @@ from .interior import interior_orientations
 
 def _virtual(ctx: StageContext) -> dict[str, dict[str, float]]:
     meta = ctx.load("interior")[0]["images"]
-    cam = ctx.inputs.camera
     out = {}
     for name, e in meta.items():
+        cam = ctx.inputs.camera_of(name)
         p = float(e["mm_per_px"])
         w, h = int(e["width"]), int(e["height"])
         x0, y0 = cam.principal_point_mm
@@ -94,20 +98,63 @@ def features(ctx: StageContext) -> None:
     ctx.save({"keypoints": dict(report.keypoints), "virtual": virt})
 
 
+def spatial_positions(ctx: StageContext) -> dict[str, list[float]] | None:
+    """Every image's GNSS position (approximate.csv) in a local east-north-up frame at their
+    mean (service.crs.LocalFrame: metres, so that distances are true distances whatever the
+    project CRS), or None when an image has none; the missing images are named in a warning.
+    """
+    inputs = ctx.inputs
+    missing = [n for n in inputs.images if n not in inputs.approximate]
+    if missing:
+        shown = ", ".join(missing[:10]) + (
+            f" and {len(missing) - 10} more" if len(missing) > 10 else ""
+        )
+        ctx.warnings.append(
+            f"matching strategy 'spatial' needs a GNSS position (approximate.csv) of every "
+            f"image; {len(missing)} of {len(inputs.images)} have none ({shown}): "
+            "matched exhaustively instead"
+        )
+        return None
+    xyz = np.array([[a.X, a.Y, a.Z] for a in (inputs.approximate[n] for n in inputs.images)])
+    frame = LocalFrame.create(crs=inputs.project_crs(), centre=xyz.mean(axis=0))
+    local = frame.to_local(xyz=xyz)
+    return {n: local[i].tolist() for i, n in enumerate(inputs.images)}
+
+
 def matching(ctx: StageContext) -> None:
+    """Pairs exhaustive, sequential (file name order: synth and most scanners name the images
+    strip by strip) or spatial: each image with its ``spatial_neighbours`` nearest images by
+    GNSS position. Spatial without a position for every image falls back to exhaustive with a
+    warning: a surveyor asking for spatial matching wants the block oriented, and exhaustive
+    pairs find every overlap that spatial pairs would (only slower), whereas an error would
+    stop a job that can succeed."""
     db = ctx.workdir / "colmap" / "database.db"
     m = ctx.options.matching
+    strategy = m.strategy
+    positions = spatial_positions(ctx) if strategy == "spatial" else None
+    if strategy == "spatial" and positions is None:
+        strategy = "exhaustive"
     report = colmap.match(
         database_path=db,
-        strategy=m.strategy,
-        options=colmap.MatchOptions(overlap=m.sequential_overlap),
+        strategy=strategy,
+        options=colmap.MatchOptions(
+            overlap=m.sequential_overlap,
+            max_neighbours=m.spatial_neighbours,
+            max_pair_distance=m.spatial_max_distance_m,
+        ),
         order=list(ctx.inputs.images),
-        positions=None,
+        positions=positions,
         cancel=ctx.cancelled,
     )
     for name in report.isolated_images:
         ctx.warnings.append(f"image '{name}' overlaps no other image (no verified pair)")
-    ctx.save({"pairs_tried": report.pairs_tried, "pairs_verified": report.pairs_verified})
+    ctx.save(
+        {
+            "strategy": strategy,
+            "pairs_tried": report.pairs_tried,
+            "pairs_verified": report.pairs_verified,
+        }
+    )
 
 
 def sfm(ctx: StageContext) -> None:
