@@ -48,14 +48,25 @@ class MatchingJobOptions(_Options):
     sequential_overlap: int = Field(
         6, ge=1, le=100, description="Neighbours in sequential matching."
     )
+    spatial_neighbours: int = Field(
+        10,
+        ge=1,
+        le=200,
+        description="Spatial matching: pairs with this many nearest images "
+        "(by GNSS position; without positions for every image the job matches exhaustively and "
+        "says so in its warnings).",
+    )
+    spatial_max_distance_m: float | None = Field(
+        None, gt=0, description="Spatial matching: no pair further apart than this (m)."
+    )
 
 
 class AdjustmentJobOptions(_Options):
     image_sigma_um: float | None = Field(
         None,
         gt=0,
-        description="A priori sigma of tie point measurements in um (None: half a "
-        "pixel of each image).",
+        description="Sigma of the tie point measurements in um (None: estimated from the "
+        "block as a variance component, starting from half a pixel).",
     )
     robust: Literal["none", "huber", "cauchy"] = Field("none", description="Robust loss.")
     blunder_detection: bool = Field(

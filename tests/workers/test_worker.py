@@ -1,0 +1,153 @@
+"""workers.worker: the job's options (service.options.JobOptions, the API's schema) map onto
+the pipeline's typed options with the same defaults, field by field; the block folder written
+for a job reads back as the project's inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from service.options import JobOptions
+from workers.options import PipelineOptions
+from workers.worker import pipeline_options
+
+
+def _fields(obj: object) -> dict[str, object]:
+    out = {}
+    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+        v = getattr(obj, f.name)
+        out[f.name] = _fields(v) if dataclasses.is_dataclass(v) else v
+    return out
+
+
+def test_defaults_agree_field_by_field() -> None:
+    assert pipeline_options(JobOptions().model_dump(mode="json")) == PipelineOptions()
+    schema = JobOptions().model_dump()
+    pipeline = _fields(PipelineOptions())
+    for group, values in pipeline.items():
+        if isinstance(values, dict):
+            assert set(values) == set(schema[group]), group  # every knob is in the API
+        else:
+            assert group in schema
+
+
+def test_options_reach_the_pipeline() -> None:
+    opts = pipeline_options(
+        {
+            "matching": {"strategy": "spatial", "spatial_neighbours": 4},
+            "adjustment": {"self_calibration": ["focal", "radial"], "robust": "huber"},
+            "control_tolerance_m": 1.5,
+        }
+    )
+    assert opts.matching.strategy == "spatial"
+    assert opts.matching.spatial_neighbours == 4
+    assert opts.adjustment.self_calibration == ("focal", "radial")
+    assert opts.adjustment.robust == "huber"
+    assert opts.control_tolerance_m == 1.5
+
+
+def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import cv2
+    import numpy as np
+
+    from service import repository as repo
+    from service.db import Job, open_database
+    from service.formats.tables import ImageObservation, PointRecord
+    from service.ids import new_id, utcnow
+    from service.storage import Storage
+    from tests.lmk15 import CALIBRATION
+    from workers.block import read_block
+    from workers.worker import write_block
+
+    db = open_database(f"sqlite:///{tmp_path / 'a.db'}")
+    storage = Storage(tmp_path / "data")
+    storage.ensure()
+    rng = np.random.default_rng(1)
+    with db.session() as s:
+        p = repo.create_project(
+            s,
+            name="p",
+            horizontal="EPSG:5514",
+            vertical="ellipsoidal",
+            angle_unit="gon",
+            allow_ballpark_vertical=False,
+        )
+        film = repo.create_camera(s, p.id, CALIBRATION.to_dict())
+        digital = repo.create_camera(
+            s,
+            p.id,
+            {
+                "name": "D",
+                "kind": "digital",
+                "focal_mm": 8.8,
+                "principal_point_mm": [0, 0],
+                "pixel_size_um": 2.4,
+                "sensor_px": [64, 48],
+            },
+        )
+        names = {}
+        for cam, name, size in (
+            (film, "f1.tif", (60, 60)),
+            (film, "f2.tif", (60, 60)),
+            (digital, "d1.png", (64, 48)),
+        ):
+            ok, data = cv2.imencode(name[-4:], rng.integers(0, 255, size[::-1], dtype=np.uint8))
+            assert ok
+            u = storage.begin_upload(p.id, name=name, limit=10**6)
+            u.write(data.tobytes())
+            u.finish()
+            names[name] = repo.add_images(s, storage, p.id, cam.id, [u])[0].id
+        repo.upsert_points(
+            s,
+            p.id,
+            [
+                PointRecord("A", "control", -743000.5, -1043000.25, 300.0),
+                PointRecord("B", "check", -743100.0, -1043100.0, 301.0, "xy", 0.05, 0.1),
+            ],
+        )
+        repo.upsert_observations(
+            s,
+            p.id,
+            [
+                ImageObservation("f1.tif", "A", 10.5, 20.25, 0.3),
+                ImageObservation("d1.png", "B", 5.0, 6.0),
+            ],
+        )
+        repo.set_fiducials(s, p.id, names["f1.tif"], {"1": [50.0, 30.0], "2": [10.0, 30.0]})
+        repo.set_approximate(
+            s,
+            p.id,
+            names["d1.png"],
+            {"X": -743050.0, "Y": -1043050.0, "Z": 1500.0, "sigma_position_m": 0.1},
+        )
+        job = Job(
+            id=new_id(),
+            project_id=p.id,
+            options={},
+            created_at=utcnow(),
+            timings={},
+            workdir=storage.job_rel(p.id, "j"),
+        )
+        s.add(job)
+        s.commit()
+    write_block(db, storage, job, tmp_path / "block")
+    b = read_block(tmp_path / "block")
+    assert (b.crs_horizontal, b.angle_unit) == ("EPSG:5514", "gon")
+    assert b.images == ("d1.png", "f1.tif", "f2.tif")
+    assert b.camera_of("f2.tif") == CALIBRATION
+    assert b.camera_of("d1.png").kind == "digital"
+    assert {(q.name, q.role, q.X, q.components, q.sigma_z_m) for q in b.points} == {
+        ("A", "control", -743000.5, "xyz", 0.02),
+        ("B", "check", -743100.0, "xy", 0.1),
+    }
+    assert {(o.image, o.point, o.col, o.row, o.sigma_px) for o in b.observations} == {
+        ("f1.tif", "A", 10.5, 20.25, 0.3),
+        ("d1.png", "B", 5.0, 6.0, 0.5),
+    }
+    assert b.fiducials == {"f1.tif": {"1": (50.0, 30.0), "2": (10.0, 30.0)}}
+    assert b.approximate["d1.png"].Z == 1500.0
+    assert b.approximate["d1.png"].sigma_position_m == 0.1
+    # Images are the stored files themselves (hard links), byte for byte.
+    assert (tmp_path / "block/images/f1.tif").read_bytes() == storage.path(
+        f"projects/{p.id}/images/{names['f1.tif']}.tif"
+    ).read_bytes()
+    db.dispose()
