@@ -763,7 +763,21 @@ def render_report_html(
     oriented = report.get("oriented_images", len(exterior))
     summary_rows = [
         ("sigma0 (a posteriori, unit weight)", _fmt(report.get("sigma0"), 3)),
-        ("a priori image sigma [µm]", _fmt(report.get("image_sigma_um"), 2)),
+        (
+            "tie point sigma [µm]",
+            _fmt(report.get("image_sigma_um"), 2)
+            + (
+                " (estimated from the block)" if report.get("image_sigma_estimated") else " (given)"
+            ),
+        ),
+        (
+            "variance factors",
+            ", ".join(
+                f"{k.replace('_', ' ')} {_fmt(v, 3)}"
+                for k, v in sorted((report.get("variance_factors") or {}).items())
+            )
+            or NONE,
+        ),
         ("redundancy", _int(report.get("redundancy"))),
         (
             "observations / unknowns",

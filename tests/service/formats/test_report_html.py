@@ -140,6 +140,8 @@ def _sample() -> dict[str, Any]:
     report = {
         "sigma0": 1.0234,
         "image_sigma_um": 3.0,
+        "image_sigma_estimated": True,
+        "variance_factors": {"tie": 0.9713, "control_measurements": 1.2468},
         "redundancy": 15877,
         "observations": 24_000,
         "unknowns": 8123,
@@ -208,6 +210,8 @@ def test_sample_report_content() -> None:
         for key in ("rmse_X", "rmse_Y", "rmse_Z"):
             assert f"{summary[role][key]:.4f}" in html
     assert "1.023" in text  # sigma0
+    assert "(estimated from the block)" in text
+    assert "control measurements 1.247, tie 0.971" in text
     assert "15877" in text
     assert "24000 / 8123" in text
     assert "12 / 13" in text  # oriented images of all
