@@ -10,7 +10,6 @@ database of its own made for the test session (dropped at the end; rows deleted 
 from __future__ import annotations
 
 import io
-import uuid
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -30,16 +29,13 @@ from service import repository as repo
 from service.config import Settings
 from service.db import Base, Database
 from tests.lmk15 import CALIBRATION, PROTOCOL
+from tests.postgres import pg_database
 
 with warnings.catch_warnings():
     # Starlette warns, once at import, that it would like httpx2 (not a dependency here).
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
     from fastapi.testclient import TestClient
 
-PG_ADMIN = (
-    "postgresql+psycopg://postgres@127.0.0.1:5432/test",
-    "postgresql+psycopg://root@127.0.0.1:5432/test",
-)
 
 #: Every path of API.md (the OpenAPI document must hold each).
 API_PATHS = (
@@ -75,44 +71,6 @@ W, H = 64, 48
 
 
 # ----------------------------------------------------------------------------- databases
-
-
-def _pg_admin() -> tuple[str | None, str]:
-    reason = "no URL tried"
-    for url in PG_ADMIN:
-        try:
-            eng = sa.create_engine(url, isolation_level="AUTOCOMMIT")
-            with eng.connect() as c:
-                c.execute(sa.text("SELECT 1"))
-            eng.dispose()
-            return url, ""
-        except Exception as exc:  # not there, or no such role
-            reason = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0]}"
-    return None, reason
-
-
-@pytest.fixture(scope="session")
-def pg_admin() -> str:
-    """The URL of the PostgreSQL server's database ``test`` (skip when there is none)."""
-    admin, reason = _pg_admin()
-    if admin is None:
-        pytest.skip(f"PostgreSQL not reachable on 127.0.0.1:5432: {reason}")
-    return admin
-
-
-@contextmanager
-def pg_database(admin: str, prefix: str) -> Iterator[str]:
-    """A database of its own on the server (made here, dropped at the end)."""
-    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
-    eng = sa.create_engine(admin, isolation_level="AUTOCOMMIT")
-    with eng.connect() as c:
-        c.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield admin.rsplit("/", 1)[0] + f"/{name}"
-    finally:
-        with eng.connect() as c:
-            c.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        eng.dispose()
 
 
 @pytest.fixture(scope="session")

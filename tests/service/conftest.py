@@ -3,52 +3,18 @@ when it is there (a database of its own per test session, dropped at the end).""
 
 from __future__ import annotations
 
-import uuid
 from collections.abc import Iterator
 
 import pytest
 
 from service.db import Database, open_database
-
-PG_ADMIN = (
-    "postgresql+psycopg://postgres@127.0.0.1:5432/test",
-    "postgresql+psycopg://root@127.0.0.1:5432/test",
-)
-
-
-def _pg_admin() -> tuple[str | None, str]:
-    import sqlalchemy as sa
-
-    reason = "no URL tried"
-    for url in PG_ADMIN:
-        try:
-            eng = sa.create_engine(url, isolation_level="AUTOCOMMIT")
-            with eng.connect() as c:
-                c.execute(sa.text("SELECT 1"))
-            eng.dispose()
-            return url, ""
-        except Exception as exc:  # not there, or no such role
-            reason = f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
-    return None, reason
+from tests.postgres import pg_database
 
 
 @pytest.fixture(scope="session")
-def postgres_url() -> Iterator[str]:
-    import sqlalchemy as sa
-
-    admin, reason = _pg_admin()
-    if admin is None:
-        pytest.skip(f"PostgreSQL not reachable on 127.0.0.1:5432 ({reason}); SQLite only")
-    name = f"aerotri_test_{uuid.uuid4().hex[:10]}"
-    eng = sa.create_engine(admin, isolation_level="AUTOCOMMIT")
-    with eng.connect() as c:
-        c.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield admin.rsplit("/", 1)[0] + f"/{name}"
-    finally:
-        with eng.connect() as c:
-            c.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        eng.dispose()
+def postgres_url(pg_admin: str) -> Iterator[str]:
+    with pg_database(pg_admin, "aerotri_test") as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
