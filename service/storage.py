@@ -21,6 +21,7 @@ import re
 import secrets
 import shutil
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -112,6 +113,19 @@ def _decode_size(path: str, fmt: str) -> tuple[int, int] | None:
     return int(img.shape[1]), int(img.shape[0])
 
 
+def _exit_with_parent(parent: int) -> None:
+    """In the decoding process: end when the process that started it is gone (killed, or
+    ended without shutting the pool down), instead of living on as an orphan."""
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
 _decoder: ProcessPoolExecutor | None = None
 _decoder_lock = threading.Lock()
 
@@ -128,7 +142,12 @@ def _decode_isolated(
     global _decoder
     with _decoder_lock:
         if _decoder is None:
-            _decoder = ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"))
+            _decoder = ProcessPoolExecutor(
+                max_workers=1,
+                mp_context=get_context("spawn"),
+                initializer=_exit_with_parent,
+                initargs=(os.getpid(),),
+            )
         pool = _decoder
     try:
         return pool.submit(decode or _decode_size, str(path), fmt).result()

@@ -123,3 +123,48 @@ def test_a_crashing_decoder_costs_its_process_not_the_server(tmp_path: Path) -> 
     p = _image(tmp_path / "a.png")
     assert st._decode_isolated(p, "png", _crash) == "crashed"
     assert st._decode_isolated(p, "png") == (123, 77)  # a new decoding process
+
+
+def test_the_decoding_process_ends_with_its_parent(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    import time
+
+    png = _image(tmp_path / "a.png")
+    script = (
+        "import sys, time\nfrom pathlib import Path\nfrom service import storage as st\n"
+        "print(st._decode_isolated(Path(sys.argv[1]), 'png'), flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    parent = subprocess.Popen(
+        [sys.executable, "-c", script, str(png)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert parent.stdout is not None
+    assert parent.stdout.readline().strip() == "(123, 77)"
+    children = [
+        int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit() and _ppid(p) == parent.pid
+    ]
+    assert children  # the decoding process
+    parent.kill()  # SIGKILL: no atexit, no pool shutdown
+    parent.wait()
+    parent.stdout.close()
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{c}").exists() for c in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(
+        Path(f"/proc/{c}/status").exists() and "zombie" not in Path(f"/proc/{c}/status").read_text()
+        for c in children
+    )
+
+
+def _ppid(proc: Path) -> int | None:
+    try:
+        for line in (proc / "status").read_text().splitlines():
+            if line.startswith("PPid:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
