@@ -92,14 +92,15 @@ def list_jobs(
 
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic, responses=problems(404))
-async def get_job(job_id: str, db: DatabaseDep) -> JobPublic:
-    """The job's status, stage, progress, attempts, timings and error (one query)."""
+async def get_job(job_id: str, db: DatabaseDep) -> Response:
+    """The job's status, stage, progress, attempts, timings and error (one query; the status
+    route that clients poll, so it serialises once, without a second validation)."""
 
-    def load() -> JobPublic:
+    def load() -> bytes:
         with db.session() as s:
-            return public(repo.get_job(s, job_id))
+            return public(repo.get_job(s, job_id)).model_dump_json().encode()
 
-    return await run_in_threadpool(load)
+    return Response(await run_in_threadpool(load), media_type="application/json")
 
 
 @router.post(
