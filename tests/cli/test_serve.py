@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ import numpy as np
 import pytest
 
 from cli.submit import Client, upload_block
+from tests.postgres import pg_database
 
 pytestmark = pytest.mark.slow
 
@@ -43,14 +45,14 @@ def _free_port() -> int:
 
 
 class Server:
-    def __init__(self, data: Path, log: Path) -> None:
-        self.data, self.log = data, log
+    def __init__(self, data: Path, log: Path, env: dict[str, str]) -> None:
+        self.data, self.log, self.env = data, log, env
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> None:
-        env = {**os.environ, **ENV, "AEROTRI_DATA_DIR": str(self.data)}
+        env = {**os.environ, **ENV, **self.env, "AEROTRI_DATA_DIR": str(self.data)}
         with self.log.open("ab") as fh:
             self.proc = subprocess.Popen(
                 [
@@ -100,39 +102,54 @@ def _worker_pids(data: Path) -> list[int]:
 
 
 @pytest.fixture(scope="module")
-def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, Client, Path]]:
+def film_block(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from workers.synth import write_block
 
-    root = tmp_path_factory.mktemp("serve")
-    block = root / "block"
+    block = tmp_path_factory.mktemp("block") / "block"
     write_block(block, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000)
-    key = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cli.main",
-            "keys",
-            "create",
-            "test",
-            "--data-dir",
-            str(root / "data"),
-        ],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
-    server = Server(root / "data", root / "serve.log")
-    server.start()
-    client = Client(server.url, key)
-    try:
-        yield server, client, block
-    finally:
-        client.http.close()
-        if server.proc and server.proc.poll() is None:
-            server.proc.terminate()
-            server.proc.wait(30)
-        for pid in _worker_pids(root / "data"):
-            os.kill(pid, signal.SIGKILL)
+    return block
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def service(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, film_block: Path
+) -> Iterator[tuple[Server, Client, Path]]:
+    """A server with one worker on the embedded SQLite default, and on PostgreSQL when the
+    server on loopback is there (skipped, saying so, when not)."""
+    root = tmp_path_factory.mktemp(f"serve-{request.param}")
+    with ExitStack() as stack:
+        env: dict[str, str] = {}
+        if request.param == "postgresql":
+            admin = request.getfixturevalue("pg_admin")
+            env["AEROTRI_DATABASE_URL"] = stack.enter_context(pg_database(admin, "aerotri_serve"))
+        key = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cli.main",
+                "keys",
+                "create",
+                "test",
+                "--data-dir",
+                str(root / "data"),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+            env={**os.environ, **env},
+        ).stdout.strip()
+        server = Server(root / "data", root / "serve.log", env)
+        server.start()
+        client = Client(server.url, key)
+        try:
+            yield server, client, film_block
+        finally:
+            client.http.close()
+            if server.proc and server.proc.poll() is None:
+                server.proc.terminate()
+                server.proc.wait(30)
+            for pid in _worker_pids(root / "data"):
+                os.kill(pid, signal.SIGKILL)
 
 
 def _wait(c: Client, job_id: str, until: Any, timeout: float) -> dict[str, Any]:
