@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -178,9 +179,18 @@ async def report(
     return out
 
 
-def _tie_points(storage: Any, res: Result) -> dict[str, np.ndarray]:
-    with np.load(storage.path(res.tie_points_file), allow_pickle=False) as data:
+@functools.lru_cache(maxsize=4)
+def _load_tie_points(path: str, mtime_ns: int, size: int) -> dict[str, np.ndarray]:
+    """The arrays of a tie points file, kept for the next page (keyed by the file's identity:
+    a file written anew is read anew)."""
+    with np.load(path, allow_pickle=False) as data:
         return {k: data[k] for k in data.files}
+
+
+def _tie_points(storage: Any, res: Result) -> dict[str, np.ndarray]:
+    path = storage.path(res.tie_points_file)
+    st = path.stat()
+    return _load_tie_points(str(path), st.st_mtime_ns, st.st_size)
 
 
 @router.get(
