@@ -15,7 +15,6 @@ from service import repository as repo
 from service.db import Project, Result
 from service.errors import InvalidInput
 from service.formats import exports
-from service.formats.report_html import render_report_html
 
 from ..deps import DatabaseDep, Limit, SessionDep, StorageDep
 from ..schemas import (
@@ -161,6 +160,9 @@ async def report(
             res, exterior = _exterior(s, job_id)
             if format == "json":
                 return res.report
+            # matplotlib loads with the first HTML report, not with the server.
+            from service.formats.report_html import render_report_html
+
             _, pts = _points(s, job_id)
             job = repo.get_job(s, job_id)
             project = s.get(Project, job.project_id)
