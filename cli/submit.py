@@ -147,6 +147,13 @@ def follow(c: Client, job_id: str) -> dict[str, Any]:
                 with c.http.stream(
                     "GET", f"/v1/jobs/{job_id}/events", timeout=httpx.Timeout(None, connect=10)
                 ) as r:
+                    if r.status_code != 200:  # a problem, no events: asking again cannot help
+                        r.read()
+                        try:
+                            detail = r.json().get("detail", r.text)
+                        except ValueError:
+                            detail = r.text
+                        raise ApiError(f"GET /v1/jobs/{job_id}/events: {r.status_code} {detail}")
                     for line in r.iter_lines():
                         if line.startswith("data: "):
                             job = json.loads(line[6:])

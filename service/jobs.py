@@ -250,8 +250,25 @@ def succeed(
         )
         for p in results.points
     )
-    job.status, job.finished_at, job.lease_owner = "succeeded", utcnow(), None
-    job.progress, job.stage, job.timings, job.error = 1.0, "report", timings, None
+    # The status, conditional on the lease once more inside the write transaction: on SQLite
+    # the SELECT above takes no lock, so another worker may have taken the job over since.
+    res = s.execute(
+        update(Job)
+        .where(_owned(job_id, worker))
+        .values(
+            status="succeeded",
+            finished_at=utcnow(),
+            lease_owner=None,
+            progress=1.0,
+            stage="report",
+            timings=timings,
+            error=None,
+        )
+        .execution_options(synchronize_session=False)
+    )
+    if res.rowcount != 1:  # type: ignore[attr-defined]
+        s.rollback()
+        return False
     s.commit()
     return True
 

@@ -320,8 +320,9 @@ def delete_camera(s: Session, project_id: str, camera_id: str) -> None:
     n = s.scalar(select(func.count()).select_from(Image).where(Image.camera_id == cam.id)) or 0
     if n:
         raise Conflict(f"camera {cam.name!r} is used by {n} image(s): delete them first")
+    name = cam.name
     s.delete(cam)
-    s.commit()
+    _commit(s, f"camera {name!r} is used by an image added meanwhile: delete it first")
 
 
 # ----------------------------------------------------------------------------- images
@@ -734,8 +735,11 @@ def list_jobs(s: Session, project_id: str, *, limit: int, cursor: str | None) ->
 def cancel_job(s: Session, job_id: str) -> Job:
     """Cancel: a queued job ends at once; a running one is flagged and its worker stops it."""
     job = get_job(s, job_id)
-    if job.status == "queued":
-        s.execute(
+    if job.status in ACTIVE:
+        # Each write is conditional on the status it finds, not on the one read above: a
+        # worker may claim the job (or its lease may run out) in between, and the cancel must
+        # still land, as the end of a queued job or as the flag of a running one.
+        done = s.execute(
             update(Job)
             .where(Job.id == job.id, Job.status == "queued")
             .values(
@@ -744,16 +748,20 @@ def cancel_job(s: Session, job_id: str) -> Job:
                 finished_at=utcnow(),
                 error={"code": "canceled", "message": "canceled before it started", "stage": None},
             )
-        )
-    elif job.status == "running":
-        s.execute(update(Job).where(Job.id == job.id).values(cancel_requested=True))
-    else:
-        raise Conflict(
-            f"job {job.id} is {job.status}: only a queued or running job can be canceled"
-        )
-    s.commit()
-    s.refresh(job)
-    return job
+            .execution_options(synchronize_session=False)
+        ).rowcount  # type: ignore[attr-defined]
+        if not done:
+            done = s.execute(
+                update(Job)
+                .where(Job.id == job.id, Job.status == "running")
+                .values(cancel_requested=True)
+                .execution_options(synchronize_session=False)
+            ).rowcount  # type: ignore[attr-defined]
+        s.commit()
+        s.refresh(job)
+        if done:
+            return job
+    raise Conflict(f"job {job.id} is {job.status}: only a queued or running job can be canceled")
 
 
 def queue_depth(s: Session) -> dict[str, int]:
@@ -882,7 +890,30 @@ def import_gcp_list(s: Session, project_id: str, text: str) -> tuple[int, int, l
             f"coordinates transformed from {gcp.crs} into {p.crs_horizontal} "
             "(horizontal only: heights are used as given)"
         )
-    points = [PointRecord(n, "control", *c) for n, c in zip(names, xyz, strict=True)]
+    # The file has no roles: a new point is a control point, one already in the project keeps
+    # its role (a check point stays one), components and sigmas; its coordinates are the file's.
+    known = {
+        r.name: r
+        for r in s.scalars(select(Point).where(Point.project_id == p.id, Point.name.in_(names)))
+    }
+    points = []
+    for n, (x, y, z) in zip(names, xyz, strict=True):
+        old_pt = known.get(n)
+        if old_pt is None:
+            points.append(PointRecord(n, "control", x, y, z))
+            continue
+        points.append(
+            PointRecord(
+                n,
+                old_pt.role,  # type: ignore[arg-type]
+                x,
+                y,
+                z,
+                old_pt.components,  # type: ignore[arg-type]
+                old_pt.sigma_xy_m if old_pt.sigma_xy_m is not None else 0.02,
+                old_pt.sigma_z_m if old_pt.sigma_z_m is not None else 0.02,
+            )
+        )
     obs = [ImageObservation(m.image, m.point, m.col, m.row) for m in gcp.measurements]
     # Both in one transaction: check the observations against the points before writing.
     images = set(s.scalars(select(Image.name).where(Image.project_id == p.id)))

@@ -184,7 +184,8 @@ def inspect_image(path: Path, *, name: str) -> ImageInfo:
             loc=["files", name],
         )
     if fmt == "jpeg":
-        wh = _jpeg_size(path)
+        # Only a decoded file is walked for its frame size (the walk reads a byte at a time).
+        wh = _jpeg_size(path) if isinstance(decoded, tuple) else None
         if wh is None or decoded is None or decoded != (-(-wh[0] // 8), -(-wh[1] // 8)):
             raise InvalidInput(f"{name}: the JPEG image cannot be decoded", loc=["files", name])
         return ImageInfo(fmt, suffix, wh[0], wh[1])

@@ -249,6 +249,7 @@ class _Beat(threading.Thread):
 
     def run(self) -> None:
         last = 0.0
+        renewed = time.monotonic()  # the claim started the lease
         canceled_at: float | None = None
         while not self.done.wait(0.25):
             if self.cancel.is_set() and not self.lost.is_set():
@@ -262,8 +263,19 @@ class _Beat(threading.Thread):
                 self.beat()
             except Exception:  # the database is busy or away: try again on the next tick
                 log.exception("heartbeat of job %s failed", self.job_id)
+                margin = self.settings.heartbeat_seconds  # the lease began a little earlier
+                if time.monotonic() - renewed > self.settings.lease_seconds - margin:
+                    # The lease has run out unrenewed: another worker may claim the job now,
+                    # so this one stops working on it (and writes nothing more).
+                    log.warning(
+                        "job %s: lease not renewed for %.0f s: giving it up",
+                        self.job_id,
+                        self.settings.lease_seconds,
+                    )
+                    self.lost.set()
+                    self.cancel.set()
                 continue
-            last = time.monotonic()
+            last = renewed = time.monotonic()
 
     def hard_stop(self) -> None:
         """The stage did not stop within the grace period (a pycolmap call that finishes its
@@ -325,7 +337,8 @@ def run_job(
     try:
         with db.session() as s:
             project = s.get(Project, job.project_id)
-            assert project is not None
+            if project is None:  # deleted since the claim, and the job with it
+                return "lost"
             crs = {"horizontal": project.crs_horizontal, "vertical": project.crs_vertical}
             unit = project.angle_unit
         beat.update("ingest", 0.0)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import functools
+import io
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -73,19 +75,19 @@ def exterior_orientation(
     res, items = _exterior(s, job_id)
     if format == "csv":
         head = ["image", "image_id", *EO_COLUMNS, *(f"sigma_{c}" for c in EO_COLUMNS)]
-        lines = [",".join(head)]
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")  # quotes an image name with a comma
+        w.writerow(head)
         for e in items:
-            lines.append(
-                ",".join(
-                    [
-                        e["image"],
-                        e["image_id"] or "",
-                        *(_csv_cell(e[c]) for c in EO_COLUMNS),
-                        *(_csv_cell(e["sigma"][c]) for c in EO_COLUMNS),
-                    ]
-                )
+            w.writerow(
+                [
+                    e["image"],
+                    e["image_id"] or "",
+                    *(_csv_cell(e[c]) for c in EO_COLUMNS),
+                    *(_csv_cell(e["sigma"][c]) for c in EO_COLUMNS),
+                ]
             )
-        return PlainTextResponse("\n".join(lines) + "\n", media_type="text/csv")
+        return PlainTextResponse(buf.getvalue(), media_type="text/csv")
     if format == "opk":
         lines = [
             f"# imageName X Y Z Omega Phi Kappa ({res.crs['horizontal']} + "
@@ -247,7 +249,9 @@ def tie_points(
         )
     start = 0
     if cursor is not None:
-        if not cursor.isdigit() or int(cursor) > len(xyz):
+        # isascii: "²".isdigit() holds but int() refuses it; 18 digits keep int() in range.
+        plain = cursor.isascii() and cursor.isdigit() and len(cursor) <= 18
+        if not plain or int(cursor) > len(xyz):
             raise InvalidInput(
                 f"cursor: not a cursor of this list: {cursor!r}", loc=["query", "cursor"]
             )

@@ -213,3 +213,24 @@ def test_gcp_list_utm_zone_of_another_datum(env: Env) -> None:
     (p,) = env.get(f"/v1/projects/{pid}/points").json()["items"]
     assert p["X"] == pytest.approx(e, abs=1e-6)
     assert p["Y"] == pytest.approx(n, abs=1e-6)
+
+
+def test_gcp_list_keeps_the_role_of_a_point_already_in_the_project(env: Env, block: Block) -> None:
+    # A gcp_list.txt has no roles: measuring check point 201 (and xy point 104) through it must
+    # not turn 201 into a control point (its error would vanish from the check RMSE) nor drop
+    # 104's components and sigma.
+    text = (
+        "EPSG:25833\n"
+        "460500.0 5550400.0 303.0 10 20 a.png 201\n"
+        "460100.0 5550700.0 299.0 5 6 c.tif 104\n"
+    )
+    r = env.post(
+        f"{block.base}/imports/gcp-list",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert r.status_code == 201, r.text
+    pts = {p["name"]: p for p in env.get(f"{block.base}/points").json()["items"]}
+    assert pts["201"]["role"] == "check"
+    assert (pts["104"]["role"], pts["104"]["components"]) == ("control", "xy")
+    assert pts["104"]["sigma_xy_m"] == 0.05

@@ -265,3 +265,30 @@ def test_results_of_a_job_not_succeeded_conflict(env: Env, block: Block) -> None
     job = env.post(f"{block.base}/jobs").json()
     for part in ("exterior-orientation", "points", "interior-orientation", "report", "tie-points"):
         assert_problem(env.get(f"/v1/jobs/{job['id']}/results/{part}"), 409, "queued")
+
+
+@pytest.mark.parametrize("cursor", ["\u00b2", "9" * 5000, "-1", "1.0"])
+def test_tie_points_cursor_that_is_not_a_plain_number_is_422(
+    env: Env, done: Done, cursor: str
+) -> None:
+    # str.isdigit() holds for "²", which int() refuses; int() refuses 5000 digits too.
+    r = env.get(f"{done.url}/tie-points", params={"cursor": cursor})
+    assert_problem(r, 422, "cursor")
+
+
+def test_exterior_orientation_csv_quotes_a_name_with_a_comma(
+    env: Env, block: Block, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import csv
+
+    import tests.api.test_results as here
+
+    odd = [{**EXTERIOR[0], "image": 'strip 1, "west".tif'}, EXTERIOR[1]]
+    monkeypatch.setattr(here, "EXTERIOR", odd)
+    done = succeeded_job(env, block)
+    r = env.get(f"{done.url}/exterior-orientation", params={"format": "csv"})
+    assert r.status_code == 200
+    rows = list(csv.DictReader(io.StringIO(r.text)))
+    assert [row["image"] for row in rows] == ["b.jpg", 'strip 1, "west".tif']
+    assert float(rows[1]["X"]) == 460100.0
+    assert float(rows[1]["sigma_kappa"]) == 0.0005

@@ -282,3 +282,30 @@ def test_everything_is_there_after_the_server_is_killed(
     assert c.call("GET", f"/v1/jobs/{jid}/results/exterior-orientation") == eo
     info = c.call("GET", "/v1/info")
     assert info["queue"] == {"queued": 0, "running": 0}
+
+
+def test_follow_stops_on_an_events_stream_that_answers_an_error() -> None:
+    # A 401/404 on the events stream carries no "data:" line: follow must say so and stop,
+    # not ask again forever.
+    from cli.submit import ApiError, follow
+
+    calls = {"events": 0}
+    job = {"id": "J", "status": "running", "stage": "matching", "progress": 0.5}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/events"):
+            calls["events"] += 1
+            if calls["events"] > 20:
+                raise RuntimeError("follow keeps asking for the events stream")
+            return httpx.Response(
+                404,
+                json={"type": "t", "title": "Not found", "status": 404, "detail": "job 'J'"},
+                headers={"content-type": "application/problem+json"},
+            )
+        return httpx.Response(200, json=job)
+
+    c = Client("http://aerotri.invalid", "k")
+    c.http = httpx.Client(base_url="http://aerotri.invalid", transport=httpx.MockTransport(handler))
+    with pytest.raises(ApiError, match="404"):
+        follow(c, "J")
+    assert calls["events"] == 1

@@ -70,3 +70,56 @@ def test_ids_sort_by_creation_and_settings_default_to_sqlite_in_the_data_dir(tmp
     assert Settings(data_dir=tmp_path, database_url="postgresql+psycopg://x/y").url.startswith(
         "postgresql"
     )
+
+
+def test_deleting_a_camera_that_an_image_takes_meanwhile_is_a_conflict(database: Database) -> None:
+    # delete_camera counts the camera's images, then deletes; an upload committing an image of
+    # that camera in between makes the delete break the foreign key: a 409, not a 500.
+    import pytest
+    from sqlalchemy import event
+
+    from service import repository as repo
+    from service.db import Camera, Image
+    from service.errors import Conflict
+    from tests.lmk15 import CALIBRATION
+
+    with database.session() as s:
+        p = repo.create_project(
+            s,
+            name="p",
+            horizontal="EPSG:25833",
+            vertical="ellipsoidal",
+            angle_unit="deg",
+            allow_ballpark_vertical=False,
+        )
+        cam = repo.create_camera(s, p.id, {**CALIBRATION.to_dict(), "name": "c"})
+        pid, cid = p.id, cam.id
+    fired: list[bool] = []
+
+    def upload_meanwhile(*_args: object) -> None:
+        if fired:
+            return
+        fired.append(True)
+        with database.session() as other:
+            other.add(
+                Image(
+                    id=new_id(),
+                    project_id=pid,
+                    camera_id=cid,
+                    name="a.tif",
+                    width=1,
+                    height=1,
+                    bytes=1,
+                    sha256="0" * 64,
+                    path="projects/x/images/a.tif",
+                    created_at=utcnow(),
+                )
+            )
+            other.commit()
+
+    with database.session() as s:
+        event.listen(s, "before_flush", upload_meanwhile)
+        with pytest.raises(Conflict, match="image"):
+            repo.delete_camera(s, pid, cid)
+    with database.session() as s:
+        assert s.get(Camera, cid) is not None

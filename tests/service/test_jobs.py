@@ -117,12 +117,13 @@ def test_expired_lease_requeues_then_fails_after_the_attempts_limit(database: Da
             assert job.status == "queued"
             assert job.lease_owner is None
             assert job.attempts == 1
-    assert job.status == "failed"
-    assert job.error is not None
-    assert job.error["code"] == "lease_expired"
-    assert job.error["stage"] == "features"
-    assert "2 attempt" in job.error["message"]
-    assert job.finished_at is not None
+    final = _job(database, jid)
+    assert final.status == "failed"
+    assert final.error is not None
+    assert final.error["code"] == "lease_expired"
+    assert final.error["stage"] == "features"
+    assert "2 attempt" in final.error["message"]
+    assert final.finished_at is not None
 
 
 def test_heartbeat_keeps_the_lease_and_a_lost_lease_cannot_write(database: Database) -> None:
@@ -256,3 +257,53 @@ def test_succeed_writes_all_results_with_the_status_or_nothing(database: Databas
     assert (ja.status, ja.progress, ja.timings) == ("succeeded", 1.0, {"adjust": 1.5})
     assert jb.status == "running"
     assert jb.lease_owner == "w"
+
+
+def test_cancel_is_not_lost_when_a_worker_claims_the_job_meanwhile(database: Database) -> None:
+    # The API read the job as queued; a worker claims it before the cancel is written: the
+    # cancel must still reach the running job (as its flag), not vanish.
+    pid = _project(database)
+    (jid,) = _queue(database, pid, 1)
+    with database.session() as api:
+        seen = repo.get_job(api, jid)  # the API's read (cancel_job reads it the same way)
+        assert seen.status == "queued"
+        with database.session() as w:
+            assert jobs.claim(w, "w", lease_seconds=60, max_attempts=3) is not None
+        job = repo.cancel_job(api, jid)
+    assert job.status == "running"
+    assert job.cancel_requested
+    with database.session() as w:
+        assert jobs.heartbeat(w, jid, "w", lease_seconds=60).cancel_requested
+
+
+def test_succeed_writes_nothing_when_the_lease_is_lost_while_it_writes(
+    database: Database,
+) -> None:
+    # The lease runs out and another worker takes the job between succeed's check of the lease
+    # and its writes: the late worker must not mark the other's job succeeded.
+    from sqlalchemy import event, update
+
+    pid = _project(database)
+    (jid,) = _queue(database, pid, 1)
+    with database.session() as s:
+        jobs.claim(s, "old", lease_seconds=60, max_attempts=3)
+
+    fired: list[bool] = []
+
+    def take_over(*_args: object) -> None:
+        if fired:
+            return
+        fired.append(True)
+        with database.session() as other:
+            other.execute(update(Job).where(Job.id == jid).values(lease_owner="new"))
+            other.commit()
+
+    with database.session() as late:
+        if not database.is_sqlite:
+            pytest.skip("PostgreSQL holds the row lock of SELECT ... FOR UPDATE")
+        event.listen(late, "before_flush", take_over)
+        assert not jobs.succeed(late, jid, "old", _results([_eo("a.tif")]), {})
+    job = _job(database, jid)
+    assert (job.status, job.lease_owner) == ("running", "new")
+    with database.session() as s:
+        assert s.scalar(select(func.count()).select_from(Result)) == 0

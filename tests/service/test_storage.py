@@ -168,3 +168,26 @@ def _ppid(proc: Path) -> int | None:
     except OSError:
         return None
     return None
+
+
+def test_an_undecodable_jpeg_is_not_scanned_byte_by_byte(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # _jpeg_size walks the file a byte at a time until a start-of-frame marker: about 70 s per
+    # GB of a file that has none. A file OpenCV could not decode is refused without that walk.
+    p = tmp_path / "g.jpg"
+    p.write_bytes(b"\xff\xd8\xff\xe0\x00\x10" + b"\x00" * 14 + b"\x01" * 4096 + b"\xff\xd9")
+    walks: list[Path] = []
+    real = st._jpeg_size
+
+    def counted(path: Path) -> tuple[int, int] | None:
+        walks.append(path)
+        return real(path)
+
+    monkeypatch.setattr(st, "_jpeg_size", counted)
+    with pytest.raises(InvalidInput, match=r"g\.jpg: the JPEG image cannot be decoded"):
+        st.inspect_image(p, name="g.jpg")
+    assert walks == []
+    good = _image(tmp_path / "a.jpg", 200, 150, ".jpg")
+    assert st.inspect_image(good, name="a.jpg").width == 200  # a good one still reads its size
+    assert walks == [good]

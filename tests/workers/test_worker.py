@@ -151,3 +151,63 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
         f"projects/{p.id}/images/{names['f1.tif']}.tif"
     ).read_bytes()
     db.dispose()
+
+
+def test_a_heartbeat_that_cannot_renew_for_a_whole_lease_stops_the_job(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # Once the lease has run out unrenewed another worker may claim the job: this worker must
+    # stop working on it (lost), not go on writing the same work folder beside the other.
+    import time
+    from contextlib import contextmanager
+
+    from sqlalchemy.exc import OperationalError
+
+    from service.config import Settings
+    from workers.worker import _Beat
+
+    class Away:
+        @contextmanager
+        def session(self):  # type: ignore[no-untyped-def]
+            raise OperationalError("SELECT 1", {}, Exception("database is locked"))
+            yield
+
+    settings = Settings(data_dir=tmp_path, lease_seconds=0.6, heartbeat_seconds=0.1)
+    beat = _Beat(Away(), settings, "J", "w")  # type: ignore[arg-type]
+    beat.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while not beat.lost.is_set() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert beat.lost.is_set()
+        assert beat.cancel.is_set()
+    finally:
+        beat.done.set()
+        beat.join()
+
+
+def test_a_job_whose_project_was_deleted_after_the_claim_is_given_up(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # DELETE /v1/projects/{id} removes its queued jobs; a worker that claimed one just before
+    # gives it up ("lost") instead of ending its process on an assertion.
+    from service.config import Settings
+    from service.db import Job, open_database
+    from service.ids import new_id, utcnow
+    from service.storage import Storage
+    from workers.worker import run_job
+
+    settings = Settings(data_dir=tmp_path)
+    db = open_database(settings.url)
+    try:
+        jid = new_id()
+        job = Job(
+            id=jid,
+            project_id=new_id(),
+            status="running",
+            options={},
+            attempts=1,
+            created_at=utcnow(),
+            timings={},
+            workdir=f"projects/x/jobs/{jid}",
+            lease_owner="w",
+        )
+        assert run_job(db, Storage(tmp_path), settings, job, "w") == "lost"
+    finally:
+        db.dispose()
