@@ -30,6 +30,9 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(
         default=8 * 1024**3, gt=0, description="Largest accepted image upload (bytes); 413 above."
     )
+    max_body_bytes: int = Field(
+        default=64 * 1024**2, gt=0, description="Largest JSON or CSV body (bytes); 413 above."
+    )
     lease_seconds: float = Field(
         default=60.0, gt=0, description="A running job's lease; renewed by the heartbeat."
     )

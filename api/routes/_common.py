@@ -8,7 +8,7 @@ from typing import Any, TypeVar
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
 
-from service.errors import InvalidInput, UnsupportedMediaType
+from service.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
 
 from ..problems import PROBLEM, validation_errors
 from ..schemas import Problem
@@ -37,8 +37,30 @@ def media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
+async def read_body(request: Request) -> bytes:
+    """The request's body, refused with 413 past ``max_body_bytes`` (JSON and CSV bodies; the
+    images stream to disk instead, with their own limit)."""
+    cached: bytes | None = getattr(request, "_body", None)
+    if cached is not None:
+        return cached
+    limit: int = request.app.state.settings.max_body_bytes
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > limit:
+        raise PayloadTooLarge(f"body: {declared} bytes, more than the limit of {limit} bytes")
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise PayloadTooLarge(f"body: more than the limit of {limit} bytes")
+        chunks.append(chunk)
+    body = b"".join(chunks)
+    request._body = body  # starlette's own cache: a second read gets the same bytes
+    return body
+
+
 async def read_text(request: Request, what: str) -> str:
-    body = await request.body()
+    body = await read_body(request)
     try:
         return body.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -46,7 +68,7 @@ async def read_text(request: Request, what: str) -> str:
 
 
 async def read_json(request: Request, model: type[M]) -> M:
-    body = await request.body()
+    body = await read_body(request)
     try:
         return model.model_validate_json(body)
     except ValidationError as exc:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Query, Request, Response, status
+from starlette.concurrency import run_in_threadpool
 
 from service import repository as repo
 from service.db import Camera
 from service.errors import InvalidInput
 
-from ..deps import Cursor, Limit, SessionDep
+from ..deps import Cursor, DatabaseDep, Limit, SessionDep
 from ..schemas import CameraCreate, CameraPublic, Page
 from ._common import problems, read_text
 
@@ -32,7 +33,7 @@ def public(c: Camera) -> CameraPublic:
     response_model=CameraPublic,
     responses=problems(404, 409, 422),
 )
-async def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> CameraPublic:
+def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> CameraPublic:
     """Add a calibration protocol (film with fiducials, or digital); each field is checked and
     a wrong one named."""
     return public(
@@ -63,14 +64,19 @@ async def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> C
 async def import_camera(
     project_id: str,
     request: Request,
-    s: SessionDep,
+    db: DatabaseDep,
     name: str | None = Query(None, description="The camera's name (default: from the text)."),
 ) -> CameraPublic:
     """Import a calibration protocol as text; a wrong line is named."""
     text = await read_text(request, "protocol")
     if not text.strip():
         raise InvalidInput("protocol: the body is empty", loc=["body"])
-    return public(repo.import_camera(s, project_id, text, name))
+
+    def work() -> CameraPublic:
+        with db.session() as s:
+            return public(repo.import_camera(s, project_id, text, name))
+
+    return await run_in_threadpool(work)
 
 
 @router.get("", response_model=Page[CameraPublic], responses=problems(404, 422))

@@ -73,8 +73,12 @@ async def upload_images(
     """Upload images (streamed to disk, checksummed, decoded once). A name already in the
     project is 409; a file that is not a readable image is 422; beyond the configured size
     413. Either every file of the request is kept or none."""
-    with db.session() as s:
-        repo.get_project(s, project_id)
+
+    def exists() -> None:
+        with db.session() as s:
+            repo.get_project(s, project_id)
+
+    await run_in_threadpool(exists)
     form = await stream_form(
         request, storage, project_id, file_field="files", limit=settings.max_upload_bytes
     )

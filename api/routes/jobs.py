@@ -16,7 +16,7 @@ from service.db import Job
 
 from ..deps import Cursor, DatabaseDep, Limit, SessionDep, SettingsDep, StorageDep
 from ..schemas import JobCreate, JobPublic, Page
-from ._common import body_spec, problems, read_json
+from ._common import body_spec, problems, read_body, read_json
 
 router = APIRouter(tags=["jobs"])
 
@@ -65,7 +65,7 @@ async def create_job(
 ) -> JobPublic:
     """Queue an aerial triangulation of the project. With an ``Idempotency-Key`` used before
     in this project, the job made then is answered (202) instead of a new one."""
-    raw = await request.body()
+    raw = await read_body(request)
     body = await read_json(request, JobCreate) if raw.strip() else JobCreate()
     options = body.options.model_dump(mode="json")
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response, status
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from service import repository as repo
 from service.db import Image, Observation, Point
 from service.formats.tables import ImageObservation, PointRecord
 
-from ..deps import Cursor, Limit, SessionDep
+from ..deps import Cursor, DatabaseDep, Limit, SessionDep
 from ..schemas import (
     ImportSummary,
     ObservationPublic,
@@ -55,7 +56,7 @@ def obs_public(s: Session, rows: list[Observation]) -> list[ObservationPublic]:
     responses=problems(404, 415, 422),
     openapi_extra=body_spec(PointsIn, POINT_COLUMNS),
 )
-async def upsert_points(project_id: str, request: Request, s: SessionDep) -> Page[PointPublic]:
+async def upsert_points(project_id: str, request: Request, db: DatabaseDep) -> Page[PointPublic]:
     """Add or update (by name) control and check points, as JSON ``{items}`` or as CSV; a
     wrong field, line or point is named and nothing is stored."""
     source = "items"
@@ -65,8 +66,13 @@ async def upsert_points(project_id: str, request: Request, s: SessionDep) -> Pag
     else:
         body = await read_json(request, PointsIn)
         records = [PointRecord(**i.model_dump()) for i in body.items]
-    rows = repo.upsert_points(s, project_id, records, source)
-    return Page(items=[point_public(p) for p in rows], next_cursor=None)
+
+    def work() -> Page[PointPublic]:
+        with db.session() as s:
+            rows = repo.upsert_points(s, project_id, records, source)
+            return Page(items=[point_public(p) for p in rows], next_cursor=None)
+
+    return await run_in_threadpool(work)
 
 
 @router.get("/points", response_model=Page[PointPublic], responses=problems(404, 422))
@@ -93,7 +99,7 @@ def delete_point(project_id: str, point_id: str, s: SessionDep) -> Response:
     openapi_extra=body_spec(ObservationsIn, OBS_COLUMNS),
 )
 async def upsert_observations(
-    project_id: str, request: Request, s: SessionDep
+    project_id: str, request: Request, db: DatabaseDep
 ) -> Page[ObservationPublic]:
     """Add or update (by image and point) image measurements of points, as JSON or CSV, in
     pixels (centre of the top-left pixel at (0.5, 0.5))."""
@@ -104,8 +110,13 @@ async def upsert_observations(
     else:
         body = await read_json(request, ObservationsIn)
         records = [ImageObservation(**i.model_dump()) for i in body.items]
-    rows = repo.upsert_observations(s, project_id, records, source)
-    return Page(items=obs_public(s, rows), next_cursor=None)
+
+    def work() -> Page[ObservationPublic]:
+        with db.session() as s:
+            rows = repo.upsert_observations(s, project_id, records, source)
+            return Page(items=obs_public(s, rows), next_cursor=None)
+
+    return await run_in_threadpool(work)
 
 
 @router.get("/observations", response_model=Page[ObservationPublic], responses=problems(404, 422))
@@ -147,9 +158,13 @@ def delete_observation(project_id: str, observation_id: str, s: SessionDep) -> R
         }
     },
 )
-async def import_gcp_list(project_id: str, request: Request, s: SessionDep) -> ImportSummary:
+async def import_gcp_list(project_id: str, request: Request, db: DatabaseDep) -> ImportSummary:
     """Create control points and their measurements from a gcp_list.txt."""
-    n_points, n_obs, warnings = repo.import_gcp_list(
-        s, project_id, await read_text(request, "gcp_list.txt")
-    )
-    return ImportSummary(points=n_points, observations=n_obs, warnings=warnings)
+    text = await read_text(request, "gcp_list.txt")
+
+    def work() -> ImportSummary:
+        with db.session() as s:
+            n_points, n_obs, warnings = repo.import_gcp_list(s, project_id, text)
+        return ImportSummary(points=n_points, observations=n_obs, warnings=warnings)
+
+    return await run_in_threadpool(work)

@@ -36,6 +36,7 @@ from tests.api.conftest import (
 from tests.api.test_results import succeeded_job
 
 LIMIT = 30_000  # max_upload_bytes of this app; the test images are about 9 kB
+BODY_LIMIT = 20_000  # max_body_bytes: JSON and CSV bodies
 
 PNG = image_bytes("png", seed=7)
 JPG = image_bytes("jpg", seed=8)
@@ -63,7 +64,7 @@ def world(
 
 @contextmanager
 def _world(root: Path, url: str | None, backend: str) -> Iterator[World]:
-    with running(root, url, backend, max_upload_bytes=LIMIT) as e:
+    with running(root, url, backend, max_upload_bytes=LIMIT, max_body_bytes=BODY_LIMIT) as e:
         b = make_block(e)
         ids = {
             "p": b.project_id,
@@ -397,6 +398,10 @@ CASES = [
       make=multipart([(b"new.png", PNG), (b"a.png", PNG)])),
     C("upload-twice-in-request", "POST", f"{P}/images", 409, "new.png",
       make=multipart([(b"new.png", PNG), (b"new.png", JPG)])),
+    C("points-csv-over-body-limit", "POST", f"{P}/points", 413, str(BODY_LIMIT),
+      make=csv("name,role,X,Y,Z\n" + "".join(f"P{i},control,1,2,3\n" for i in range(2000)))),
+    C("job-json-over-body-limit", "POST", f"{P}/jobs", 413, "limit",
+      make=raw_json('{"options": {}' + " " * 30_000 + "}")),
     C("upload-over-limit", "POST", f"{P}/images", 413, "new.png", str(LIMIT),
       make=multipart([(b"new.png", image_bytes("png", 200, 200))])),
     C("upload-second-over-limit", "POST", f"{P}/images", 413, "big.png",

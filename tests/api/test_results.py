@@ -164,8 +164,10 @@ def test_exterior_orientation(env: Env, block: Block, done: Done) -> None:
     assert r.status_code == 200
     rows = [ln.split() for ln in r.text.splitlines() if not ln.startswith("#")]
     assert rows[1][0] == "b.jpg"
+    # Pix4D and Metashape read OPK in degrees: the project's gon are converted (1 gon = 0.9 deg).
+    assert "angles in degrees" in r.text.splitlines()[0]
     assert [float(v) for v in rows[1][1:]] == pytest.approx(
-        [460700.1235, 5550110.5, 1801.25, -0.25, 0.5, 99.75], abs=1e-4
+        [460700.1235, 5550110.5, 1801.25, -0.25 * 0.9, 0.5 * 0.9, 99.75 * 0.9], abs=1e-4
     )
 
 

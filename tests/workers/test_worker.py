@@ -211,3 +211,26 @@ def test_a_job_whose_project_was_deleted_after_the_claim_is_given_up(tmp_path) -
         assert run_job(db, Storage(tmp_path), settings, job, "w") == "lost"
     finally:
         db.dispose()
+
+
+def test_opk_files_are_in_degrees_whatever_the_project_unit() -> None:
+    from workers.stages.report import exterior_opk
+
+    e = [
+        {
+            "image": "a.tif",
+            "X": 1.0,
+            "Y": 2.0,
+            "Z": 3.0,
+            "omega": 100.0,
+            "phi": -50.0,
+            "kappa": 200.0,
+        }
+    ]
+    for unit, scale in (("deg", 1.0), ("gon", 0.9), ("rad", 57.29577951308232)):
+        line = exterior_opk(e, unit).splitlines()[1].split()
+        assert [float(v) for v in line[4:]] == [
+            round(100.0 * scale, 8),
+            round(-50.0 * scale, 8),
+            round(200.0 * scale, 8),
+        ]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -48,13 +49,15 @@ def exterior_csv(exterior: list[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def exterior_opk(exterior: list[dict[str, Any]]) -> str:
-    """The ``imageName X Y Z Omega Phi Kappa`` text that Pix4D and Metashape read."""
-    lines = ["# imageName X Y Z Omega Phi Kappa"]
+def exterior_opk(exterior: list[dict[str, Any]], angle_unit: str) -> str:
+    """The ``imageName X Y Z Omega Phi Kappa`` text that Pix4D and Metashape read: angles in
+    degrees whatever the project's unit (``exterior`` holds them in ``angle_unit``)."""
+    deg = {"deg": 1.0, "gon": 0.9, "rad": 180.0 / math.pi}[angle_unit]
+    lines = ["# imageName X Y Z Omega Phi Kappa (angles in degrees)"]
     for e in exterior:
         lines.append(
             f"{e['image']} {e['X']:.4f} {e['Y']:.4f} {e['Z']:.4f} "
-            f"{e['omega']:.8f} {e['phi']:.8f} {e['kappa']:.8f}"
+            f"{e['omega'] * deg:.8f} {e['phi'] * deg:.8f} {e['kappa'] * deg:.8f}"
         )
     return "\n".join(lines) + "\n"
 
@@ -138,7 +141,7 @@ def report(ctx: StageContext) -> None:
     }
     out = ctx.workdir / "results"
     atomic_write_text(out / "exterior.csv", exterior_csv(adj["exterior"]))
-    atomic_write_text(out / "exterior.opk", exterior_opk(adj["exterior"]))
+    atomic_write_text(out / "exterior.opk", exterior_opk(adj["exterior"], ctx.inputs.angle_unit))
     atomic_write_text(out / "points.csv", points_csv(adj["points"]))
     atomic_write_text(out / "report.json", json.dumps(rep, indent=1))
     ctx.save(rep)
