@@ -10,13 +10,19 @@ other than files are small (at most 4 KiB each).
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass, field
 
 from fastapi import Request
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 
-from service.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from service.errors import (
+    InsufficientStorage,
+    InvalidInput,
+    PayloadTooLarge,
+    UnsupportedMediaType,
+)
 from service.storage import Storage, Upload
 
 BATCH = 1 << 20
@@ -131,6 +137,13 @@ async def stream_form(
         raise
     except (InvalidInput, UnsupportedMediaType):
         form.abort()
+        raise
+    except OSError as exc:
+        form.abort()
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise InsufficientStorage(
+                "the server's data folder is full: the upload was not kept; try again later"
+            ) from exc
         raise
     except Exception as exc:
         form.abort()

@@ -6,7 +6,8 @@ ServiceError                   status 400, the base; ``detail`` names the field/
 ├── Conflict                   409  a duplicate name, or a state that forbids the request
 ├── PayloadTooLarge            413  an upload over the configured limit
 ├── UnsupportedMediaType       415  a body of a type the route does not take
-└── InvalidInput               422  well-formed but wrong: a field, a CSV line, a CRS, an image
+├── InvalidInput               422  well-formed but wrong: a field, a CSV line, a CRS, an image
+└── InsufficientStorage        507  the data folder's disk is full (not the client's fault)
 
 ``errors`` is the optional list of ``{"loc": [...], "msg": ...}`` items of the problem body.
 Third-party errors are translated at the boundary (``raise InvalidInput(...) from exc``).
@@ -73,3 +74,9 @@ class InvalidInput(ServiceError):
         if errors is None and loc is not None:
             errors = [{"loc": loc, "msg": detail}]
         super().__init__(detail, errors=errors)
+
+
+class InsufficientStorage(ServiceError):
+    status = 507
+    title = "Insufficient storage"
+    slug = "insufficient-storage"

@@ -26,6 +26,7 @@ def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
         413: "Too large",
         415: "Unsupported media type",
         422: "Invalid input (the field, line or point is named)",
+        507: "The data folder's disk is full (nothing was kept)",
     }
     return {
         c: {"model": Problem, "description": text.get(c, "Error"), "content": {PROBLEM: {}}}

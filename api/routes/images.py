@@ -64,7 +64,7 @@ _UPLOAD_BODY: dict[str, Any] = {
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=ImageList,
-    responses=problems(404, 409, 413, 415, 422),
+    responses=problems(404, 409, 413, 415, 422, 507),
     openapi_extra=_UPLOAD_BODY,
 )
 async def upload_images(

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import hashlib
 
+import pytest
+
 from tests.api.conftest import Block, Env, H, W, assert_problem, files_part, image_bytes
 
 
@@ -146,3 +148,26 @@ def test_unicode_name(env: Env, block: Block) -> None:
     obs = {"image": "snímek č. 7.tif", "point": "101", "col": 1.0, "row": 2.0}
     r = env.post(f"{block.base}/observations", json={"items": [obs]})
     assert r.status_code == 200, r.text
+
+
+def test_a_full_disk_is_507_and_keeps_nothing(
+    env: Env, block: Block, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    from service.storage import Upload
+
+    def full(self: Upload, chunk: bytes) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Upload, "write", full)
+    before = sorted(p.name for p in (env.data_dir / "projects").rglob("*") if p.is_file())
+    r = env.post(
+        f"{block.base}/images",
+        files=[files_part("g.png", image_bytes("png", 8, 8))],
+        data={"camera_id": block.film_id},
+    )
+    assert_problem(r, 507, "full")
+    after = sorted(p.name for p in (env.data_dir / "projects").rglob("*") if p.is_file())
+    assert after == before
+    assert "g.png" not in [i["name"] for i in env.get(f"{block.base}/images").json()["items"]]
