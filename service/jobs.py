@@ -139,6 +139,28 @@ def requeue_expired(s: Session, *, max_attempts: int) -> int:
     return n
 
 
+def _end(
+    s: Session,
+    job_id: str,
+    worker: str,
+    status: str,
+    error: dict[str, Any],
+    timings: dict[str, float] | None,
+) -> bool:
+    """End a run with ``status`` while ``worker`` holds the lease; False when it does not."""
+    values: dict[str, Any] = {
+        "status": status,
+        "finished_at": utcnow(),
+        "lease_owner": None,
+        "error": error,
+    }
+    if timings is not None:
+        values["timings"] = timings
+    res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
+    s.commit()
+    return bool(res.rowcount == 1)  # type: ignore[attr-defined]
+
+
 def fail(
     s: Session,
     job_id: str,
@@ -149,17 +171,8 @@ def fail(
     stage: str | None,
     timings: dict[str, float] | None = None,
 ) -> bool:
-    values: dict[str, Any] = {
-        "status": "failed",
-        "finished_at": utcnow(),
-        "lease_owner": None,
-        "error": {"code": code, "message": message, "stage": stage},
-    }
-    if timings is not None:
-        values["timings"] = timings
-    res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
-    s.commit()
-    return bool(res.rowcount == 1)  # type: ignore[attr-defined]
+    error = {"code": code, "message": message, "stage": stage}
+    return _end(s, job_id, worker, "failed", error, timings)
 
 
 def mark_canceled(
@@ -170,17 +183,8 @@ def mark_canceled(
     stage: str | None,
     timings: dict[str, float] | None = None,
 ) -> bool:
-    values: dict[str, Any] = {
-        "status": "canceled",
-        "finished_at": utcnow(),
-        "lease_owner": None,
-        "error": {"code": "canceled", "message": f"canceled during stage {stage}", "stage": stage},
-    }
-    if timings is not None:
-        values["timings"] = timings
-    res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
-    s.commit()
-    return bool(res.rowcount == 1)  # type: ignore[attr-defined]
+    error = {"code": "canceled", "message": f"canceled during stage {stage}", "stage": stage}
+    return _end(s, job_id, worker, "canceled", error, timings)
 
 
 @dataclass(frozen=True)
