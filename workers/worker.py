@@ -168,11 +168,10 @@ def write_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
         w = csv.writer(buf, lineterminator="\n")
         cols = ["X", "Y", "Z", "sigma_position_m", "omega", "phi", "kappa", "sigma_angle"]
         w.writerow(["image", *cols])
+        default_sigma = JobOptions.model_validate(job.options).default_gnss_sigma_m
         for im in approx:
             a = dict(im.approximate or {})
-            a.setdefault(
-                "sigma_position_m", JobOptions.model_validate(job.options).default_gnss_sigma_m
-            )
+            a.setdefault("sigma_position_m", default_sigma)
             w.writerow([im.name, *("" if a.get(c) is None else repr(float(a[c])) for c in cols)])
         atomic_write_text(folder / "approximate.csv", buf.getvalue())
     atomic_write_text(folder / ".complete", "")

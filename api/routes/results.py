@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import functools
 import io
-import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -90,18 +89,10 @@ def exterior_orientation(
             )
         return PlainTextResponse(buf.getvalue(), media_type="text/csv")
     if format == "opk":
-        # Pix4D and Metashape read OPK angles in degrees, whatever the project's unit.
-        deg = {"deg": 1.0, "gon": 0.9, "rad": 180.0 / math.pi}[res.angle_unit]
-        lines = [
-            f"# imageName X Y Z Omega Phi Kappa ({res.crs['horizontal']} + "
-            f"{res.crs['vertical']}, angles in degrees)"
-        ]
-        lines += [
-            f"{e['image']} {e['X']:.4f} {e['Y']:.4f} {e['Z']:.4f} {e['omega'] * deg:.8f} "
-            f"{e['phi'] * deg:.8f} {e['kappa'] * deg:.8f}"
-            for e in items
-        ]
-        return PlainTextResponse("\n".join(lines) + "\n")
+        note = f"{res.crs['horizontal']} + {res.crs['vertical']}"
+        return PlainTextResponse(
+            exports.exterior_opk(exterior=items, angle_unit=res.angle_unit, note=note)
+        )
     return ExteriorResult(
         crs=res.crs,
         angle_unit=res.angle_unit,

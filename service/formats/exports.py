@@ -23,12 +23,15 @@ from __future__ import annotations
 
 import csv
 import io
+from typing import Any
 
 import laspy
 import numpy as np
 import pyproj
 from numpy.typing import NDArray
 from pyproj.exceptions import CRSError
+
+from service.photogrammetry.rotation import AngleUnit, from_radians, to_radians
 
 __all__ = ["LAS_SCALE_M", "tie_points_csv", "tie_points_las", "tie_points_ply"]
 
@@ -237,3 +240,22 @@ def tie_points_ply(*, xyz: np.ndarray, images: np.ndarray) -> bytes:
     body["x"], body["y"], body["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     body["images"] = counts
     return header.encode("ascii") + body.tobytes()
+
+
+def exterior_opk(*, exterior: list[dict[str, Any]], angle_unit: str, note: str = "") -> str:
+    """The ``imageName X Y Z Omega Phi Kappa`` text that Pix4D and Metashape read.
+
+    ``exterior`` holds the angles in ``angle_unit`` (the project's); the file has them in
+    degrees, whatever that unit, because those programs read degrees. ``note`` goes into the
+    comment line, before the unit (e.g. the CRS).
+    """
+    if angle_unit not in ("deg", "gon", "rad"):
+        raise ValueError(f"angle_unit: expected deg, gon or rad, got {angle_unit!r}")
+    unit: AngleUnit = angle_unit  # type: ignore[assignment]
+    lines = [f"# imageName X Y Z Omega Phi Kappa ({note}{', ' if note else ''}angles in degrees)"]
+    for e in exterior:
+        om, ph, ka = from_radians(to_radians([e["omega"], e["phi"], e["kappa"]], unit), "deg")
+        lines.append(
+            f"{e['image']} {e['X']:.4f} {e['Y']:.4f} {e['Z']:.4f} {om:.8f} {ph:.8f} {ka:.8f}"
+        )
+    return "\n".join(lines) + "\n"

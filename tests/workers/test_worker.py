@@ -214,7 +214,7 @@ def test_a_job_whose_project_was_deleted_after_the_claim_is_given_up(tmp_path) -
 
 
 def test_opk_files_are_in_degrees_whatever_the_project_unit() -> None:
-    from workers.stages.report import exterior_opk
+    from service.formats.exports import exterior_opk
 
     e = [
         {
@@ -228,7 +228,7 @@ def test_opk_files_are_in_degrees_whatever_the_project_unit() -> None:
         }
     ]
     for unit, scale in (("deg", 1.0), ("gon", 0.9), ("rad", 57.29577951308232)):
-        line = exterior_opk(e, unit).splitlines()[1].split()
+        line = exterior_opk(exterior=e, angle_unit=unit).splitlines()[1].split()
         assert [float(v) for v in line[4:]] == [
             round(100.0 * scale, 8),
             round(-50.0 * scale, 8),

@@ -6,10 +6,11 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 from typing import Any
 
 import numpy as np
+
+from service.formats.exports import exterior_opk
 
 from ..pipeline import StageContext
 from ..store import atomic_write_text
@@ -47,19 +48,6 @@ def exterior_csv(exterior: list[dict[str, Any]]) -> str:
     for e in exterior:
         w.writerow([e["image"], *[repr(e[c]) for c in cols], *[repr(e["sigma"][c]) for c in cols]])
     return buf.getvalue()
-
-
-def exterior_opk(exterior: list[dict[str, Any]], angle_unit: str) -> str:
-    """The ``imageName X Y Z Omega Phi Kappa`` text that Pix4D and Metashape read: angles in
-    degrees whatever the project's unit (``exterior`` holds them in ``angle_unit``)."""
-    deg = {"deg": 1.0, "gon": 0.9, "rad": 180.0 / math.pi}[angle_unit]
-    lines = ["# imageName X Y Z Omega Phi Kappa (angles in degrees)"]
-    for e in exterior:
-        lines.append(
-            f"{e['image']} {e['X']:.4f} {e['Y']:.4f} {e['Z']:.4f} "
-            f"{e['omega'] * deg:.8f} {e['phi'] * deg:.8f} {e['kappa'] * deg:.8f}"
-        )
-    return "\n".join(lines) + "\n"
 
 
 def points_csv(points: list[dict[str, Any]]) -> str:
@@ -141,7 +129,10 @@ def report(ctx: StageContext) -> None:
     }
     out = ctx.workdir / "results"
     atomic_write_text(out / "exterior.csv", exterior_csv(adj["exterior"]))
-    atomic_write_text(out / "exterior.opk", exterior_opk(adj["exterior"], ctx.inputs.angle_unit))
+    atomic_write_text(
+        out / "exterior.opk",
+        exterior_opk(exterior=adj["exterior"], angle_unit=ctx.inputs.angle_unit),
+    )
     atomic_write_text(out / "points.csv", points_csv(adj["points"]))
     atomic_write_text(out / "report.json", json.dumps(rep, indent=1))
     ctx.save(rep)
