@@ -31,6 +31,7 @@ import numpy as np
 from .errors import PhotogrammetryError
 
 __all__ = [
+    "APPROXIMATE_FIELDS",
     "MEAN_ROW",
     "CalibrationError",
     "CameraCalibration",
@@ -261,6 +262,7 @@ _DICT_FIELDS = frozenset(
         "serial",
         "lens",
         "camera_type",
+        "approximate",
     }
 )
 
@@ -348,6 +350,11 @@ class CameraCalibration:
     serial, lens, camera_type : str or None
         Camera serial ("Číslo kamery"), lens serial ("Číslo objektivu"), camera type
         ("Typ kamery", e.g. ``"LMK 15"``).
+    approximate : tuple of str
+        The fields known only approximately (a camera without a protocol, e.g. from EXIF):
+        any of :data:`APPROXIMATE_FIELDS`, sorted. Empty for a calibrated camera. The pipeline
+        refines these (COLMAP's intrinsics in the SfM, self-calibration in the adjustment, the
+        given values entering as weighted priors) instead of holding them fixed.
     """
 
     name: str
@@ -367,9 +374,11 @@ class CameraCalibration:
     serial: str | None = None
     lens: str | None = None
     camera_type: str | None = None
+    approximate: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         setv = object.__setattr__
+        setv(self, "approximate", _approximate(self.approximate))
         name = _text("name", self.name)
         if name is None:
             raise CalibrationError("name", "must not be empty")
@@ -509,6 +518,7 @@ class CameraCalibration:
             serial=data.get("serial"),
             lens=data.get("lens"),
             camera_type=data.get("camera_type"),
+            approximate=_approximate(data.get("approximate") or ()),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -542,7 +552,36 @@ class CameraCalibration:
             v = getattr(self, name_)
             if v is not None:
                 out[name_] = v
+        if self.approximate:
+            out["approximate"] = list(self.approximate)
         return out
+
+    @property
+    def is_approximate(self) -> bool:
+        """Whether any field is known only approximately (:attr:`approximate`)."""
+        return bool(self.approximate)
+
+
+#: Fields that :attr:`CameraCalibration.approximate` may name.
+APPROXIMATE_FIELDS = (
+    "focal_mm",
+    "principal_point_mm",
+    "pixel_size_um",
+    "radial_distortion",
+    "decentring",
+)
+
+
+def _approximate(value: Any) -> tuple[str, ...]:
+    if isinstance(value, str | bytes) or not isinstance(value, Iterable):
+        raise CalibrationError("approximate", f"expected a list of field names, got {value!r}")
+    names = list(value)
+    for v in names:
+        if v not in APPROXIMATE_FIELDS:
+            raise CalibrationError(
+                "approximate", f"unknown field {v!r} (one of {', '.join(APPROXIMATE_FIELDS)})"
+            )
+    return tuple(sorted(set(names)))
 
 
 def _radial_from_dict(value: Any) -> DistortionTable | RadialCoefficients | None:

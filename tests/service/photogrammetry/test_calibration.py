@@ -343,3 +343,26 @@ def film_calibrations(draw: st.DrawFn) -> CameraCalibration:
 @given(film_calibrations())
 def test_random_calibrations_round_trip_through_json(c: CameraCalibration) -> None:
     assert CameraCalibration.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+
+
+def test_approximate_fields_round_trip_and_are_checked() -> None:
+    data = {
+        "name": "EXIF camera",
+        "kind": "digital",
+        "focal_mm": 8.8,
+        "principal_point_mm": [0.0, 0.0],
+        "pixel_size_um": 2.4,
+        "sensor_px": [4000, 3000],
+        "approximate": ["principal_point_mm", "focal_mm", "focal_mm", "radial_distortion"],
+    }
+    cam = CameraCalibration.from_dict(data)
+    assert cam.approximate == ("focal_mm", "principal_point_mm", "radial_distortion")
+    assert cam.is_approximate
+    assert CameraCalibration.from_dict(json.loads(json.dumps(cam.to_dict()))) == cam
+    calibrated = CameraCalibration.from_dict({k: v for k, v in data.items() if k != "approximate"})
+    assert not calibrated.is_approximate
+    assert "approximate" not in calibrated.to_dict()
+    with pytest.raises(CalibrationError, match=r"approximate: unknown field 'f'"):
+        CameraCalibration.from_dict({**data, "approximate": ["f"]})
+    with pytest.raises(CalibrationError, match="approximate: expected a list"):
+        CameraCalibration.from_dict({**data, "approximate": "focal_mm"})
