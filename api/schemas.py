@@ -113,13 +113,23 @@ class RadialIn(In):
     k3: Num | None = None
 
 
+ApproximateField = Literal[
+    "focal_mm", "principal_point_mm", "pixel_size_um", "radial_distortion", "decentring"
+]
+
+
 class CameraCreate(In):
     """A calibration protocol (API.md "Cameras"): film with fiducials or digital frame."""
 
     name: str = Field(..., min_length=1, max_length=200)
     kind: Literal["film", "digital"]
     focal_mm: Num = Field(..., gt=0)
-    principal_point_mm: XY
+    principal_point_mm: XY | None = Field(
+        None,
+        description="PPA (x0, y0) in mm: from the fiducial centre (film, required) or the "
+        "sensor centre (digital). A digital camera without it has it at the sensor centre "
+        "(0, 0), and then 'principal_point_mm' is added to `approximate`.",
+    )
     fiducials_mm: dict[str, list[Num]] | None = None
     fiducial_centre_mm: XY | None = None
     corner_intersection_mm: XY | None = None
@@ -131,6 +141,29 @@ class CameraCreate(In):
     serial: str | None = None
     lens: str | None = None
     camera_type: str | None = None
+    approximate: list[ApproximateField] | None = Field(
+        None,
+        description="The fields known only approximately (a camera without a protocol, e.g. "
+        "from EXIF). The pipeline refines them (COLMAP's intrinsics in the SfM, "
+        "self-calibration in the adjustment) instead of holding them fixed.",
+        examples=[["focal_mm", "principal_point_mm", "radial_distortion", "decentring"]],
+    )
+
+
+class CameraFromImage(In):
+    """Which image's EXIF gives the camera (``image_id`` or ``image``, one of them)."""
+
+    image_id: str | None = Field(None, min_length=1, description="The image's id.")
+    image: str | None = Field(None, min_length=1, description="The image's name.")
+    name: str | None = Field(
+        None,
+        min_length=1,
+        max_length=200,
+        description="The camera's name; default '<make model> <f> mm <w>x<h> [#serial]' from "
+        "the EXIF. Without a name, an approximate camera of the project with the same EXIF "
+        "identity (make, model, serial, focal length, image size) is answered (200) instead "
+        "of a new one (201).",
+    )
 
 
 class CameraPublic(BaseModel):
@@ -140,6 +173,11 @@ class CameraPublic(BaseModel):
     kind: str
     created_at: dt.datetime
     calibration: dict[str, Any] = Field(..., description="The protocol as stored.")
+    approximate: list[str] = Field(
+        default_factory=list,
+        description="The fields of `calibration` known only approximately (also "
+        "`calibration.approximate`); empty for a calibrated camera.",
+    )
 
 
 # ----------------------------------------------------------------------------- images
@@ -148,7 +186,11 @@ class CameraPublic(BaseModel):
 class ImagePublic(BaseModel):
     id: str
     name: str
-    camera_id: str
+    camera_id: str = Field(
+        ...,
+        description="The image's camera: the upload's camera_id, or the camera made from "
+        "its EXIF when the upload named none.",
+    )
     width: int
     height: int
     bytes: int

@@ -103,7 +103,7 @@ async def stream_form(
     if ctype != b"multipart/form-data" or b"boundary" not in params:
         raise UnsupportedMediaType(
             "Content-Type: send multipart/form-data with parts named "
-            f"{file_field!r} and a field camera_id"
+            f"{file_field!r} (and an optional field camera_id)"
         )
     form = Form()
     p = _Parts(form, storage, project_id, file_field, limit)

@@ -6,6 +6,7 @@ function that writes commits once at its end, so a rejected request changes noth
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import secrets
@@ -18,6 +19,14 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.crs import CRSError, ProjectCRS
+from service.formats.exif import (
+    ExifError,
+    Identity,
+    camera_body_defaults,
+    camera_from_exif,
+    exif_identity,
+    identity_of_calibration,
+)
 from service.formats.protocol_text import read_protocol_text
 from service.formats.tables import (
     ImageObservation,
@@ -43,7 +52,7 @@ from .db.models import (
 )
 from .errors import Conflict, InvalidInput, NotFound, Unauthorized
 from .ids import is_id, new_id, utcnow
-from .storage import Storage, Upload, check_image_name, inspect_image
+from .storage import ImageInfo, Storage, Upload, check_image_name, image_exif, inspect_image
 
 T = TypeVar("T")
 
@@ -266,9 +275,20 @@ def project_counts(s: Session, project_id: str) -> dict[str, int]:
 
 def _calibration(body: dict[str, Any]) -> CameraCalibration:
     try:
-        return CameraCalibration.from_dict(body)
+        return CameraCalibration.from_dict(camera_body_defaults(body))
     except CalibrationError as exc:
         raise InvalidInput(str(exc), loc=["body", *exc.field.split(".")]) from exc
+
+
+def _camera_row(project_id: str, calib: CameraCalibration) -> Camera:
+    return Camera(
+        id=new_id(),
+        project_id=project_id,
+        name=calib.name,
+        kind=calib.kind,
+        body=calib.to_dict(),
+        created_at=utcnow(),
+    )
 
 
 def _add_camera(s: Session, project_id: str, calib: CameraCalibration) -> Camera:
@@ -277,17 +297,85 @@ def _add_camera(s: Session, project_id: str, calib: CameraCalibration) -> Camera
         select(Camera.id).where(Camera.project_id == project_id, Camera.name == calib.name)
     ):
         raise Conflict(f"a camera named {calib.name!r} exists already in this project")
-    row = Camera(
-        id=new_id(),
-        project_id=project_id,
-        name=calib.name,
-        kind=calib.kind,
-        body=calib.to_dict(),
-        created_at=utcnow(),
-    )
+    row = _camera_row(project_id, calib)
     s.add(row)
     _commit(s, f"a camera named {calib.name!r} exists already in this project")
     return row
+
+
+def _exif_cameras(s: Session, project_id: str) -> dict[Identity, Camera]:
+    """The project's cameras made from EXIF, by their EXIF identity."""
+    out: dict[Identity, Camera] = {}
+    for cam in s.scalars(select(Camera).where(Camera.project_id == project_id).order_by(Camera.id)):
+        try:
+            ident = identity_of_calibration(CameraCalibration.from_dict(cam.body))
+        except CalibrationError:
+            continue
+        if ident is not None:
+            out.setdefault(ident, cam)
+    return out
+
+
+def _free_name(s: Session, project_id: str, name: str, taken: set[str]) -> str:
+    """``name``, or ``name (2)``, ... when a camera of the project has it already."""
+    used = taken | set(s.scalars(select(Camera.name).where(Camera.project_id == project_id)))
+    out, n = name, 1
+    while out in used:
+        n += 1
+        out = f"{name[:190]} ({n})"
+    return out
+
+
+def _exif_calibration(image: str, info: ImageInfo, name: str | None = None) -> CameraCalibration:
+    try:
+        return camera_from_exif(
+            info.exif, image=image, size=(info.width, info.height), name=name
+        ).calibration
+    except ExifError as exc:
+        raise InvalidInput(
+            f"{exc} (or give a camera_id)", loc=["body", "files", image, exc.tag]
+        ) from exc
+
+
+def camera_from_image(
+    s: Session,
+    storage: Storage,
+    project_id: str,
+    *,
+    image_id: str | None = None,
+    image_name: str | None = None,
+    name: str | None = None,
+) -> tuple[Camera, bool]:
+    """A digital camera from the EXIF of an image of the project (API.md "Cameras"; module
+    :mod:`service.formats.exif`). An approximate camera of the project with the same EXIF
+    identity (make, model, serial, focal length, image size) is returned instead of a new
+    one; the flag says whether the camera was created."""
+    get_project(s, project_id)
+    if (image_id is None) == (image_name is None):
+        raise InvalidInput("give image_id or image (its name), not both", loc=["body"])
+    if image_id is not None:
+        img = s.get(Image, image_id)
+        if img is None or img.project_id != project_id:
+            raise NotFound(f"image {image_id!r} not found in this project")
+    else:
+        img = s.scalar(
+            select(Image).where(Image.project_id == project_id, Image.name == image_name)
+        )
+        if img is None:
+            raise NotFound(f"image {image_name!r} not found in this project")
+    try:
+        exif = image_exif(storage.path(img.path))
+    except OSError as exc:
+        raise NotFound(f"image {img.name!r}: its file cannot be read ({exc})") from exc
+    info = ImageInfo("", "", img.width, img.height, exif)
+    calib = _exif_calibration(img.name, info, name)
+    if name is None:
+        ident = identity_of_calibration(calib)
+        same = None if ident is None else _exif_cameras(s, project_id).get(ident)
+        if same is not None:
+            return same, False
+        calib = dataclasses.replace(calib, name=_free_name(s, project_id, calib.name, set()))
+    return _add_camera(s, project_id, calib), True
 
 
 def create_camera(s: Session, project_id: str, body: dict[str, Any]) -> Camera:
@@ -331,18 +419,23 @@ def delete_camera(s: Session, project_id: str, camera_id: str) -> None:
 def add_images(
     s: Session, storage: Storage, project_id: str, camera_id: str | None, uploads: list[Upload]
 ) -> list[Image]:
-    """Check and keep uploaded images, all or none: names unique, each decoded once."""
+    """Check and keep uploaded images, all or none: names unique, each decoded once.
+
+    Without ``camera_id`` each image's camera comes from its EXIF (:func:`camera_from_image`'s
+    rules): images of one EXIF identity share a camera, an approximate camera of the project
+    with that identity is reused, and the new cameras are kept with the images (or not at
+    all). An image without usable EXIF is refused, naming the image and the missing tag."""
+    new_cameras: list[Camera] = []
     try:
         get_project(s, project_id)
-        if not camera_id:
-            raise InvalidInput(
-                "camera_id: a form field camera_id is required", loc=["body", "camera_id"]
-            )
-        cam = s.get(Camera, camera_id)
-        if cam is None or cam.project_id != project_id:
-            raise InvalidInput(
-                f"camera_id: no camera {camera_id!r} in this project", loc=["body", "camera_id"]
-            )
+        cam: Camera | None = None
+        if camera_id:
+            cam = s.get(Camera, camera_id)
+            if cam is None or cam.project_id != project_id:
+                raise InvalidInput(
+                    f"camera_id: no camera {camera_id!r} in this project",
+                    loc=["body", "camera_id"],
+                )
         if not uploads:
             raise InvalidInput("files: no file parts named 'files'", loc=["body", "files"])
         seen: set[str] = set()
@@ -359,15 +452,19 @@ def add_images(
         if taken:
             raise Conflict(f"image(s) already in the project: {', '.join(sorted(taken))}")
         infos = [inspect_image(u.path, name=u.name) for u in uploads]
-        sensor = cam.body.get("sensor_px")
-        if cam.kind == "digital" and sensor:
-            for u, info in zip(uploads, infos, strict=True):
-                if (info.width, info.height) != tuple(sensor):
-                    raise InvalidInput(
-                        f"{u.name}: {info.width} x {info.height} px, but camera {cam.name!r} "
-                        f"has a sensor of {sensor[0]} x {sensor[1]} px",
-                        loc=["body", "files", u.name],
-                    )
+        if cam is not None:
+            cams = [cam] * len(uploads)
+            sensor = cam.body.get("sensor_px")
+            if cam.kind == "digital" and sensor:
+                for u, info in zip(uploads, infos, strict=True):
+                    if (info.width, info.height) != tuple(sensor):
+                        raise InvalidInput(
+                            f"{u.name}: {info.width} x {info.height} px, but camera "
+                            f"{cam.name!r} has a sensor of {sensor[0]} x {sensor[1]} px",
+                            loc=["body", "files", u.name],
+                        )
+        else:
+            cams, new_cameras = _cameras_from_exif(s, project_id, uploads, infos)
     except BaseException:
         for u in uploads:
             u.abort()
@@ -375,7 +472,7 @@ def add_images(
     rows: list[Image] = []
     committed: list[str] = []
     try:
-        for u, info in zip(uploads, infos, strict=True):
+        for u, info, c in zip(uploads, infos, cams, strict=True):
             image_id = new_id()
             rel = storage.image_rel(project_id, image_id, info.suffix)
             storage.commit(u, rel)
@@ -384,7 +481,7 @@ def add_images(
                 Image(
                     id=image_id,
                     project_id=project_id,
-                    camera_id=cam.id,
+                    camera_id=c.id,
                     name=u.name,
                     width=info.width,
                     height=info.height,
@@ -394,8 +491,10 @@ def add_images(
                     created_at=utcnow(),
                 )
             )
+        s.add_all(new_cameras)
+        s.flush()
         s.add_all(rows)
-        _commit(s, "an image of that name was added concurrently")
+        _commit(s, "an image or camera of that name was added concurrently")
     except BaseException:
         for rel in committed:
             storage.delete(rel)
@@ -403,6 +502,28 @@ def add_images(
             u.abort()
         raise
     return rows
+
+
+def _cameras_from_exif(
+    s: Session, project_id: str, uploads: list[Upload], infos: list[ImageInfo]
+) -> tuple[list[Camera], list[Camera]]:
+    """Each upload's camera from its EXIF (:func:`add_images`), and the cameras to add."""
+    known = _exif_cameras(s, project_id)
+    new: list[Camera] = []
+    taken: set[str] = set()
+    out: list[Camera] = []
+    for u, info in zip(uploads, infos, strict=True):
+        calib = _exif_calibration(u.name, info)
+        ident = exif_identity(info.exif, (info.width, info.height))
+        cam = known.get(ident)
+        if cam is None:
+            name = _free_name(s, project_id, calib.name, taken)
+            taken.add(name)
+            cam = _camera_row(project_id, dataclasses.replace(calib, name=name))
+            known[ident] = cam
+            new.append(cam)
+        out.append(cam)
+    return out, new
 
 
 def get_image(s: Session, project_id: str, image_id: str) -> Image:

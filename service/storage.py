@@ -10,7 +10,10 @@ Every path is built from ids made by the service and a suffix chosen from the fi
 no name from a client ever reaches the filesystem. An upload streams into a temporary file in
 the project's folder while its SHA-256 and size are taken, is decoded once to check that it is an
 image, and is renamed into place only then (:meth:`Storage.commit`), so a crash leaves either no
-file or a whole one. A stray ``.part`` file is removed by :meth:`Storage.sweep_uploads`.
+file or a whole one. Its EXIF camera tags are read then from the metadata alone
+(:func:`service.formats.exif.read_exif`: the markers before the pixels), in this process,
+without decoding the pixels a second time. A stray ``.part`` file is removed by
+:meth:`Storage.sweep_uploads`.
 """
 
 from __future__ import annotations
@@ -25,11 +28,12 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 from .errors import InvalidInput, PayloadTooLarge
+from .formats.exif import ExifCamera, read_exif
 
 IMAGE_NAME_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
 _BAD_NAME = re.compile(r"[\x00-\x1f\x7f/\\]")
@@ -60,6 +64,14 @@ class ImageInfo:
     suffix: str
     width: int
     height: int
+    #: The camera tags of the file's EXIF (metadata only, read after the decode check).
+    exif: ExifCamera = field(default_factory=ExifCamera)
+
+
+def image_exif(path: Path) -> ExifCamera:
+    """The camera tags of a stored image's EXIF; the pixels are not decoded."""
+    with path.open("rb") as fh:
+        return read_exif(fh)
 
 
 def _format(head: bytes) -> tuple[str, str] | None:
@@ -188,14 +200,14 @@ def inspect_image(path: Path, *, name: str) -> ImageInfo:
         wh = _jpeg_size(path) if isinstance(decoded, tuple) else None
         if wh is None or decoded is None or decoded != (-(-wh[0] // 8), -(-wh[1] // 8)):
             raise InvalidInput(f"{name}: the JPEG image cannot be decoded", loc=["files", name])
-        return ImageInfo(fmt, suffix, wh[0], wh[1])
+        return ImageInfo(fmt, suffix, wh[0], wh[1], image_exif(path))
     if decoded is None or isinstance(decoded, str):
         raise InvalidInput(
             f"{name}: the {fmt.upper()} image cannot be decoded (damaged, truncated, or over "
             "OpenCV's limit of 2^30 pixels)",
             loc=["files", name],
         )
-    return ImageInfo(fmt, suffix, decoded[0], decoded[1])
+    return ImageInfo(fmt, suffix, decoded[0], decoded[1], image_exif(path))
 
 
 class Upload:

@@ -9,8 +9,8 @@ from service import repository as repo
 from service.db import Camera
 from service.errors import InvalidInput
 
-from ..deps import Cursor, DatabaseDep, Limit, SessionDep
-from ..schemas import CameraCreate, CameraPublic, Page
+from ..deps import Cursor, DatabaseDep, Limit, SessionDep, StorageDep
+from ..schemas import CameraCreate, CameraFromImage, CameraPublic, Page
 from ._common import problems, read_text
 
 router = APIRouter(prefix="/v1/projects/{project_id}/cameras", tags=["cameras"])
@@ -24,6 +24,7 @@ def public(c: Camera) -> CameraPublic:
         kind=c.kind,
         created_at=c.created_at,
         calibration=c.body,
+        approximate=list(c.body.get("approximate") or []),
     )
 
 
@@ -35,7 +36,9 @@ def public(c: Camera) -> CameraPublic:
 )
 def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> CameraPublic:
     """Add a calibration protocol (film with fiducials, or digital); each field is checked and
-    a wrong one named."""
+    a wrong one named. A digital camera without a protocol may leave out
+    `principal_point_mm` (then at the sensor centre and marked approximate) and name the
+    fields it knows only approximately in `approximate`."""
     return public(
         repo.create_camera(s, project_id, body.model_dump(exclude_none=True, mode="json"))
     )
@@ -77,6 +80,39 @@ async def import_camera(
             return public(repo.import_camera(s, project_id, text, name))
 
     return await run_in_threadpool(work)
+
+
+@router.post(
+    ":from-image",
+    status_code=status.HTTP_201_CREATED,
+    response_model=CameraPublic,
+    responses={
+        200: {
+            "description": "An approximate camera of the same EXIF identity exists already.",
+            "model": CameraPublic,
+        },
+        **problems(404, 409, 422),
+    },
+)
+def camera_from_image(
+    project_id: str,
+    body: CameraFromImage,
+    s: SessionDep,
+    storage: StorageDep,
+    response: Response,
+) -> CameraPublic:
+    """A digital camera from the EXIF of an uploaded image (a camera without a protocol):
+    FocalLength; the pixel pitch from FocalPlaneX/YResolution and its unit, else from a table
+    of common sensors (make and model), else from FocalLengthIn35mmFilm; the sensor is the
+    image's size; the principal point at the sensor centre and no distortion. Every one of
+    these is named in `approximate`. The image keeps its camera; the new camera serves
+    further uploads (camera_id). 422 names the image and the EXIF tag that is missing."""
+    cam, created = repo.camera_from_image(
+        s, storage, project_id, image_id=body.image_id, image_name=body.image, name=body.name
+    )
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return public(cam)
 
 
 @router.get("", response_model=Page[CameraPublic], responses=problems(404, 422))

@@ -40,7 +40,7 @@ _UPLOAD_BODY: dict[str, Any] = {
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
-                    "required": ["files", "camera_id"],
+                    "required": ["files"],
                     "properties": {
                         "files": {
                             "type": "array",
@@ -50,7 +50,14 @@ _UPLOAD_BODY: dict[str, Any] = {
                         },
                         "camera_id": {
                             "type": "string",
-                            "description": "The camera of every image.",
+                            "description": "The camera of every image. Without it, each "
+                            "image's camera comes from its EXIF (FocalLength; pixel pitch "
+                            "from the focal plane resolution, a table of common sensors or "
+                            "the 35 mm equivalent): images of one EXIF camera (make, model, "
+                            "serial, focal length, image size) share one approximate camera, "
+                            "an approximate camera of the project with that identity is "
+                            "reused. An image without usable EXIF is then 422 naming it and "
+                            "the missing tag, and nothing is kept.",
                         },
                     },
                 }
@@ -72,7 +79,9 @@ async def upload_images(
 ) -> ImageList:
     """Upload images (streamed to disk, checksummed, decoded once). A name already in the
     project is 409; a file that is not a readable image is 422; beyond the configured size
-    413. Either every file of the request is kept or none."""
+    413. Without camera_id the cameras are made from the images' EXIF (see camera_id); an
+    image without usable EXIF is 422. Either every file of the request (and every camera
+    made for it) is kept or none."""
 
     def exists() -> None:
         with db.session() as s:
