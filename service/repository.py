@@ -326,15 +326,20 @@ def _free_name(s: Session, project_id: str, name: str, taken: set[str]) -> str:
     return out
 
 
-def _exif_calibration(image: str, info: ImageInfo, name: str | None = None) -> CameraCalibration:
+def _exif_calibration(
+    image: str, info: ImageInfo, name: str | None = None, *, upload: bool = False
+) -> CameraCalibration:
     try:
         return camera_from_exif(
             info.exif, image=image, size=(info.width, info.height), name=name
         ).calibration
     except ExifError as exc:
-        raise InvalidInput(
-            f"{exc} (or give a camera_id)", loc=["body", "files", image, exc.tag]
-        ) from exc
+        if upload:
+            raise InvalidInput(
+                f"{exc}, and upload the image with its camera_id",
+                loc=["body", "files", image, exc.tag],
+            ) from exc
+        raise InvalidInput(str(exc), loc=["body", "image", exc.tag]) from exc
 
 
 def camera_from_image(
@@ -513,7 +518,7 @@ def _cameras_from_exif(
     taken: set[str] = set()
     out: list[Camera] = []
     for u, info in zip(uploads, infos, strict=True):
-        calib = _exif_calibration(u.name, info)
+        calib = _exif_calibration(u.name, info, upload=True)
         ident = exif_identity(info.exif, (info.width, info.height))
         cam = known.get(ident)
         if cam is None:

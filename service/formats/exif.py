@@ -51,10 +51,13 @@ __all__ = [
     "ExifError",
     "camera_body_defaults",
     "camera_from_exif",
+    "default_name",
+    "exif_bytes",
     "exif_identity",
     "identity_of_calibration",
     "read_exif",
     "sensor_width_mm",
+    "with_exif",
 ]
 
 #: What a camera from EXIF knows only approximately (all of its interior orientation).
@@ -472,3 +475,57 @@ def camera_body_defaults(body: Mapping[str, Any]) -> dict[str, Any]:
         if isinstance(approx, list | tuple):
             out["approximate"] = sorted({*approx, "principal_point_mm"})
     return out
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def exif_bytes(
+    *,
+    make: str | None = None,
+    model: str | None = None,
+    focal_mm: float | None = None,
+    focal_35mm: int | None = None,
+    focal_plane_res: tuple[float, float] | None = None,
+    focal_plane_unit: int | None = None,
+    pixel_size: tuple[int, int] | None = None,
+    serial: str | None = None,
+    lens: str | None = None,
+) -> bytes:
+    """An APP1 ``Exif`` payload (``b"Exif\\0\\0"`` and the TIFF structure, by Pillow's
+    ``Image.Exif.tobytes``) with the given camera tags; None leaves a tag out."""
+    from PIL import Image
+    from PIL.TiffImagePlugin import IFDRational
+
+    exif = Image.Exif()
+    if make is not None:
+        exif[_TAGS_IFD0["make"]] = make
+    if model is not None:
+        exif[_TAGS_IFD0["model"]] = model
+    sub = exif.get_ifd(_IFD_EXIF)
+    values: dict[str, Any] = {
+        "focal_mm": None if focal_mm is None else IFDRational(round(focal_mm * 10000), 10000),
+        "focal_35mm": focal_35mm,
+        "fp_x": None if focal_plane_res is None else IFDRational(focal_plane_res[0]),
+        "fp_y": None if focal_plane_res is None else IFDRational(focal_plane_res[1]),
+        "fp_unit": focal_plane_unit,
+        "pixel_x": None if pixel_size is None else int(pixel_size[0]),
+        "pixel_y": None if pixel_size is None else int(pixel_size[1]),
+        "serial": serial,
+        "lens": lens,
+    }
+    for key, value in values.items():
+        if value is not None:
+            sub[_TAGS_EXIF[key]] = value
+    data: bytes = exif.tobytes()
+    return data
+
+
+def with_exif(jpeg: bytes, payload: bytes) -> bytes:
+    """A JPEG with an APP1 ``Exif`` segment inserted right after its start-of-image marker
+    (where CIPA DC-008 4.5.4 puts it); the pixel data stay as they are."""
+    if jpeg[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG (no start-of-image marker)")
+    if len(payload) + 2 > 0xFFFF:
+        raise ValueError(f"EXIF of {len(payload)} bytes does not fit one APP1 segment")
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
