@@ -85,6 +85,9 @@ def synth(
     ),
     relief_m: float = typer.Option(100.0, help="Peak-to-valley terrain relief (m)."),
     targets: bool = typer.Option(True, help="Paint targets at control and check points."),
+    protocol: bool = typer.Option(
+        True, help="Write the camera file; --no-protocol: digital cameras come from EXIF."
+    ),
 ) -> None:
     """Render a synthetic aerial block with known truth (images, camera, points, truth/)."""
     from service.crs import CRSError
@@ -114,6 +117,7 @@ def synth(
             flying_height_m=flying_height_m,
             terrain_relief_m=relief_m,
             targets=targets,
+            protocol=protocol,
         )
     except (FileExistsError, CRSError, ValueError, TypeError) as exc:
         typer.echo(f"aerotri synth: {exc}", err=True)

@@ -1,10 +1,12 @@
 """``aerotri submit BLOCK_DIR``: push a block folder through the REST API and follow the job.
 
 The folder is the one ``aerotri process`` reads (workers.block): project.json, camera.txt or
-camera.json (or cameras/ with image_cameras.csv), images/, points.csv, observations.csv and the
-optional fiducials.csv and approximate.csv. Everything goes through the public API, as any
-client would send it; the job is followed through its server-sent events with a progress bar,
-and the exterior orientation summary and the check point RMSE are printed at the end.
+camera.json (or cameras/ with image_cameras.csv, or no camera file: then the images are sent
+without a camera and the service makes their cameras from their EXIF), images/, points.csv,
+observations.csv and the optional fiducials.csv and approximate.csv. Everything goes through
+the public API, as any client would send it; the job is followed through its server-sent events
+with a progress bar, and the exterior orientation summary and the check point RMSE are printed
+at the end.
 """
 
 from __future__ import annotations
@@ -86,9 +88,11 @@ def upload_block(c: Client, block: Path, name: str) -> tuple[str, dict[str, str]
                 cams[f.stem] = add_camera(f)
         for row in _csv_rows(block / "image_cameras.csv"):
             image_camera[row["image"]] = cams[row["camera"]]
-    else:
+    elif (block / "camera.txt").exists() or (block / "camera.json").exists():
         path = block / "camera.txt" if (block / "camera.txt").exists() else block / "camera.json"
         cams[""] = add_camera(path)
+    # else: no camera file; the images go without camera_id and the service makes their
+    # cameras from their EXIF
     files = sorted(f for f in (block / "images").iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
     ids: dict[str, str] = {}
     by_camera: dict[str, list[Path]] = {}
@@ -105,7 +109,10 @@ def upload_block(c: Client, block: Path, name: str) -> tuple[str, dict[str, str]
                     for f in group[i : i + 8]
                 ]
                 out = c.call(
-                    "POST", f"/v1/projects/{pid}/images", files=parts, data={"camera_id": cam_id}
+                    "POST",
+                    f"/v1/projects/{pid}/images",
+                    files=parts,
+                    data={"camera_id": cam_id} if cam_id else {},
                 )
             ids.update({im["name"]: im["id"] for im in out["items"]})
     for table, route in (("points.csv", "points"), ("observations.csv", "observations")):

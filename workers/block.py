@@ -8,7 +8,11 @@ The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
                        one camera for every image; or, for several cameras:
     cameras/           <camera name>.json (API.md camera body) or <camera name>.txt (the
                        seed's protocol layout), one file per camera, and
-    image_cameras.csv  image,camera: every image with the name of its camera
+    image_cameras.csv  image,camera: every image with the name of its camera;
+                       or no camera file at all: the cameras come from the images' EXIF
+                       (service.formats.exif), one per EXIF camera (make, model, serial,
+                       focal length, image size), named as the API names them, and a
+                       warning says what is approximate
     images/            the images
     points.csv         name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]
     observations.csv   image,point,col,row[,sigma_px]
@@ -18,6 +22,9 @@ The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
                        "approximate-orientation"); with it the control may be fewer than 3
 
 Every error names the file and, where it applies, the line, the image or the point.
+
+A digital camera body (camera.json, cameras/*.json) may leave out ``principal_point_mm``: it is
+then at the sensor centre and marked approximate (API.md "Cameras").
 
 A single camera file gives the camera name ``camera``. ``BlockInputs.camera`` is that single
 camera; on a block of several cameras it raises (:class:`InputError`), so that code that does
@@ -36,6 +43,13 @@ from typing import Any
 import numpy as np
 
 from service.crs import CRSError, ProjectCRS
+from service.formats.exif import (
+    ExifError,
+    camera_body_defaults,
+    camera_from_exif,
+    exif_identity,
+    read_exif,
+)
 from service.formats.protocol_text import read_protocol_text
 from service.formats.tables import (
     ImageObservation,
@@ -87,6 +101,8 @@ class BlockInputs:
     fiducials: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
     approximate: dict[str, ApproximateOrientation] = field(default_factory=dict)
     image_camera: dict[str, str] = field(default_factory=dict)
+    #: Said while reading (e.g. which cameras came from EXIF and what of them is approximate).
+    warnings: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -187,7 +203,9 @@ def _calibration_file(path: Path, label: str) -> CameraCalibration:
             data = json.loads(_read(path))
         except json.JSONDecodeError as exc:
             raise InputError(f"{label} line {exc.lineno}: {exc.msg}", stage="ingest") from exc
-        return CameraCalibration.from_dict(data)
+        if not isinstance(data, dict):
+            raise InputError(f"{label}: expected a JSON object", stage="ingest")
+        return CameraCalibration.from_dict(camera_body_defaults(data))
     except CalibrationError as exc:
         raise InputError(f"{label}: {exc}", stage="ingest") from exc
     except InputError as exc:
@@ -211,13 +229,57 @@ def _cameras(
             )
         return _camera_folder(root, images)
     if not single:
-        raise InputError(
-            "camera.txt or camera.json: the block has no calibration protocol",
-            stage="ingest",
-            code="no_camera",
-        )
+        cameras, mapping, _ = _exif_cameras(root, images)
+        return cameras, mapping
     cal = _calibration_file(single[0], single[0].name)  # camera.txt first, as before
     return {SINGLE_CAMERA: cal}, {n: SINGLE_CAMERA for n in images}
+
+
+def _exif_cameras(
+    root: Path, images: tuple[str, ...]
+) -> tuple[dict[str, CameraCalibration], dict[str, str], list[str]]:
+    """A block without a camera file: a camera per EXIF camera of its images, each image's
+    camera, and the warnings naming what is approximate."""
+    cameras: dict[str, CameraCalibration] = {}
+    by_identity: dict[tuple[Any, ...], str] = {}
+    mapping: dict[str, str] = {}
+    notes: list[str] = []
+    for n in images:
+        path = root / "images" / n
+        try:
+            with path.open("rb") as fh:
+                exif = read_exif(fh)
+        except OSError as exc:
+            raise InputError(f"images/{n}: cannot be read ({exc})", stage="ingest") from exc
+        size = exif.frame_size or (0, 0)
+        ident = exif_identity(exif, size)
+        if ident in by_identity:
+            mapping[n] = by_identity[ident]
+            continue
+        try:
+            got = camera_from_exif(exif, image=n, size=size)
+        except ExifError as exc:
+            raise InputError(
+                "camera.txt or camera.json: the block has no calibration protocol, and the "
+                f"cameras cannot come from the images' EXIF: images/{n}: {exc}",
+                stage="ingest",
+                code="no_camera",
+            ) from exc
+        cal, name, k = got.calibration, got.calibration.name, 1
+        while name in cameras:
+            k += 1
+            name = f"{cal.name} ({k})"
+        cameras[name] = cal
+        by_identity[ident] = mapping[n] = name
+        notes.extend(f"camera {name!r}: {note}" for note in got.notes)
+    for name, cal in cameras.items():
+        used = sum(1 for v in mapping.values() if v == name)
+        notes.append(
+            f"camera {name!r} of {used} image(s) comes from EXIF (pixel pitch "
+            f"{cal.pixel_size_um:.4g} um, f {cal.focal_mm:g} mm): approximate "
+            f"{', '.join(cal.approximate)}"
+        )
+    return cameras, mapping, notes
 
 
 def _camera_folder(
@@ -371,10 +433,6 @@ def read_block(root: Path | str) -> BlockInputs:
     if not root.is_dir():
         raise InputError(f"{root.name}: not a folder", stage="ingest")
     project = _project(root)
-    if not (root / "cameras").exists() and not any(
-        (root / n).exists() for n in ("camera.txt", "camera.json")
-    ):
-        _cameras(root, ())  # the missing calibration is named before the images are looked at
     image_dir = root / "images"
     if not image_dir.is_dir():
         raise InputError("images/: missing from the block folder", stage="ingest")
@@ -383,7 +441,13 @@ def read_block(root: Path | str) -> BlockInputs:
     )
     if len(images) < 2:
         raise InputError(f"images/: {len(images)} image(s), at least 2 needed", stage="ingest")
-    cameras, image_camera = _cameras(root, images)
+    warnings: list[str] = []
+    if (root / "cameras").exists() or any(
+        (root / n).exists() for n in ("camera.txt", "camera.json")
+    ):
+        cameras, image_camera = _cameras(root, images)
+    else:
+        cameras, image_camera, warnings = _exif_cameras(root, images)
     try:
         points = tuple(read_points_csv(text=_read(root / "points.csv")))
         observations = tuple(read_observations_csv(text=_read(root / "observations.csv")))
@@ -415,4 +479,5 @@ def read_block(root: Path | str) -> BlockInputs:
         fiducials=_fiducials(root, image_set),
         approximate=_approximate(root, image_set),
         image_camera=image_camera,
+        warnings=tuple(warnings),
     )

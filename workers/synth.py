@@ -39,6 +39,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import shutil
 import time
@@ -52,6 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.crs import LocalFrame, ProjectCRS
+from service.formats.exif import exif_bytes, with_exif
 from service.formats.protocol_text import read_protocol_text, write_protocol_text
 from service.formats.tables import (
     ImageObservation,
@@ -194,6 +196,13 @@ class SynthOptions:
         pixel size and image size); the first camera is ``A``. The folder then has
         ``cameras/A.json``, ``cameras/B.json`` and ``image_cameras.csv`` instead of
         ``camera.json``.
+    protocol : bool
+        Camera without a protocol (EXIF): digital JPEGs always carry EXIF (Make, Model,
+        FocalLength, FocalLengthIn35mmFilm, FocalPlaneX/YResolution in pixels per inch for the
+        written image size, PixelX/YDimension). False writes no camera file (no camera.json,
+        cameras/ or image_cameras.csv), so that the block's cameras come from that EXIF; the
+        true calibration goes to truth/camera.json (truth/cameras/ with two cameras).
+        Digital JPEG blocks only.
     """
 
     seed: int = 0
@@ -220,6 +229,8 @@ class SynthOptions:
     targets: bool = True
     image_format: Literal["tif", "jpg"] | None = None
     second_camera_px: int | None = None
+    # camera without a protocol (EXIF)
+    protocol: bool = True
 
     def __post_init__(self) -> None:
         if self.camera not in ("film", "digital"):
@@ -237,6 +248,10 @@ class SynthOptions:
                 )
         if self.image_format not in (None, "tif", "jpg"):
             raise ShapeMismatch(f"image_format: expected 'tif' or 'jpg', got {self.image_format!r}")
+        if not self.protocol and (self.camera != "digital" or self.format != "jpg"):
+            raise ShapeMismatch(
+                "protocol: False (cameras from EXIF) needs camera 'digital' with JPEG images"
+            )
         if self.centre is None and self.crs not in DEFAULT_CENTRES:
             raise ShapeMismatch(
                 f"centre: required for crs {self.crs!r} (defaults exist for "
@@ -537,6 +552,26 @@ def _csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[object]]) ->
         w.writerows(rows)
 
 
+def _exif_payload(cal: CameraCalibration, *, model: str) -> bytes:
+    """The EXIF of a digital camera's JPEG (:class:`SynthOptions` ``protocol``): what a
+    consumer camera writes, from the true calibration (the principal point and distortion
+    are not in EXIF)."""
+    assert cal.sensor_px is not None
+    assert cal.pixel_size_um is not None
+    w, h = cal.sensor_px
+    per_inch = 25.4 / (cal.pixel_size_um / 1000.0)
+    diagonal_mm = math.hypot(w, h) * cal.pixel_size_um / 1000.0
+    return exif_bytes(
+        make="aerotri",
+        model=model,
+        focal_mm=cal.focal_mm,
+        focal_35mm=round(cal.focal_mm * math.hypot(36.0, 24.0) / diagonal_mm),
+        focal_plane_res=(per_inch, per_inch),
+        focal_plane_unit=2,
+        pixel_size=(w, h),
+    )
+
+
 def _mark_for(pixel_mm: float) -> FiducialMark:
     """Dot marks of 1.2 mm, larger on coarse scans so that they stay >= 6 pixels across."""
     return FiducialMark(kind="dot", diameter_mm=round(max(1.2, 6.0 * pixel_mm), 3))
@@ -641,7 +676,18 @@ def _write(
             noise_dn=float(opts.image_noise_dn),
             seed=int(opts.seed) * 100_003 + i,
         )
-        if not cv2.imwrite(str(out / "images" / plan.image_names[i]), img, params):
+        if opts.camera == "digital" and opts.format == "jpg":
+            ok, buf = cv2.imencode(".jpg", img, params)
+            if not ok:
+                raise OSError(f"images/{plan.image_names[i]}: OpenCV could not encode the image")
+            if plan.cameras:
+                key = plan.image_camera[i]
+                exif = _exif_payload(plan.cameras[key], model=f"synth {key}")
+            else:
+                exif = _exif_payload(plan.calibration, model="synth")
+            data = with_exif(bytes(buf), exif)
+            (out / "images" / plan.image_names[i]).write_bytes(data)
+        elif not cv2.imwrite(str(out / "images" / plan.image_names[i]), img, params):
             raise OSError(f"images/{plan.image_names[i]}: OpenCV could not write the image")
         render_s.append(time.perf_counter() - t0)
         if progress is not None:
@@ -717,7 +763,16 @@ def _write(
     (out / "observations.csv").write_text(write_observations_csv(measured), "utf-8")
 
     # ---- camera, project, block.json
-    if plan.cameras:
+    if not opts.protocol:  # the cameras come from EXIF; the truth is kept aside
+        if plan.cameras:
+            (out / "truth" / "cameras").mkdir()
+            for cam_name, cal in plan.cameras.items():
+                body = json.dumps(cal.to_dict(), indent=2) + "\n"
+                (out / "truth" / "cameras" / f"{cam_name}.json").write_text(body, "utf-8")
+        else:
+            body = json.dumps(plan.calibration.to_dict(), indent=2) + "\n"
+            (out / "truth" / "camera.json").write_text(body, "utf-8")
+    elif plan.cameras:
         (out / "cameras").mkdir()
         for cam_name, cal in plan.cameras.items():
             body = json.dumps(cal.to_dict(), indent=2) + "\n"
@@ -750,6 +805,8 @@ def _write(
         "camera": opts.camera,
         "camera_name": plan.calibration.name,
         "image_format": opts.format,
+        "protocol": bool(opts.protocol),
+        "exif": opts.camera == "digital" and opts.format == "jpg",
         "image_size": list(plan.image_size),
         "pixel_size_mm": plan.pixel_mm,
         "gsd_m": block.gsd_m,
@@ -771,7 +828,10 @@ def _write(
         "distortion_model": (
             {"source": "camera.txt", "interpolation": "cubic", "use": "mean"}
             if opts.camera == "film"
-            else {"source": "camera.json", "model": "brown"}
+            else {
+                "source": "camera.json" if opts.protocol else "truth/camera.json",
+                "model": "brown",
+            }
         ),
         "fiducial_mark": (
             None

@@ -149,6 +149,8 @@ class ExifCamera:
     pixel_y: int | None = None
     #: Why the EXIF could not be read (damaged), or None.
     problem: str | None = None
+    #: (width, height) of the stored image from the file's header (not an EXIF tag).
+    frame_size: tuple[int, int] | None = None
 
     @property
     def present(self) -> bool:
@@ -205,47 +207,60 @@ def _integer(value: Any) -> int | None:
     return int(v) if v is not None and v == int(v) else None
 
 
-def _jpeg_exif(fp: IO[bytes]) -> bytes | None:
-    """The payload of the first APP1 ``Exif`` segment (ITU-T T.81 B.1.1; CIPA DC-008 4.5.4),
-    looking only at the markers before the first frame or scan header."""
+def _jpeg_exif(fp: IO[bytes]) -> tuple[bytes | None, tuple[int, int] | None]:
+    """The payload of the first APP1 ``Exif`` segment (ITU-T T.81 B.1.1; CIPA DC-008 4.5.4)
+    and the frame size of the start-of-frame header (B.2.2), looking only at the markers up
+    to the first frame header."""
+    payload: bytes | None = None
     if fp.read(2) != b"\xff\xd8":
-        return None
+        return None, None
     for _ in range(256):
         head = fp.read(4)
         if len(head) < 4 or head[0] != 0xFF:
-            return None
+            break
         marker, length = head[1], struct.unpack(">H", head[2:])[0]
-        if marker == 0xDA or (0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC)):
-            return None  # pixels follow: the metadata is over
-        if length < 2:
-            return None
-        if marker == 0xE1:
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            sof = fp.read(5)
+            if len(sof) == 5:
+                h, w = struct.unpack(">HH", sof[1:5])
+                return payload, (w, h) if w and h else None
+            break
+        if marker == 0xDA or length < 2:
+            break
+        if marker == 0xE1 and payload is None:
             data = fp.read(length - 2)
             if data.startswith(b"Exif\x00\x00"):
-                return data
+                payload = data
         else:
             fp.seek(length - 2, io.SEEK_CUR)
-    return None
+    return payload, None
 
 
-def _png_exif(fp: IO[bytes]) -> bytes | None:
-    """The ``eXIf`` chunk (PNG 3rd edition, 11.3.3.5) before the image data."""
+def _png_exif(fp: IO[bytes]) -> tuple[bytes | None, tuple[int, int] | None]:
+    """The ``eXIf`` chunk (PNG 3rd edition, 11.3.3.5) before the image data, and the size of
+    the IHDR chunk."""
     if fp.read(8) != b"\x89PNG\r\n\x1a\n":
-        return None
+        return None, None
+    size: tuple[int, int] | None = None
     for _ in range(4096):
         head = fp.read(8)
         if len(head) < 8:
-            return None
+            break
         length, kind = struct.unpack(">I", head[:4])[0], head[4:]
         if kind in (b"IDAT", b"IEND"):
-            return None
-        if kind == b"eXIf":
-            return b"Exif\x00\x00" + fp.read(length)
-        fp.seek(length + 4, io.SEEK_CUR)
-    return None
+            break
+        if kind == b"IHDR" and length >= 8:
+            w, h = struct.unpack(">II", fp.read(8))
+            size = (w, h) if w and h else None
+            fp.seek(length - 8 + 4, io.SEEK_CUR)
+        elif kind == b"eXIf":
+            return b"Exif\x00\x00" + fp.read(length), size
+        else:
+            fp.seek(length + 4, io.SEEK_CUR)
+    return None, size
 
 
-def _tags(exif: Any) -> ExifCamera:
+def _tags(exif: Any, size: tuple[int, int] | None) -> ExifCamera:
     ifd0 = {k: exif.get(t) for k, t in _TAGS_IFD0.items()}
     sub = exif.get_ifd(_IFD_EXIF)
     tags = {k: sub.get(t) for k, t in _TAGS_EXIF.items()}
@@ -262,19 +277,22 @@ def _tags(exif: Any) -> ExifCamera:
         focal_plane_unit=unit,
         pixel_x=_integer(tags["pixel_x"]),
         pixel_y=_integer(tags["pixel_y"]),
+        frame_size=size,
     )
 
 
 def read_exif(fp: IO[bytes]) -> ExifCamera:
-    """The camera tags of a JPEG, TIFF or PNG file open for binary reading.
+    """The camera tags of a JPEG, TIFF or PNG file open for binary reading, and the image
+    size from its header (JPEG start of frame, PNG IHDR, TIFF ImageWidth/ImageLength).
 
-    Only the metadata is read (module text); a file without EXIF gives an empty
-    :class:`ExifCamera`, damaged EXIF one whose ``problem`` says why. Never raises for the
-    file's content.
+    Only the metadata is read (module text); a file without EXIF gives an
+    :class:`ExifCamera` without tags, damaged EXIF one whose ``problem`` says why. Never
+    raises for the file's content.
     """
     from PIL import Image
 
     exif = Image.Exif()
+    size: tuple[int, int] | None = None
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # Pillow warns on odd IFD entries: skipped
@@ -282,22 +300,23 @@ def read_exif(fp: IO[bytes]) -> ExifCamera:
             head = fp.read(4)
             fp.seek(0)
             if head[:2] == b"\xff\xd8":
-                data = _jpeg_exif(fp)
-                if data is None:
-                    return ExifCamera()
-                exif.load(data)
+                data, size = _jpeg_exif(fp)
+            elif head[:4] == b"\x89PNG":
+                data, size = _png_exif(fp)
             elif head[:4] in (b"II*\x00", b"MM\x00*"):
                 exif.load_from_fp(fp)
-            elif head[:4] == b"\x89PNG":
-                data = _png_exif(fp)
-                if data is None:
-                    return ExifCamera()
-                exif.load(data)
+                w, h = _integer(exif.get(256)), _integer(exif.get(257))
+                return _tags(exif, (w, h) if w and h else None)
             else:
                 return ExifCamera()
-            return _tags(exif)
+            if data is None:
+                return ExifCamera(frame_size=size)
+            exif.load(data)
+            return _tags(exif, size)
     except Exception as exc:  # Pillow raises many kinds on damaged IFDs
-        return ExifCamera(problem=f"the EXIF cannot be read ({type(exc).__name__}: {exc})")
+        return ExifCamera(
+            problem=f"the EXIF cannot be read ({type(exc).__name__}: {exc})", frame_size=size
+        )
 
 
 # ----------------------------------------------------------------------------- the camera

@@ -11,6 +11,7 @@ from ..pipeline import StageContext
 def ingest(ctx: StageContext) -> None:
     inputs = ctx.inputs
     inputs.project_crs()  # raises a named InputError for an unusable CRS or vertical datum
+    ctx.warnings.extend(inputs.warnings)  # e.g. cameras from EXIF and what of them is approximate
     sizes: dict[str, list[int]] = {}
     for i, name in enumerate(inputs.images):
         ctx.check_cancel()

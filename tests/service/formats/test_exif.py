@@ -306,3 +306,11 @@ def test_camera_body_defaults() -> None:
     assert camera_body_defaults(film) == film
     given = {**body, "principal_point_mm": {"x": 0.1, "y": 0.0}}
     assert camera_body_defaults(given) == given
+
+
+@pytest.mark.parametrize("fmt", ["JPEG", "PNG", "TIFF"])
+@pytest.mark.parametrize("with_tags", [True, False])
+def test_frame_size_from_the_header(fmt: str, with_tags: bool) -> None:
+    t = tags("Acme", "Q", focal=5.0) if with_tags else (None, None)
+    data = pil_image(fmt, *t, size=(70, 30))
+    assert exif_of(data).frame_size == (70, 30)

@@ -1,0 +1,238 @@
+"""Blocks without a camera file: cameras from the images' EXIF (workers.block), the EXIF and
+the ``protocol`` option of ``aerotri synth``, ``aerotri submit`` without a camera, and the
+``approximate`` field through the worker's block folder."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from service.formats.exif import exif_bytes, with_exif
+from service.photogrammetry.calibration import CameraCalibration
+from service.photogrammetry.errors import ShapeMismatch
+from workers.block import read_block
+from workers.errors import InputError
+from workers.synth import write_block
+
+APPROX = ["decentring", "focal_mm", "pixel_size_um", "principal_point_mm", "radial_distortion"]
+
+
+@pytest.fixture(scope="module")
+def exif_block(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2 x 4 digital block of 300 px JPEGs without a camera file."""
+    out = tmp_path_factory.mktemp("exif") / "block"
+    write_block(out, camera="digital", scan_px=300, protocol=False, seed=2)
+    return out
+
+
+def test_synth_without_protocol_writes_exif_and_no_camera_file(exif_block: Path) -> None:
+    names = {p.name for p in exif_block.iterdir()}
+    assert not names & {"camera.json", "camera.txt", "cameras", "image_cameras.csv"}
+    truth = CameraCalibration.from_dict(json.loads((exif_block / "truth/camera.json").read_text()))
+    info = json.loads((exif_block / "truth/block.json").read_text())
+    assert info["protocol"] is False
+    assert info["exif"] is True
+    w, h = truth.sensor_px or (0, 0)
+    assert (w, h) == (300, 200)
+    for img in sorted((exif_block / "images").iterdir()):
+        with Image.open(img) as pil:  # Pillow's own reader, not the project's
+            assert pil.size == (w, h)
+            ex = pil.getexif()
+        assert (ex[0x010F], ex[0x0110]) == ("aerotri", "synth")
+        sub = ex.get_ifd(0x8769)
+        assert float(sub[0x920A]) == truth.focal_mm
+        assert sub[0xA210] == 2  # inches
+        assert truth.pixel_size_um is not None
+        assert float(sub[0xA20E]) == pytest.approx(25400.0 / truth.pixel_size_um, rel=1e-8)
+        assert float(sub[0xA20F]) == pytest.approx(25400.0 / truth.pixel_size_um, rel=1e-8)
+        assert (sub[0xA002], sub[0xA003]) == (w, h)
+        assert sub[0xA405] == 35  # a 36 x 24 mm sensor: the 35 mm equivalent is f itself
+        assert cv2.imread(str(img)).shape == (h, w, 3)
+
+
+def test_block_without_camera_file_takes_its_camera_from_exif(exif_block: Path) -> None:
+    b = read_block(exif_block)
+    truth = CameraCalibration.from_dict(json.loads((exif_block / "truth/camera.json").read_text()))
+    (name,) = b.cameras
+    cal = b.camera
+    assert name == "aerotri synth 35 mm 300x200"
+    assert set(b.image_camera.values()) == {name}
+    assert cal.kind == "digital"
+    assert cal.focal_mm == truth.focal_mm
+    assert cal.sensor_px == truth.sensor_px
+    assert truth.pixel_size_um is not None
+    assert cal.pixel_size_um == pytest.approx(truth.pixel_size_um, rel=1e-6)
+    assert cal.principal_point_mm == (0.0, 0.0)
+    assert cal.radial_distortion is None
+    assert list(cal.approximate) == APPROX
+    (warning,) = b.warnings
+    assert name in warning
+    assert "8 image(s)" in warning
+    assert "approximate decentring, focal_mm, pixel_size_um, principal_point_mm" in warning
+
+
+def test_two_cameras_from_exif(tmp_path: Path) -> None:
+    out = tmp_path / "block"
+    write_block(out, camera="digital", scan_px=300, protocol=False, seed=3, second_camera_px=240)
+    assert (out / "truth/cameras/A.json").exists()
+    info = json.loads((out / "truth/block.json").read_text())
+    b = read_block(out)
+    assert len(b.cameras) == 2
+    by_truth: dict[str, set[str]] = {}
+    for im in info["images"]:
+        by_truth.setdefault(im["camera"], set()).add(b.image_camera[im["name"]])
+    assert {k: len(v) for k, v in by_truth.items()} == {"A": 1, "B": 1}
+    assert by_truth["A"] != by_truth["B"]
+    sizes = sorted(c.sensor_px for c in b.cameras.values() if c.sensor_px)
+    assert sizes == [(240, 160), (300, 200)]
+    for c in b.cameras.values():
+        assert c.sensor_px is not None
+        assert c.pixel_size_um == pytest.approx(36000.0 / c.sensor_px[0], rel=1e-6)
+    assert len(b.warnings) == 2
+
+
+def test_synth_protocol_options() -> None:
+    with pytest.raises(ShapeMismatch, match="protocol"):
+        write_block("unused", camera="film", protocol=False)
+    with pytest.raises(ShapeMismatch, match="protocol"):
+        write_block("unused", camera="digital", image_format="tif", protocol=False)
+
+
+def _jpeg(path: Path, payload: bytes | None, w: int = 64, h: int = 48) -> None:
+    ok, buf = cv2.imencode(".jpg", np.random.default_rng(0).integers(0, 255, (h, w), np.uint8))
+    assert ok
+    path.write_bytes(bytes(buf) if payload is None else with_exif(bytes(buf), payload))
+
+
+def _hand_block(tmp_path: Path, exif_block: Path) -> Path:
+    block = tmp_path / "b"
+    shutil.copytree(exif_block, block, ignore=shutil.ignore_patterns("images"))
+    (block / "images").mkdir()
+    return block
+
+
+def test_named_errors_and_grouping_of_a_hand_made_block(tmp_path: Path, exif_block: Path) -> None:
+    block = _hand_block(tmp_path, exif_block)
+    names = sorted(p.name for p in (exif_block / "images").iterdir())
+    good = exif_bytes(make="SONY", model="ILCE-6000", focal_mm=20.0)
+    for n in names:
+        _jpeg(block / "images" / n, good)
+    b = read_block(block)
+    assert list(b.cameras) == ["SONY ILCE-6000 20 mm 64x48"]
+    assert b.camera.pixel_size_um == pytest.approx(23500.0 / 64)  # the sensor table
+    # one image of another body (serial): its own camera
+    _jpeg(
+        block / "images" / names[0],
+        exif_bytes(make="SONY", model="ILCE-6000", focal_mm=20.0, serial="77"),
+    )
+    b = read_block(block)
+    assert len(b.cameras) == 2
+    assert b.image_camera[names[0]] == "SONY ILCE-6000 20 mm 64x48 #77"
+    # an image without a focal length, then one without any EXIF: named
+    _jpeg(block / "images" / names[1], exif_bytes(make="SONY", model="ILCE-6000"))
+    with pytest.raises(InputError, match=rf"images/{names[1]}: .*no FocalLength in EXIF"):
+        read_block(block)
+    _jpeg(block / "images" / names[1], None)
+    with pytest.raises(InputError, match=rf"no calibration protocol.*{names[1]}.*EXIF"):
+        read_block(block)
+
+
+def test_camera_json_without_principal_point_and_with_approximate(
+    tmp_path: Path, exif_block: Path
+) -> None:
+    block = tmp_path / "block"
+    shutil.copytree(exif_block, block)
+    body: dict[str, Any] = json.loads((block / "truth/camera.json").read_text())
+    del body["principal_point_mm"]
+    body["approximate"] = ["radial_distortion"]
+    (block / "camera.json").write_text(json.dumps(body))
+    b = read_block(block)
+    assert b.camera.principal_point_mm == (0.0, 0.0)
+    assert b.camera.approximate == ("principal_point_mm", "radial_distortion")
+    assert b.warnings == ()
+
+
+def test_submit_without_camera_and_the_worker_block_keep_approximate(
+    tmp_path: Path, exif_block: Path
+) -> None:
+    """`aerotri submit`'s upload of a block without a camera file (auto cameras), then the
+    job's block folder written by the worker: `approximate` survives the round trip."""
+    from api.app import create_app
+    from cli.submit import Client, upload_block
+    from service import repository as repo
+    from service.config import Settings
+    from service.db import Job
+    from service.ids import new_id, utcnow
+    from service.storage import Storage
+    from tests.api.conftest import TestClient
+    from workers.worker import write_block as worker_block
+
+    settings = Settings(data_dir=tmp_path / "data")
+    app = create_app(settings)
+    with TestClient(app, raise_server_exceptions=False) as http:
+        with app.state.db.session() as s:
+            _, key = repo.create_api_key(s, "t")
+        c = Client("http://testserver", key)
+        c.http.close()
+        c.http = http
+        http.headers["Authorization"] = f"Bearer {key}"
+        pid, ids = upload_block(c, exif_block, "exif")
+        assert len(ids) == 8
+        cams = c.call("GET", f"/v1/projects/{pid}/cameras")["items"]
+        assert len(cams) == 1
+        assert cams[0]["approximate"] == APPROX
+        db = app.state.db
+        with db.session() as s:
+            job = Job(
+                id=new_id(),
+                project_id=pid,
+                options={},
+                created_at=utcnow(),
+                timings={},
+                workdir=f"projects/{pid}/jobs/j",
+            )
+            s.add(job)
+            s.commit()
+        worker_block(db, Storage(settings.data_dir), job, tmp_path / "jobblock")
+    written = json.loads((tmp_path / "jobblock/camera.json").read_text())
+    assert written["approximate"] == APPROX
+    b = read_block(tmp_path / "jobblock")
+    assert list(b.camera.approximate) == APPROX
+    assert b.camera == read_block(exif_block).camera
+    assert b.warnings == ()  # a camera file: nothing read from EXIF here
+
+
+@pytest.mark.slow
+def test_exif_block_end_to_end_with_aerotri_process(tmp_path: Path) -> None:
+    """A digital block with no protocol: `aerotri process` takes the camera from EXIF (PP at
+    the sensor centre and no distortion, against a true PP 0.025 mm off and 17 um of
+    distortion at the corner) and orients every image."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    block = tmp_path / "block"
+    write_block(block, camera="digital", scan_px=600, protocol=False, seed=5)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(
+        app, ["process", str(block), "--out", str(out), "--max-features", "3000"]
+    )
+    assert r.exit_code == 0, r.output
+    rep = json.loads((out / "results/report.json").read_text())
+    assert rep["oriented_images"] == rep["images"] == 8
+    assert any("comes from EXIF" in w and "approximate" in w for w in rep["warnings"])
+    info = json.loads((block / "truth/block.json").read_text())
+    gsd = float(info["gsd_m"])
+    chk = rep["summary"]["check"]
+    assert chk["count"] >= 4
+    # the camera is approximate (about 0.5 px of PP and distortion held fixed): a loose bound
+    assert max(chk["rmse_X"], chk["rmse_Y"]) <= 3.0 * gsd
+    assert math.isfinite(rep["sigma0"])
