@@ -236,3 +236,20 @@ def test_exif_block_end_to_end_with_aerotri_process(tmp_path: Path) -> None:
     # the camera is approximate (about 0.5 px of PP and distortion held fixed): a loose bound
     assert max(chk["rmse_X"], chk["rmse_Y"]) <= 3.0 * gsd
     assert math.isfinite(rep["sigma0"])
+
+
+def test_synth_command_no_protocol(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out = tmp_path / "b"
+    args = ["synth", str(out), "--camera", "digital", "--scan-px", "300", "--no-protocol"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert not (out / "camera.json").exists()
+    assert (out / "truth/camera.json").exists()
+    assert list(read_block(out).cameras) == ["aerotri synth 35 mm 300x200"]
+    r = CliRunner().invoke(app, ["synth", str(tmp_path / "f"), "--no-protocol"])
+    assert r.exit_code == 1
+    assert "protocol" in r.output
