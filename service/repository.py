@@ -456,7 +456,7 @@ def add_images(
         )
         if taken:
             raise Conflict(f"image(s) already in the project: {', '.join(sorted(taken))}")
-        infos = [inspect_image(u.path, name=u.name) for u in uploads]
+        infos = [inspect_image(u.path, name=u.name, exif=cam is None) for u in uploads]
         if cam is not None:
             cams = [cam] * len(uploads)
             sensor = cam.body.get("sensor_px")

@@ -10,7 +10,7 @@ Every path is built from ids made by the service and a suffix chosen from the fi
 no name from a client ever reaches the filesystem. An upload streams into a temporary file in
 the project's folder while its SHA-256 and size are taken, is decoded once to check that it is an
 image, and is renamed into place only then (:meth:`Storage.commit`), so a crash leaves either no
-file or a whole one. Its EXIF camera tags are read then from the metadata alone
+file or a whole one. Its EXIF camera tags, when asked for, are read then from the metadata alone
 (:func:`service.formats.exif.read_exif`: the markers before the pixels), in this process,
 without decoding the pixels a second time. A stray ``.part`` file is removed by
 :meth:`Storage.sweep_uploads`.
@@ -170,8 +170,9 @@ def _decode_isolated(
         return "crashed"
 
 
-def inspect_image(path: Path, *, name: str) -> ImageInfo:
-    """Decode the file once (in a separate process) and return its format and size;
+def inspect_image(path: Path, *, name: str, exif: bool = False) -> ImageInfo:
+    """Decode the file once (in a separate process) and return its format and size, with
+    ``exif`` also its EXIF camera tags (read from the metadata, after the decode check);
     :class:`InvalidInput` naming the file when it is empty, truncated or not a TIFF, JPEG or
     PNG image that OpenCV can decode."""
     size = path.stat().st_size
@@ -200,14 +201,16 @@ def inspect_image(path: Path, *, name: str) -> ImageInfo:
         wh = _jpeg_size(path) if isinstance(decoded, tuple) else None
         if wh is None or decoded is None or decoded != (-(-wh[0] // 8), -(-wh[1] // 8)):
             raise InvalidInput(f"{name}: the JPEG image cannot be decoded", loc=["files", name])
-        return ImageInfo(fmt, suffix, wh[0], wh[1], image_exif(path))
+        return ImageInfo(fmt, suffix, wh[0], wh[1], image_exif(path) if exif else ExifCamera())
     if decoded is None or isinstance(decoded, str):
         raise InvalidInput(
             f"{name}: the {fmt.upper()} image cannot be decoded (damaged, truncated, or over "
             "OpenCV's limit of 2^30 pixels)",
             loc=["files", name],
         )
-    return ImageInfo(fmt, suffix, decoded[0], decoded[1], image_exif(path))
+    return ImageInfo(
+        fmt, suffix, decoded[0], decoded[1], image_exif(path) if exif else ExifCamera()
+    )
 
 
 class Upload:

@@ -314,3 +314,14 @@ def test_frame_size_from_the_header(fmt: str, with_tags: bool) -> None:
     t = tags("Acme", "Q", focal=5.0) if with_tags else (None, None)
     data = pil_image(fmt, *t, size=(70, 30))
     assert exif_of(data).frame_size == (70, 30)
+
+
+def test_the_upload_check_reads_exif_only_when_asked(tmp_path: Any) -> None:
+    from service.storage import inspect_image
+
+    p = tmp_path / "a.jpg"
+    p.write_bytes(pil_image("JPEG", *tags("DJI", "FC6310", focal=8.8)))
+    info = inspect_image(p, name="a.jpg", exif=True)
+    assert (info.width, info.height) == (W, H)
+    assert (info.exif.model, info.exif.focal_mm, info.exif.frame_size) == ("FC6310", 8.8, (W, H))
+    assert not inspect_image(p, name="a.jpg").exif.present
