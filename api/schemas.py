@@ -9,7 +9,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 from service.options import JobOptions
 
@@ -184,14 +184,36 @@ class ApproximateIn(In):
 
 
 class PointIn(In):
+    """A control or check point. ``X`` and ``Y`` are required for every point (for a height
+    point, components ``z``, they are its approximate position: a few metres off do not
+    matter); ``Z`` for components ``xyz`` and ``z``; a planimetric point (``xy``) needs no
+    ``Z`` (null or left out)."""
+
     name: str = Field(..., min_length=1, max_length=200)
     role: Literal["control", "check"]
-    X: Num
-    Y: Num
-    Z: Num
-    components: Literal["xyz", "xy", "z"] = "xyz"
-    sigma_xy_m: Num = Field(0.02, gt=0)
-    sigma_z_m: Num = Field(0.02, gt=0)
+    X: Num = Field(..., description="Easting in the project CRS (m).")
+    Y: Num = Field(..., description="Northing in the project CRS (m).")
+    Z: Num | None = Field(None, description="Height (m); required unless components is 'xy'.")
+    components: Literal["xyz", "xy", "z"] = Field(
+        "xyz", description="Given components: xyz (full), xy (planimetric), z (height)."
+    )
+    sigma_xy_m: Num = Field(
+        0.02,
+        gt=0,
+        le=1000,
+        description="Standard deviation of X and Y (m): 2 for a handheld "
+        "GPS, 0.005 for a total station.",
+    )
+    sigma_z_m: Num = Field(0.02, gt=0, le=1000, description="Standard deviation of Z (m).")
+
+    @model_validator(mode="after")
+    def _z_for_components(self) -> PointIn:
+        if self.Z is None and self.components != "xy":
+            raise ValueError(
+                f"Z: required for components {self.components!r} (a planimetric point "
+                "without a height has components 'xy')"
+            )
+        return self
 
 
 class PointsIn(In):
@@ -202,9 +224,9 @@ class PointPublic(Out):
     id: str
     name: str
     role: str
-    X: float
-    Y: float
-    Z: float
+    X: float | None
+    Y: float | None
+    Z: float | None
     components: str
     sigma_xy_m: float | None
     sigma_z_m: float | None
@@ -301,15 +323,15 @@ class ExteriorResult(BaseModel):
 
 
 class XYZ(BaseModel):
-    X: float
-    Y: float
-    Z: float
+    X: float | None
+    Y: float | None
+    Z: float | None = Field(None, description="Null when not given (a planimetric point).")
 
 
 class DXYZ(BaseModel):
-    dX: float
-    dY: float
-    dZ: float
+    dX: float | None = Field(None, description="Null for a component that was not given.")
+    dY: float | None = None
+    dZ: float | None = None
 
 
 class PointResultItem(BaseModel):

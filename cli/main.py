@@ -71,7 +71,8 @@ def synth(
     seed: int = typer.Option(0, help="Seed of everything: the same options give the same files."),
     noise_px: float = typer.Option(0.3, help="Noise of the control/check measurements (px)."),
     control: str = typer.Option(
-        "corners+edges", help="Control layout: corners, corners+edges, or a number of points."
+        "corners+edges",
+        help="Control layout: corners, corners+edges, line (nearly collinear), or a count.",
     ),
     check_points: int = typer.Option(6, help="Number of check points."),
     wrong_control: int = typer.Option(
@@ -85,6 +86,15 @@ def synth(
     ),
     relief_m: float = typer.Option(100.0, help="Peak-to-valley terrain relief (m)."),
     targets: bool = typer.Option(True, help="Paint targets at control and check points."),
+    control_sigma_m: float | None = typer.Option(
+        None, help="Noise and stated sigma of the given control (m); e.g. 2 for a handheld GPS."
+    ),
+    control_components: str = typer.Option(
+        "xyz", help="Control components: xyz, xy (heights unknown), z, or a list like xy,xy,xyz."
+    ),
+    mislabelled: int = typer.Option(
+        0, help="Image measurements listed under a neighbouring control point's name."
+    ),
 ) -> None:
     """Render a synthetic aerial block with known truth (images, camera, points, truth/)."""
     from service.crs import CRSError
@@ -114,6 +124,9 @@ def synth(
             flying_height_m=flying_height_m,
             terrain_relief_m=relief_m,
             targets=targets,
+            control_sigma_m=control_sigma_m,
+            control_components=control_components,
+            mislabelled=mislabelled,
         )
     except (FileExistsError, CRSError, ValueError, TypeError) as exc:
         typer.echo(f"aerotri synth: {exc}", err=True)

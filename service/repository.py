@@ -23,6 +23,7 @@ from service.formats.tables import (
     ImageObservation,
     PointRecord,
     TableError,
+    point_problem,
     read_observations_csv,
     read_points_csv,
 )
@@ -488,8 +489,6 @@ def _at(source: str, index: int, line: int | None) -> str:
 
 
 def _point_check(i: int, p: PointRecord, where: str) -> None:
-    for k in ("X", "Y", "Z"):
-        _finite(getattr(p, k), ["body", "items", i, k])
     if p.role not in ("control", "check"):
         raise InvalidInput(
             f"{where}: role must be control or check", loc=["body", "items", i, "role"]
@@ -498,10 +497,9 @@ def _point_check(i: int, p: PointRecord, where: str) -> None:
         raise InvalidInput(
             f"{where}: components must be xyz, xy or z", loc=["body", "items", i, "components"]
         )
-    for k in ("sigma_xy_m", "sigma_z_m"):
-        v = getattr(p, k)
-        if not (math.isfinite(v) and v > 0):
-            raise InvalidInput(f"{where}: {k} must be > 0", loc=["body", "items", i, k])
+    bad = point_problem(p)
+    if bad is not None:
+        raise InvalidInput(f"{where}: {bad[0]}: {bad[1]}", loc=["body", "items", i, bad[0]])
 
 
 def upsert_points(
@@ -831,10 +829,24 @@ def delete_rows(s: Session, model: Any, **where: Any) -> None:
 # ----------------------------------------------------------------------------- gcp_list.txt
 
 
-def import_gcp_list(s: Session, project_id: str, text: str) -> tuple[int, int, list[str]]:
+def import_gcp_list(
+    s: Session,
+    project_id: str,
+    text: str,
+    *,
+    sigma_xy_m: float | None = None,
+    sigma_z_m: float | None = None,
+    role: str | None = None,
+) -> tuple[int, int, list[str]]:
     """Create control points and their measurements from an OpenDroneMap gcp_list.txt; the
     numbers of points and observations, and warnings. Coordinates in another CRS than the
-    project's are transformed into it (horizontally; heights are kept)."""
+    project's are transformed into it (horizontally; heights are kept).
+
+    A file whose heights are all zero has none (ODM writes 0 for unknown heights): its new
+    points are planimetric (components ``xy``, no Z) and the answer warns; a point already in
+    the project keeps its height and components. ``sigma_xy_m``, ``sigma_z_m`` and ``role``
+    apply to every point of the file (default: 0.02 m and control for a new point; a point
+    already in the project keeps its own)."""
     from pyproj import CRS, Transformer
     from pyproj.exceptions import CRSError as ProjCRSError
 
@@ -857,8 +869,21 @@ def import_gcp_list(s: Session, project_id: str, text: str) -> tuple[int, int, l
             "projected or geographic CRS",
             loc=["body", "line 1"],
         )
+    for key, val in (("sigma_xy_m", sigma_xy_m), ("sigma_z_m", sigma_z_m)):
+        if val is not None and not (math.isfinite(val) and 0 < val <= 1000):
+            raise InvalidInput(f"{key}: must be > 0 and at most 1000 m", loc=["query", key])
+    if role is not None and role not in ("control", "check"):
+        raise InvalidInput("role: must be control or check", loc=["query", "role"])
     dst = CRS.from_user_input(p.crs_horizontal)
     warnings: list[str] = []
+    no_heights = all(m.Z == 0.0 for m in gcp.measurements)
+    if no_heights:
+        warnings.append(
+            "gcp_list.txt: every height is 0, i.e. the heights are unknown: the points are "
+            "imported as planimetric control (components 'xy', no Z); give heights (or "
+            "height points, components 'z') or GNSS positions of the images, otherwise the "
+            "block's vertical datum is undetermined"
+        )
     coords: dict[str, tuple[float, float, float, int]] = {}
     for m in gcp.measurements:
         old = coords.get(m.point)
@@ -899,20 +924,20 @@ def import_gcp_list(s: Session, project_id: str, text: str) -> tuple[int, int, l
     points = []
     for n, (x, y, z) in zip(names, xyz, strict=True):
         old_pt = known.get(n)
-        if old_pt is None:
-            points.append(PointRecord(n, "control", x, y, z))
-            continue
+        sxy = sigma_xy_m or (
+            old_pt.sigma_xy_m if old_pt is not None and old_pt.sigma_xy_m is not None else 0.02
+        )
+        sz = sigma_z_m or (
+            old_pt.sigma_z_m if old_pt is not None and old_pt.sigma_z_m is not None else 0.02
+        )
+        new_role = role or (old_pt.role if old_pt is not None else "control")
+        comps = old_pt.components if old_pt is not None else "xyz"
+        zz: float | None = z
+        if no_heights:
+            zz = old_pt.Z if old_pt is not None else None
+            comps = old_pt.components if old_pt is not None else "xy"
         points.append(
-            PointRecord(
-                n,
-                old_pt.role,  # type: ignore[arg-type]
-                x,
-                y,
-                z,
-                old_pt.components,  # type: ignore[arg-type]
-                old_pt.sigma_xy_m if old_pt.sigma_xy_m is not None else 0.02,
-                old_pt.sigma_z_m if old_pt.sigma_z_m is not None else 0.02,
-            )
+            PointRecord(n, new_role, x, y, zz, comps, sxy, sz)  # type: ignore[arg-type]
         )
     obs = [ImageObservation(m.image, m.point, m.col, m.row) for m in gcp.measurements]
     # Both in one transaction: check the observations against the points before writing.

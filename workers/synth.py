@@ -188,6 +188,16 @@ class SynthOptions:
         Paint a white target with a dark ring at every control and check point.
     image_format : {"tif", "jpg"}, optional
         Default: TIFF for film, JPEG (quality 95) for digital.
+    control_sigma_m : float, optional
+        Noise of the given control coordinates and their stated sigma (m), e.g. 2 for a
+        handheld GPS; default 0.02.
+    control_components : str
+        Components given for the control points: "xyz", "xy" (heights unknown: no Z in
+        points.csv), "z", or a comma list cycled over the points (e.g. "xy,xy,xyz").
+    mislabelled : int
+        That many image measurements of a control point are listed under the name of its
+        nearest other control point (in an image that does not measure that one), as in
+        PITFALLS.md; named in truth/block.json ("mislabelled").
     second_camera_px : int, optional
         Digital only: a mixed block. The images of the odd strips are taken by a second
         camera ``B``, the same lens on a sensor of this many pixels on the long side (another
@@ -220,6 +230,10 @@ class SynthOptions:
     targets: bool = True
     image_format: Literal["tif", "jpg"] | None = None
     second_camera_px: int | None = None
+    # -- control as surveyors have it (handheld GPS, unknown heights, mislabelled marks)
+    control_sigma_m: float | None = None
+    control_components: str = "xyz"
+    mislabelled: int = 0
 
     def __post_init__(self) -> None:
         if self.camera not in ("film", "digital"):
@@ -242,6 +256,16 @@ class SynthOptions:
                 f"centre: required for crs {self.crs!r} (defaults exist for "
                 f"{', '.join(DEFAULT_CENTRES)})"
             )
+        if self.control_sigma_m is not None and not float(self.control_sigma_m) > 0:
+            raise ShapeMismatch(f"control_sigma_m: must be > 0, got {self.control_sigma_m}")
+        comps = str(self.control_components).split(",")
+        if not comps or any(c.strip() not in ("xyz", "xy", "z") for c in comps):
+            raise ShapeMismatch(
+                "control_components: expected xyz, xy, z or a comma list of them, got "
+                f"{self.control_components!r}"
+            )
+        if int(self.mislabelled) < 0:
+            raise ShapeMismatch(f"mislabelled: must be >= 0, got {self.mislabelled}")
         for name in ("image_noise_dn", "blur_px", "wrong_control_m"):
             if not float(getattr(self, name)) >= 0:
                 raise ShapeMismatch(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -394,7 +418,8 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         image_sigma_mm=max(float(o.noise_px), _MIN_SIGMA_PX) * pixel_mm,
         control=o.control,  # type: ignore[arg-type]
         check_points=int(o.check_points),
-        control_sigma_m=_CONTROL_SIGMA_M,
+        control_sigma_m=_CONTROL_SIGMA_M if o.control_sigma_m is None else o.control_sigma_m,
+        control_components=[c.strip() for c in str(o.control_components).split(",")],
         control_blunders=int(o.wrong_control),
         control_blunder_m=float(o.wrong_control_m),
     )
@@ -528,6 +553,60 @@ class SynthResult:
     plan: BlockPlan
     render_seconds: tuple[float, ...]
     seconds: float
+
+
+def _mislabel(
+    measured: list[ImageObservation],
+    count: int,
+    control: NDArray[np.int64],
+    names: dict[int, str],
+    true_pts: NDArray[np.float64],
+) -> list[dict[str, str]]:
+    """List ``count`` measurements under a neighbouring control point's name (in place).
+
+    The target point is the one measured in the fewest images (at least 2: after the
+    relabelling it has two good rays and one wrong, the case of PITFALLS.md); the relabelled
+    measurement is that of its nearest control point in an image that does not measure it.
+    """
+    out: list[dict[str, str]] = []
+    ctl_names = {names[int(p)]: int(p) for p in control}
+    for _ in range(count):
+        images_of: dict[str, set[str]] = {}
+        for o in measured:
+            images_of.setdefault(o.point, set()).add(o.image)
+        taken = {m["listed_as"] for m in out} | {m["actually"] for m in out}
+        done = False
+        targets = sorted(
+            (n for n in ctl_names if len(images_of.get(n, ())) >= 2 and n not in taken),
+            key=lambda n: (len(images_of[n]), n),
+        )
+        for b in targets:
+            xb = true_pts[ctl_names[b], :2]
+            others = sorted(
+                (a for a in ctl_names if a != b and a not in taken),
+                key=lambda a: float(np.hypot(*(true_pts[ctl_names[a], :2] - xb))),
+            )
+            for a in others:
+                cands = [
+                    k
+                    for k, o in enumerate(measured)
+                    if o.point == a and o.image not in images_of[b] and len(images_of[a]) >= 3
+                ]
+                if cands:
+                    k = cands[0]
+                    o = measured[k]
+                    measured[k] = dataclasses.replace(o, point=b)
+                    out.append({"image": o.image, "listed_as": b, "actually": a})
+                    done = True
+                    break
+            if done:
+                break
+        if not done:
+            raise ShapeMismatch(
+                f"mislabelled: no control point left whose measurement can be mislabelled "
+                f"({len(out)} done of {count})"
+            )
+    return out
 
 
 def _csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
@@ -679,7 +758,7 @@ def _write(
                 role=role[j],  # type: ignore[arg-type]
                 X=round(float(given[j, 0]), 4),
                 Y=round(float(given[j, 1]), 4),
-                Z=round(float(given[j, 2]), 4),
+                Z=round(float(given[j, 2]), 4) if comps != "xy" else None,
                 components=comps,  # type: ignore[arg-type]
                 sigma_xy_m=float(s[0]) if np.isfinite(s[0]) else _CONTROL_SIGMA_M,
                 sigma_z_m=float(s[2]) if np.isfinite(s[2]) else _CONTROL_SIGMA_M,
@@ -714,6 +793,7 @@ def _write(
         for o in np.lexsort((o_pt, o_img))
         if inside[o]
     ]
+    mislabelled = _mislabel(measured, int(opts.mislabelled), ctl, names, true_pts)
     (out / "observations.csv").write_text(write_observations_csv(measured), "utf-8")
 
     # ---- camera, project, block.json
@@ -800,6 +880,7 @@ def _write(
         },
         "observations": {"written": int(inside.sum()), "outside_image": int((~inside).sum())},
         "wrong_control": wrong,
+        "mislabelled": mislabelled,
         "texture": {"cell_m": texture.cell_m, "targets": bool(opts.targets)},
     }
     (out / "truth" / "block.json").write_text(json.dumps(info, indent=2) + "\n", "utf-8")

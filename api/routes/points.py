@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response, status
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Request, Response, status
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -23,7 +25,7 @@ from ._common import body_spec, json_or_csv, problems, read_json, read_text
 
 router = APIRouter(prefix="/v1/projects/{project_id}", tags=["points"])
 
-POINT_COLUMNS = "name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]"
+POINT_COLUMNS = "name,role,X,Y[,Z,components,sigma_xy_m,sigma_z_m] (Z empty for components xy)"
 OBS_COLUMNS = "image,point,col,row[,sigma_px]"
 
 
@@ -158,13 +160,41 @@ def delete_observation(project_id: str, observation_id: str, s: SessionDep) -> R
         }
     },
 )
-async def import_gcp_list(project_id: str, request: Request, db: DatabaseDep) -> ImportSummary:
-    """Create control points and their measurements from a gcp_list.txt."""
+async def import_gcp_list(
+    project_id: str,
+    request: Request,
+    db: DatabaseDep,
+    sigma_xy_m: Annotated[
+        float | None,
+        Query(
+            gt=0,
+            le=1000,
+            description="Standard deviation of X and Y of every point of the file (m), e.g. "
+            "2 for a handheld GPS; default 0.02 (a point already in the project keeps its own).",
+        ),
+    ] = None,
+    sigma_z_m: Annotated[
+        float | None,
+        Query(gt=0, le=1000, description="Standard deviation of Z of every point (m)."),
+    ] = None,
+    role: Annotated[
+        Literal["control", "check"] | None,
+        Query(
+            description="Role of every point of the file; default control for a new point "
+            "(a point already in the project keeps its role)."
+        ),
+    ] = None,
+) -> ImportSummary:
+    """Create control points and their measurements from a gcp_list.txt. A file whose heights
+    are all 0 (OpenDroneMap's unknown height) is imported as planimetric control
+    (components ``xy``, no Z), with a warning in the answer."""
     text = await read_text(request, "gcp_list.txt")
 
     def work() -> ImportSummary:
         with db.session() as s:
-            n_points, n_obs, warnings = repo.import_gcp_list(s, project_id, text)
+            n_points, n_obs, warnings = repo.import_gcp_list(
+                s, project_id, text, sigma_xy_m=sigma_xy_m, sigma_z_m=sigma_z_m, role=role
+            )
         return ImportSummary(points=n_points, observations=n_obs, warnings=warnings)
 
     return await run_in_threadpool(work)

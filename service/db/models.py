@@ -121,9 +121,10 @@ class Point(Base):
     project_id: Mapped[str] = _project_fk()
     name: Mapped[str] = mapped_column(String(200))
     role: Mapped[str] = mapped_column(String(10))
-    X: Mapped[float] = mapped_column(Float)
-    Y: Mapped[float] = mapped_column(Float)
-    Z: Mapped[float] = mapped_column(Float)
+    # Nullable since migration 0002: a planimetric point has no Z (API.md, components).
+    X: Mapped[float | None] = mapped_column(Float, nullable=True)
+    Y: Mapped[float | None] = mapped_column(Float, nullable=True)
+    Z: Mapped[float | None] = mapped_column(Float, nullable=True)
     components: Mapped[str] = mapped_column(String(3), default="xyz")
     sigma_xy_m: Mapped[float | None] = mapped_column(Float, default=None)
     sigma_z_m: Mapped[float | None] = mapped_column(Float, default=None)

@@ -1,7 +1,12 @@
 """Control points and image observations as CSV (the columns of API.md).
 
-Points: ``name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]`` with role ``control`` or
-``check``, components ``xyz`` (default), ``xy`` or ``z``; coordinates in the project CRS (m).
+Points: ``name,role,X,Y[,Z,components,sigma_xy_m,sigma_z_m]`` with role ``control`` or
+``check``, components ``xyz`` (default), ``xy`` (planimetric) or ``z`` (height); coordinates in
+the project CRS (m), sigmas in m (from metres for a handheld GPS to millimetres). A component
+that is not given may be left empty: ``Z`` of an ``xy`` point (or the column left out when every
+point is planimetric). ``X`` and ``Y`` are always required: for a ``z`` point they are its
+approximate position (used to place it in the adjustment frame and to judge the control's
+geometry, not as observations; a few metres off do not matter).
 Observations: ``image,point,col,row[,sigma_px]`` in the pixel convention of CONVENTIONS.md
 (centre of the top-left pixel at (0.5, 0.5)).
 
@@ -22,6 +27,7 @@ __all__ = [
     "ImageObservation",
     "PointRecord",
     "TableError",
+    "point_problem",
     "read_observations_csv",
     "read_points_csv",
     "write_observations_csv",
@@ -50,9 +56,9 @@ class PointRecord:
 
     name: str
     role: Role
-    X: float
-    Y: float
-    Z: float
+    X: float | None
+    Y: float | None
+    Z: float | None
     components: Components = "xyz"
     sigma_xy_m: float = 0.02
     sigma_z_m: float = 0.02
@@ -73,8 +79,43 @@ class ImageObservation:
     line: int | None = field(default=None, compare=False)
 
 
-_POINT_REQUIRED = ("name", "role", "X", "Y", "Z")
-_POINT_OPTIONAL = ("components", "sigma_xy_m", "sigma_z_m")
+_POINT_REQUIRED = ("name", "role", "X", "Y")
+_POINT_OPTIONAL = ("Z", "components", "sigma_xy_m", "sigma_z_m")
+_POINT_COLUMNS = ("name", "role", "X", "Y", "Z", "components", "sigma_xy_m", "sigma_z_m")
+#: The largest sigma accepted (m): beyond it a coordinate is not a coordinate.
+MAX_SIGMA_M = 1000.0
+
+
+def point_problem(p: PointRecord) -> tuple[str, str] | None:
+    """What is wrong with a point's coordinates for its components, as ``(field, reason)``.
+
+    ``X`` and ``Y`` are required for every point (for a ``z`` point: its approximate
+    position); ``Z`` for ``xyz`` and ``z`` points; ``None`` elsewhere is "not given". Values
+    must be finite, sigmas in ``(0, MAX_SIGMA_M]``.
+    """
+    for k in ("X", "Y", "Z"):
+        v = getattr(p, k)
+        if v is None:
+            if k == "Z" and p.components == "xy":
+                continue
+            if k == "Z":
+                return k, (
+                    f"required for components {p.components!r} (a planimetric point without "
+                    "a height has components 'xy')"
+                )
+            return k, (
+                "required (for a height point 'z': its approximate position, a few metres "
+                "off do not matter)"
+            )
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            return k, f"not a finite number: {v!r}"
+    for k in ("sigma_xy_m", "sigma_z_m"):
+        v = getattr(p, k)
+        if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= MAX_SIGMA_M):
+            return k, f"must be > 0 and at most {MAX_SIGMA_M:g} m, got {v!r}"
+    return None
+
+
 _OBS_REQUIRED = ("image", "point", "col", "row")
 _OBS_OPTIONAL = ("sigma_px",)
 
@@ -152,18 +193,24 @@ def read_points_csv(*, text: str, source: str = "points.csv") -> list[PointRecor
         for col in ("sigma_xy_m", "sigma_z_m"):
             if r.get(col):
                 kw[col] = _number(source, line, col, r[col], positive=True)
-        out.append(
-            PointRecord(
-                name=name,
-                role=role,  # type: ignore[arg-type]
-                X=_number(source, line, "X", r["X"]),
-                Y=_number(source, line, "Y", r["Y"]),
-                Z=_number(source, line, "Z", r["Z"]),
-                components=comp,  # type: ignore[arg-type]
-                line=line,
-                **kw,
-            )
+        coords: dict[str, float | None] = {}
+        for col in ("X", "Y", "Z"):
+            cell = r.get(col, "")
+            coords[col] = _number(source, line, col, cell) if cell else None
+        rec = PointRecord(
+            name=name,
+            role=role,  # type: ignore[arg-type]
+            X=coords["X"],
+            Y=coords["Y"],
+            Z=coords["Z"],
+            components=comp,  # type: ignore[arg-type]
+            line=line,
+            **kw,
         )
+        bad = point_problem(rec)
+        if bad is not None:
+            raise TableError(source, line, bad[0], bad[1])
+        out.append(rec)
     return out
 
 
@@ -204,15 +251,13 @@ def write_points_csv(points: list[PointRecord]) -> str:
     """The points as CSV with every column (reads back equal)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(_POINT_REQUIRED + _POINT_OPTIONAL)
+    w.writerow(_POINT_COLUMNS)
     for p in points:
         w.writerow(
             [
                 p.name,
                 p.role,
-                repr(p.X),
-                repr(p.Y),
-                repr(p.Z),
+                *("" if v is None else repr(v) for v in (p.X, p.Y, p.Z)),
                 p.components,
                 repr(p.sigma_xy_m),
                 repr(p.sigma_z_m),

@@ -297,8 +297,25 @@ def _umeyama(xs: FloatArray, xt: FloatArray, w: FloatArray) -> tuple[FloatArray,
     return mt - s * (R @ ms), R, s
 
 
+def _rotation_to_z(up: FloatArray) -> FloatArray:
+    """The rotation that takes the direction ``up`` to +Z (Rodrigues' formula about
+    ``up x e_z``; a half turn about X when ``up`` points down)."""
+    n = float(np.linalg.norm(up))
+    if not n > 0:
+        raise ShapeMismatch("up: must be a non-zero vector")
+    u = up / n
+    ez = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(u, ez)
+    s, c = float(np.linalg.norm(axis)), float(u @ ez)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    K = skew((axis / s)[None, :])[0]
+    out: FloatArray = np.eye(3) + s * K + (1.0 - c) * (K @ K)
+    return out
+
+
 def _levelled_start(
-    xs: FloatArray, xt: FloatArray, W: FloatArray
+    xs: FloatArray, xt: FloatArray, W: FloatArray, *, allow_untilted: bool = False
 ) -> tuple[FloatArray, FloatArray, float] | None:
     """Start from planimetric and height control, assuming a roughly levelled model.
 
@@ -309,7 +326,8 @@ def _levelled_start(
     """
     plan = (W[:, 0] > 0) & (W[:, 1] > 0)
     height = W[:, 2] > 0
-    if np.count_nonzero(plan) < 2 or np.count_nonzero(height) < 3:
+    n_height = np.count_nonzero(height)
+    if np.count_nonzero(plan) < 2 or n_height < (1 if allow_untilted else 3):
         return None
     w = np.minimum(W[plan, 0], W[plan, 1])
     z = xs[plan, 0] + 1j * xs[plan, 1]
@@ -327,6 +345,9 @@ def _levelled_start(
     Rz = rotation_matrix(0.0, 0.0, kappa)
     q = xs[height] @ Rz.T
     wz = np.sqrt(W[height, 2])
+    if n_height < 3:  # no tilt from the heights: the given up direction, height shift only
+        tz = float(wz**2 @ (xt[height, 2] - s * q[:, 2]) / (wz @ wz))
+        return np.array([t_xy.real, t_xy.imag, tz]), Rz, s
     A = np.stack([np.ones(q.shape[0]), s * q[:, 1], -s * q[:, 0]], axis=1) * wz[:, None]
     rhs = (xt[height, 2] - s * q[:, 2]) * wz
     sol, _, rank, _ = np.linalg.lstsq(A, rhs, rcond=None)
@@ -342,6 +363,7 @@ def fit_similarity3d(
     target: ArrayLike,
     weights: ArrayLike | None = None,
     max_iterations: int = 50,
+    up: ArrayLike | None = None,
 ) -> Similarity3DFit:
     """Fit ``target ~ translation + scale * rotation @ source`` by weighted least squares.
 
@@ -356,6 +378,13 @@ def fit_similarity3d(
         A height-only control point has ``(0, 0, w)``, a planimetric one ``(w, w, 0)``.
     max_iterations : int
         Limit of the Gauss-Newton iterations.
+    up : (3,), optional
+        A source-frame direction that is roughly the target's +Z (e.g. from the model's
+        projection centres towards the sky, for an aerial block). With it the start for
+        partial control (too few points with all three coordinates) rotates the source so
+        that ``up`` is vertical before the levelled start, so that it works for a model in
+        any orientation; with heights at fewer than 3 points the tilt of that start is
+        taken from ``up`` alone (then iterated). Without it the model is assumed levelled.
 
     Returns
     -------
@@ -432,7 +461,13 @@ def fit_similarity3d(
             if np.all(full):
                 raise
     if start is None:
-        start = _levelled_start(xs_n, xt_n, W)
+        if up is not None:
+            R0 = _rotation_to_z(as_float_array("up", up).reshape(3))
+            got = _levelled_start(xs_n @ R0.T, xt_n, W, allow_untilted=True)
+            if got is not None:
+                start = (got[0], got[1] @ R0, got[2])
+        else:
+            start = _levelled_start(xs_n, xt_n, W)
     if start is None:
         raise DegenerateConfiguration(
             "weights: no start possible; need 3 non-collinear points with all three "

@@ -49,7 +49,7 @@ USABLE = 0.48
 _S_TERRAIN, _S_ATTITUDE, _S_TIE, _S_TRACK, _S_CONTROL, _S_NOISE, _S_INITIAL, _S_BLUNDER = range(8)
 _N_STREAMS = 8
 
-ControlLayout = Literal["none", "corners", "corners+edges"]
+ControlLayout = Literal["none", "corners", "corners+edges", "line"]
 
 
 def _ro_int(arr: ArrayLike) -> IntArray:
@@ -448,6 +448,17 @@ def _control_sites(lay: _Layout, layout: ControlLayout, spacing_bases: float) ->
     y_lo, y_hi = -edge, (strips - 1) * lay.spacing + edge
     if layout == "none":
         return np.zeros((0, 2))
+    if layout == "line":
+        # Nearly on a line: along the block's middle, from end to end, alternating 2 % of
+        # the block's width to either side (the weak rotation about it is what it tests).
+        n_line = max(4, int(np.floor((x_hi - x_lo) / lay.base)) + 1)
+        xs_line = np.linspace(x_lo, x_hi, n_line)
+        width = y_hi - y_lo
+        y_mid = 0.5 * (y_lo + y_hi)
+        offs = 0.02 * width * np.where(np.arange(n_line) % 2 == 0, 1.0, -1.0)
+        if strips % 2 == 0:  # no strip centre in the middle: the side overlap's middle
+            y_mid = (strips // 2 - 0.5) * lay.spacing
+        return np.column_stack([xs_line, y_mid + offs])
     corners = np.array([[x_lo, y_lo], [x_hi, y_lo], [x_lo, y_hi], [x_hi, y_hi]])
     if layout == "corners":
         return corners
@@ -546,10 +557,12 @@ def simulate_block(
     image_sigma_mm : float
         Standard deviation of the image coordinates (mm), stated in the problem and, when
         ``image_noise``, added to them as normal noise.
-    control : "none", "corners", "corners+edges" or int
+    control : "none", "corners", "corners+edges", "line" or int
         Control layout: the four block corners; corners plus perimeter points every
         ``control_spacing_bases`` bases along the long edges and one in each side overlap on
-        the short edges; or that many points at random positions. Control and check points
+        the short edges; "line": one point per base along the block's middle, alternately 2 %
+        of the block's width to either side (nearly collinear); or that many points at random
+        positions. Control and check points
         are measured in every image that sees them.
     control_components : "xyz", "xy", "z" or a sequence of them
         Components given for each control point (a sequence is cycled over the points).
@@ -676,9 +689,10 @@ def simulate_block(
             raise ShapeMismatch(f"control: count must be >= 0, got {control}")
         X_ctl, cand_ctl, sel_ctl = random_sites(int(control))
     else:
-        if control not in ("none", "corners", "corners+edges"):
+        if control not in ("none", "corners", "corners+edges", "line"):
             raise ShapeMismatch(
-                f"control: expected 'none', 'corners', 'corners+edges' or a count, got {control!r}"
+                "control: expected 'none', 'corners', 'corners+edges', 'line' or a count, "
+                f"got {control!r}"
             )
         if k < k_full and control != "none":
             raise ShapeMismatch("control: a perimeter layout needs full strips (n_images unset)")

@@ -23,7 +23,7 @@ def test_migrations_build_the_models_schema(database: Database) -> None:
     assert diff == []
     database.migrate()  # a second time changes nothing
     with database.engine.connect() as conn:
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0002"
 
 
 def test_sqlite_pragmas(tmp_path) -> None:  # type: ignore[no-untyped-def]

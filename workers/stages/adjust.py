@@ -109,11 +109,14 @@ def adjust(ctx: StageContext) -> None:
     sigma = np.full((len(point_names), 3), np.inf)
     crs = inputs.project_crs()
     frame = LocalFrame.create(crs=crs, centre=abs_meta["frame_centre"])
-    if measured:
+    # The given coordinates in the adjustment frame from absolute (a component not given holds
+    # the model's value there, finite, and keeps sigma inf below).
+    given_local = abs_meta.get("control_given_local", {})
+    if measured and not all(p.name in given_local for p in measured):
         local = frame.to_local(xyz=np.array([[p.X, p.Y, p.Z] for p in measured]))
     for a, p in enumerate(measured):
         j = n_tie + a
-        given[j] = local[a]
+        given[j] = given_local[p.name] if p.name in given_local else local[a]
         if p.role == "check":
             role[j] = PointRole.CHECK
         elif p.name in excluded:
@@ -317,11 +320,14 @@ def adjust(ctx: StageContext) -> None:
                 "adjusted": {"X": float(adj[0]), "Y": float(adj[1]), "Z": float(adj[2])}
                 if ok
                 else None,
+                # A component that was not given has no residual (null).
                 "residual": (
                     {
-                        "dX": float(adj[0] - p.X),
-                        "dY": float(adj[1] - p.Y),
-                        "dZ": float(adj[2] - p.Z),
+                        "dX": float(adj[0] - p.X) if "x" in p.components else None,
+                        "dY": float(adj[1] - p.Y) if "x" in p.components else None,
+                        "dZ": float(adj[2] - p.Z)
+                        if "z" in p.components and p.Z is not None
+                        else None,
                     }
                     if ok
                     else None

@@ -17,7 +17,7 @@ from ..store import atomic_write_text
 
 
 def _rmse(values: list[dict[str, float]], key: str) -> float | None:
-    v = [r[key] for r in values]
+    v = [r[key] for r in values if r.get(key) is not None]
     return float(np.sqrt(np.mean(np.square(v)))) if v else None
 
 

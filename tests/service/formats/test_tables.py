@@ -40,7 +40,9 @@ def test_columns_in_any_order_comments_and_bom() -> None:
     ("text", "message"),
     [
         ("", "line 1: empty table"),
-        ("name,role,X,Y\nA,control,1,2\n", "line 1: header must name the columns .* missing Z"),
+        ("name,role,X,Y\nA,control,1,2\n", "line 2, column Z: required for components .xyz."),
+        ("name,role,X\nA,control,1\n", "line 1: header must name the columns .* missing Y"),
+        ("name,role,X,Y,Z,components\nA,control,,2,3,z\n", "line 2, column X: required"),
         ("name,role,X,Y,Z,sigma\n", "line 1, column sigma: unknown column"),
         ("name,role,X,Y,Z\nA,control,1,2,3\nB,control,1,2x,3\n", "line 3, column Y: not a number"),
         ("name,role,X,Y,Z\nA,control,1,2,nan\n", "line 2, column Z: not a finite number"),
