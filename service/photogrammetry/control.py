@@ -221,11 +221,16 @@ def fit_similarity_robust(
         W = np.where(given & keep[:, None], 1.0 / var, 0.0)
         return W
 
-    def fit_on(keep: BoolArray) -> Similarity3DFit:
-        first = fit_similarity3d(source=xs, target=xt, weights=weights(keep, None), up=up_v)
-        return fit_similarity3d(source=xs, target=xt, weights=weights(keep, first.scale), up=up_v)
+    def fit_on(keep: BoolArray, scale: float | None = None) -> Similarity3DFit:
+        """The fit on ``keep``; the model's sigma needs the scale: from a first fit unless
+        given (the leave-one-out fits take the current one's)."""
+        if scale is None:
+            scale = fit_similarity3d(
+                source=xs, target=xt, weights=weights(keep, None), up=up_v
+            ).scale
+        return fit_similarity3d(source=xs, target=xt, weights=weights(keep, scale), up=up_v)
 
-    def test(j: int, keep: BoolArray) -> tuple[float, int, FloatArray, FloatArray]:
+    def test(j: int, keep: BoolArray, scale: float) -> tuple[float, int, FloatArray, FloatArray]:
         rest = keep.copy()
         rest[j] = False
         nan3 = np.full(3, np.nan)
@@ -233,7 +238,7 @@ def fit_similarity_robust(
         if control_geometry_defect(target=xt_raw[rest], target_sigma=ts[rest]) is not None:
             return np.nan, k, nan3, nan3
         try:
-            f = fit_on(rest)
+            f = fit_on(rest, scale)
         except (DegenerateConfiguration, TooFewPoints, NoConvergence):
             return np.nan, k, nan3, nan3
         v = xt[j] - f.apply(xs[j : j + 1])[0]
@@ -254,7 +259,7 @@ def fit_similarity_robust(
     limit = n if max_excluded is None else int(max_excluded)
     while True:
         fit = fit_on(keep)
-        stats = [test(j, keep) for j in range(n)]
+        stats = [test(j, keep, fit.scale) for j in range(n)]
         stat = np.array([s[0] for s in stats])
         dof = np.array([s[1] for s in stats], dtype=np.int64)
         pv = np.where(np.isfinite(stat), chi2.sf(np.nan_to_num(stat), np.maximum(dof, 1)), np.nan)

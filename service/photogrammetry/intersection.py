@@ -405,6 +405,8 @@ def intersect_consensus(
         pairs = [pairs[int(t)] for t in np.sort(pick)]
     sets: dict[tuple[int, ...], float] = {}
     for a, b in pairs:
+        if any(a in found and b in found for found in sets):
+            continue  # this pair grows into a set already found
         got = solve(np.array([a, b]))
         if got is None or got[2] > crit1:
             continue

@@ -497,10 +497,14 @@ def fit_similarity3d(
     for iterations in range(1, max_iterations + 1):  # noqa: B007
         A, b, J = design(t, R, s)
         cost = float(b @ b)
-        dp, _ = _weighted_lstsq(A, b, _NAMES_N, what)
+        dp, Qstep = _weighted_lstsq(A, b, _NAMES_N, what)
         # Largest change of a modelled coordinate (normalised units, O(1)): converged when it
-        # is at the rounding level.
-        converged = float(np.abs(J @ dp).max()) <= _STEP_TOL
+        # is at the rounding level, or when every parameter's step is below a millionth of
+        # its own a-priori standard deviation (a weakly determined direction, whose step
+        # rounding keeps above the first level, is then statistically still).
+        converged = float(np.abs(J @ dp).max()) <= _STEP_TOL or bool(
+            np.all(np.abs(dp) <= 1e-6 * np.sqrt(np.abs(np.diag(Qstep))))
+        )
         step = 1.0
         for _ in range(40):
             t_new = t + step * dp[:3]
@@ -514,6 +518,27 @@ def fit_similarity3d(
             step *= 0.5
         else:
             raise NoConvergence(f"{what}: Gauss-Newton found no step that lowers the cost")
+        if step == 1.0 and not converged:
+            # Along a weakly determined direction (e.g. the tilt of planimetric control with
+            # few heights) the neglected second-order term is as large as J'PJ and the full
+            # Gauss-Newton step over- or undershoots (oscillating or crawling). A parabola
+            # through the cost at steps 0, 1/2 and 1 gives the step to the minimum along dp
+            # (Nocedal & Wright, "Numerical Optimization", 2nd ed., sec. 3.5, quadratic
+            # interpolation), taken when it lowers the cost further.
+            def cost_at(a: float) -> tuple[float, FloatArray, FloatArray, float]:
+                t_a = t + a * dp[:3]
+                R_a = rotation_matrix(*(a * dp[3:6])) @ R
+                s_a = s + a * dp[6]
+                return float(np.sum((sqw * residual(t_a, R_a, s_a)) ** 2)), t_a, R_a, s_a
+
+            c1 = float(np.sum(b_new**2))
+            ch = cost_at(0.5)[0]
+            curv = 2.0 * (c1 - 2.0 * ch + cost)  # c(a) = cost + g a + curv a^2
+            if curv > 0:
+                a_star = float(np.clip((3.0 * cost + c1 - 4.0 * ch) / (2.0 * curv), 0.05, 8.0))
+                c_star, t_a, R_a, s_a = cost_at(a_star)
+                if s_a > 0 and c_star < min(c1, ch):
+                    t_new, R_new, s_new = t_a, R_a, s_a
         t, R, s = t_new, R_new, s_new
         if converged:
             break

@@ -234,3 +234,131 @@ def test_gcp_list_keeps_the_role_of_a_point_already_in_the_project(env: Env, blo
     assert pts["201"]["role"] == "check"
     assert (pts["104"]["role"], pts["104"]["components"]) == ("control", "xy")
     assert pts["104"]["sigma_xy_m"] == 0.05
+
+
+def test_planimetric_points_without_z_and_height_points(env: Env, block: Block) -> None:
+    """components xy needs no Z (null or left out, JSON and CSV); z needs Z and X, Y (its
+    approximate position); sigmas from metres to millimetres round-trip."""
+    r = env.post(
+        f"{block.base}/points",
+        json={
+            "items": [
+                {
+                    "name": "P1",
+                    "role": "control",
+                    "X": 1.0,
+                    "Y": 2.0,
+                    "components": "xy",
+                    "sigma_xy_m": 2.0,
+                },
+                {
+                    "name": "P2",
+                    "role": "control",
+                    "X": 1.0,
+                    "Y": 2.0,
+                    "Z": None,
+                    "components": "xy",
+                },
+                {
+                    "name": "H1",
+                    "role": "control",
+                    "X": 5.0,
+                    "Y": 6.0,
+                    "Z": 301.25,
+                    "components": "z",
+                    "sigma_z_m": 0.001,
+                },
+            ]
+        },
+    )
+    assert r.status_code == 200, r.text
+    items = {p["name"]: p for p in r.json()["items"]}
+    assert items["P1"]["Z"] is None and items["P1"]["sigma_xy_m"] == 2.0
+    assert items["P2"]["Z"] is None
+    assert items["H1"]["sigma_z_m"] == 0.001
+    listed = {p["name"]: p for p in env.get(f"{block.base}/points").json()["items"]}
+    assert listed["P1"]["Z"] is None and listed["P1"]["components"] == "xy"
+    text = "name,role,X,Y,Z,components,sigma_xy_m\nP3,check,7,8,,xy,1.5\n"
+    r = env.post(f"{block.base}/points", content=text.encode(), headers=CSV)
+    assert r.status_code == 200, r.text
+    assert r.json()["items"][0]["Z"] is None
+    text = "name,role,X,Y,components\nP4,control,7,8,xy\n"  # no Z column at all
+    r = env.post(f"{block.base}/points", content=text.encode(), headers=CSV)
+    assert r.status_code == 200, r.text
+
+
+@pytest.mark.parametrize(
+    ("item", "needle"),
+    [
+        ({"name": "Q", "role": "control", "X": 1.0, "Y": 2.0}, "Z: required for components"),
+        ({"name": "Q", "role": "control", "X": 1.0, "Y": 2.0, "components": "z"}, "Z"),
+        ({"name": "Q", "role": "control", "Y": 2.0, "Z": 3.0, "components": "z"}, "X"),
+        ({"name": "Q", "role": "control", "X": 1, "Y": 2, "Z": 3, "sigma_xy_m": 0}, "sigma_xy_m"),
+    ],
+)
+def test_points_missing_a_needed_component_are_named(
+    env: Env, block: Block, item: dict, needle: str
+) -> None:
+    before = env.get(f"{block.base}/points").json()
+    r = env.post(f"{block.base}/points", json={"items": [item]})
+    assert_problem(r, 422, needle)
+    assert env.get(f"{block.base}/points").json() == before
+
+
+def test_points_csv_height_point_without_xy_is_named(env: Env, block: Block) -> None:
+    text = "name,role,X,Y,Z,components\nH9,control,,,300,z\n"
+    r = env.post(f"{block.base}/points", content=text.encode(), headers=CSV)
+    assert_problem(r, 422, "line 2, column X: required")
+
+
+def test_gcp_list_all_zero_heights_are_planimetric_with_a_warning_and_sigmas(
+    env: Env, block: Block
+) -> None:
+    text = (
+        "EPSG:25833\n"
+        "460010.0 5550020.0 0 10 20 a.png G1\n"
+        "460010.0 5550020.0 0 11 21 b.jpg G1\n"
+        "460100.5 5550200.25 0.0 5 5 c.tif G2\n"
+    )
+    r = env.post(
+        f"{block.base}/imports/gcp-list?sigma_xy_m=2&sigma_z_m=5&role=control",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert (body["points"], body["observations"]) == (2, 3)
+    assert any("every height is 0" in w and "'xy'" in w for w in body["warnings"]), body
+    pts = {p["name"]: p for p in env.get(f"{block.base}/points").json()["items"]}
+    for n in ("G1", "G2"):
+        assert (pts[n]["components"], pts[n]["Z"], pts[n]["sigma_xy_m"]) == ("xy", None, 2.0)
+        assert pts[n]["sigma_z_m"] == 5.0
+    # one real height: imported as given, no warning; role=check applies to all
+    text = "EPSG:25833\n460010.0 5550020.0 301.5 10 20 a.png G3\n460010 5550020 0 5 5 b.jpg G4\n"
+    r = env.post(
+        f"{block.base}/imports/gcp-list?role=check",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["warnings"] == []
+    pts = {p["name"]: p for p in env.get(f"{block.base}/points").json()["items"]}
+    assert (pts["G3"]["Z"], pts["G3"]["role"], pts["G4"]["Z"]) == (301.5, "check", 0.0)
+
+
+@pytest.mark.parametrize("query", ["sigma_xy_m=0", "sigma_z_m=-1", "role=tie", "sigma_xy_m=x"])
+def test_gcp_list_bad_query_is_422(env: Env, block: Block, query: str) -> None:
+    text = "EPSG:25833\n460010.0 5550020.0 0 10 20 a.png G1\n"
+    r = env.post(
+        f"{block.base}/imports/gcp-list?{query}",
+        content=text.encode(),
+        headers={"Content-Type": "text/plain"},
+    )
+    assert_problem(r, 422, query.split("=")[0])
+
+
+def test_gcp_list_query_is_documented(env: Env) -> None:
+    doc = env.get("/openapi.json").json()
+    op = doc["paths"]["/v1/projects/{project_id}/imports/gcp-list"]["post"]
+    names = {p["name"] for p in op["parameters"]}
+    assert {"sigma_xy_m", "sigma_z_m", "role"} <= names

@@ -144,3 +144,82 @@ def test_point_behind_an_image_is_named() -> None:
             rotation=R,
             focal_mm=F,
         )
+
+
+# -- consensus of the rays of one point (intersect_consensus) ---------------------------------
+
+
+def _rays(seed: int, k: int = 4):  # type: ignore[no-untyped-def]
+    from service.photogrammetry.rotation import rotation_matrix
+
+    rng = np.random.default_rng(seed)
+    C = np.column_stack([np.arange(k) * 600.0, rng.normal(0, 50, k), np.full(k, 1000.0)])
+    R = np.stack([rotation_matrix(*rng.normal(0, 0.02, 3)) for _ in range(k)])
+    X = np.array([900.0, 100.0, 20.0])
+
+    def proj(P: np.ndarray, i: int) -> np.ndarray:
+        q = R[i].T @ (P - C[i])
+        return -150.0 * q[:2] / q[2]
+
+    xy = np.array([proj(X, i) for i in range(k)]) + rng.normal(0, 0.003, (k, 2))
+    return C, R, X, xy, proj
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_consensus_names_the_wrong_ray_of_three(seed: int) -> None:
+    """The report's case: two good rays and one measurement of another target 30 m away:
+    the wrong ray is left out (not a good one), the point comes from the two good rays."""
+    from service.photogrammetry.intersection import intersect_consensus
+
+    C, R, X, xy, proj = _rays(seed, 3)
+    bad = xy.copy()
+    bad[seed % 3] = proj(X + np.array([25.0, 18.0, 0.0]), seed % 3)
+    r = intersect_consensus(
+        image_mm=bad,
+        image_index=np.arange(3),
+        position=C,
+        rotation=R,
+        focal_mm=150.0,
+        sigma_mm=0.005,
+    )
+    assert r.status == "consensus"
+    assert r.outliers.tolist() == [seed % 3]
+    assert r.point is not None
+    assert np.linalg.norm(r.point - X) < 0.5
+    assert r.statistic[seed % 3] > r.threshold
+
+
+def test_consensus_of_good_rays_keeps_all_and_the_statistic_is_chi2() -> None:
+    """Good rays: all kept; the leave-one-out statistic is chi^2(2): over 200 seeded sets its
+    mean is 2 within 15 % (800 values, 4 per set and correlated: 400 sets gave 1.91)."""
+    from service.photogrammetry.intersection import intersect_consensus
+
+    stats = []
+    for seed in range(200):
+        C, R, X, xy, _ = _rays(seed, 4)
+        r = intersect_consensus(
+            image_mm=xy,
+            image_index=np.arange(4),
+            position=C,
+            rotation=R,
+            focal_mm=150.0,
+            sigma_mm=0.003,
+        )
+        if r.status == "consensus" and r.inliers.all():
+            stats.extend(r.statistic.tolist())
+    assert len(stats) > 0.95 * 800
+    assert np.mean(stats) == pytest.approx(2.0, rel=0.15)
+
+
+def test_two_rays_that_disagree_have_no_consensus_and_two_that_agree_are_untested() -> None:
+    from service.photogrammetry.intersection import intersect_consensus
+
+    C, R, X, xy, proj = _rays(1, 2)
+    kw = dict(image_index=np.arange(2), position=C, rotation=R, focal_mm=150.0, sigma_mm=0.005)
+    r = intersect_consensus(image_mm=xy, **kw)  # type: ignore[arg-type]
+    assert r.status == "two_rays" and r.inliers.all()
+    bad = xy.copy()
+    bad[1] = proj(X + np.array([0.0, 30.0, 0.0]), 1)  # across the base: a y-parallax
+    r = intersect_consensus(image_mm=bad, **kw)  # type: ignore[arg-type]
+    assert r.status == "no_consensus"
+    assert r.point is None and not r.inliers.any()

@@ -1,0 +1,207 @@
+"""Robust similarity with mixed components and datum judgement (service.photogrammetry.control)
+on seeded synthetic control sets with known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from service.photogrammetry.control import (
+    assess_datum,
+    control_geometry_defect,
+    fit_similarity_robust,
+)
+from service.photogrammetry.errors import DegenerateConfiguration
+from service.photogrammetry.similarity3d import fit_similarity3d
+
+
+def _scene(seed: int, n: int = 10, *, line: bool = False):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(seed)
+    X = np.column_stack(
+        [rng.uniform(-800, 800, n), rng.uniform(-500, 500, n), rng.normal(0, 30, n)]
+    )
+    if line:
+        X[:, 1] = rng.normal(0, 10, n)
+    R = Rotation.random(random_state=seed).as_matrix()  # any model orientation
+    s, t = float(rng.uniform(1e-3, 10)), rng.normal(0, 100, 3)
+    x = (X - t) @ R / s  # model: X = t + s R x
+    up = R.T @ np.array([0.0, 0.0, 1.0])
+    return rng, X, x, R, s, up
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(Ra @ Rb.T).magnitude()))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_handheld_planimetric_control_converges_from_any_orientation(seed: int) -> None:
+    """2 m handheld GPS, heights at 3 points only, model in a random orientation: the fit
+    converges to the truth within what the sigmas allow, no point excluded."""
+    rng, X, x, R, s, up = _scene(seed)
+    sig = np.full((10, 3), 2.0)
+    sig[3:, 2] = np.inf
+    given = X + rng.normal(0, 2.0, X.shape)
+    given[np.isinf(sig)] = np.nan
+    r = fit_similarity_robust(source=x, target=given, target_sigma=sig, up=up)
+    assert r.excluded == ()
+    assert r.kept.all()
+    assert abs(r.fit.scale / s - 1) < 5e-3
+    # within 4 times the fit's own predicted sigma of the worst rotation direction
+    q = r.fit.cofactor_small_rotation[3:6, 3:6]
+    assert _angle_deg(r.fit.rotation, R) < 4 * np.degrees(np.sqrt(np.linalg.eigvalsh(q)[-1]))
+    # the prediction of the points within 4 sigma of the stated 2 m in plan
+    pred = r.fit.apply(x)
+    assert np.max(np.abs(pred[:, :2] - X[:, :2])) < 8.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_wrong_point_is_named_by_its_own_sigma(seed: int) -> None:
+    """One point 30 m off among points of 2 m sigma is excluded; a 30 m error is not
+    excluded when that point's stated sigma is 20 m (no fixed distance)."""
+    rng, X, x, R, s, up = _scene(seed)
+    sig = np.full((10, 3), 2.0)
+    given = X + rng.normal(0, 2.0, X.shape)
+    given[4, :2] += [30.0, -5.0]
+    r = fit_similarity_robust(source=x, target=given, target_sigma=sig, up=up)
+    assert r.excluded == (4,)
+    assert r.p_value[4] < 1e-6
+    assert _angle_deg(r.fit.rotation, R) < 0.5
+    sig[4] = 20.0
+    r = fit_similarity_robust(source=x, target=given, target_sigma=sig, up=up)
+    assert r.excluded == ()
+
+
+def test_millimetre_control_and_model_precision() -> None:
+    """5 mm control: a 5 cm error is found; with a 10 cm model precision it is not."""
+    rng, X, x, R, s, up = _scene(11)
+    sig = np.full((10, 3), 0.005)
+    given = X + rng.normal(0, 0.005, X.shape)
+    given[2, 2] += 0.05
+    r = fit_similarity_robust(source=x, target=given, target_sigma=sig)
+    assert r.excluded == (2,)
+    r = fit_similarity_robust(source=x, target=given, target_sigma=sig, source_sigma=0.1 / s)
+    assert r.excluded == ()
+
+
+def test_height_only_points_fix_the_tilt() -> None:
+    """3 full + 4 planimetric + 3 height-only points recover the rotation."""
+    rng, X, x, R, s, up = _scene(5)
+    sig = np.full((10, 3), 0.02)
+    sig[3:7, 2] = np.inf
+    sig[7:, :2] = np.inf
+    given = X + rng.normal(0, 0.02, X.shape)
+    r = fit_similarity_robust(source=x, target=given, target_sigma=sig, up=up)
+    assert _angle_deg(r.fit.rotation, R) < 0.01
+    assert r.dof.tolist() == [3] * 3 + [2] * 4 + [1] * 3
+
+
+def test_levelled_start_with_up_in_similarity3d() -> None:
+    """fit_similarity3d's partial-control start with ``up`` works at any tilt (without it a
+    model turned over cannot be started from a levelled assumption)."""
+    rng, X, x, R, s, up = _scene(2)
+    W = np.ones((10, 3))
+    W[2:, 2] = 0.0  # 2 full points, heights at 2 more points below
+    W[8:, :2] = 0.0
+    W[8:, 2] = 1.0
+    fit = fit_similarity3d(source=x, target=X, weights=W, up=up)
+    assert _angle_deg(fit.rotation, R) < 1e-6
+
+
+def test_undetermined_datums_are_refused_with_the_reason() -> None:
+    X = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0], [100, 100, 0]])
+    xy_only = np.full((4, 3), 1.0)
+    xy_only[:, 2] = np.inf
+    assert "no control point has a height" in str(
+        control_geometry_defect(target=X, target_sigma=xy_only)
+    )
+    line = X.copy()
+    line[:, 1] = 0.0
+    assert "one line" in str(control_geometry_defect(target=line, target_sigma=1.0))
+    assert control_geometry_defect(target=X, target_sigma=1.0) is None
+    with pytest.raises(DegenerateConfiguration, match="no control point has a height"):
+        fit_similarity_robust(source=X, target=X, target_sigma=xy_only)
+
+
+def test_nearly_collinear_control_names_the_rotation_about_its_line() -> None:
+    """Control on a line (10 m scatter across 1600 m) with 2 m sigma: the rotation about the
+    line is named with its sigma; the predicted sigma agrees with a Monte Carlo of the fit
+    (200 runs, within 15 %)."""
+    rng, X, x, R, s, up = _scene(3, line=True)
+    sig = np.full((10, 3), 2.0)
+    ext = np.column_stack([rng.uniform(-800, 800, 50), rng.uniform(-500, 500, 50), np.zeros(50)])
+    fit = fit_similarity3d(
+        source=x, target=X + rng.normal(0, 2, X.shape), weights=np.full(10, 0.25)
+    )
+    a = assess_datum(fit=fit, target=X, target_sigma=sig, extent=ext)
+    assert a.weak and a.weak[0].kind == "rotation"
+    assert "line on which the control points lie" in a.weak[0].name
+    axis = a.weak[0].axis
+    assert abs(axis[0]) > 0.95  # the line runs east-west
+    # Monte Carlo of the rotation about the line
+    angles = []
+    for _ in range(200):
+        f = fit_similarity3d(
+            source=x, target=X + rng.normal(0, 2, X.shape), weights=np.full(10, 0.25)
+        )
+        rv = Rotation.from_matrix(f.rotation @ R.T).as_rotvec()
+        angles.append(float(rv @ axis))
+    mc = float(np.std(angles))
+    assert mc == pytest.approx(a.weak[0].sigma, rel=0.15)
+    assert a.weak[0].effect_m > a.tolerance_m
+
+
+def test_well_spread_control_has_no_weak_direction_and_far_off_line_refuses() -> None:
+    rng, X, x, R, s, up = _scene(4)
+    sig = np.full((10, 3), 0.05)
+    fit = fit_similarity3d(source=x, target=X, weights=np.full(10, 1 / 0.05**2))
+    a = assess_datum(fit=fit, target=X, target_sigma=sig, extent=X)
+    assert a.weak == ()
+    assert not a.undetermined
+    # points within 0.5 m of a line with 2 m heights: the rotation about it is undetermined
+    rng, X, x, R, s, up = _scene(6, line=True)
+    X[:, 1] = rng.normal(0, 0.5, 10)
+    X[:, 2] = rng.normal(0, 0.5, 10)  # flat: the plan coordinates cannot fix the tilt either
+    x = (X - 0) @ R / s
+    fit = fit_similarity3d(source=x, target=X, weights=np.full(10, 0.25))
+    a = assess_datum(fit=fit, target=X, target_sigma=2.0, extent=X * [1, 0, 1] + [0, 500, 0])
+    assert a.undetermined
+    assert a.reason is not None and "does not determine the datum" in a.reason
+
+
+def test_one_corner_control_names_the_vertical_rotation_or_scale() -> None:
+    rng = np.random.default_rng(9)
+    X = np.column_stack([rng.uniform(0, 100, 6), rng.uniform(0, 100, 6), rng.normal(0, 5, 6)])
+    fit = fit_similarity3d(
+        source=X, target=X + rng.normal(0, 0.5, X.shape), weights=np.full(6, 4.0)
+    )
+    ext = np.array([[3000.0, 2000, 0], [-3000, -2000, 0], [3000, -2000, 0]])
+    a = assess_datum(fit=fit, target=X, target_sigma=0.5, extent=ext)
+    names = " ".join(w.name for w in a.weak)
+    assert "covers" in names
+
+
+def test_two_heights_and_planimetric_control_converge_for_20_orientations() -> None:
+    """The e2e case that once did not converge: 6 perimeter points of 2 m sigma, heights at
+    2 of them only (the tilt about their line held by the relief alone): converges for
+    20 random model orientations (Gauss-Newton oscillated there before the line search;
+    seeds 41, 47, 57, 62 of 0..199 did not converge), and within 5 of its own predicted
+    sigmas of the truth in at least 18 of them (the
+    linearised sigma of a 1-2 deg weak tilt is itself approximate)."""
+    good = 0
+    for seed in (41, 47, 57, 62, *range(16)):
+        rng = np.random.default_rng(seed)
+        X = np.array([[-600, -400], [600, -400], [-600, 400], [600, 400], [-600, 0], [600, 0]])
+        X = np.column_stack([X, rng.normal(0, 40, 6)]).astype(float)
+        R = Rotation.random(random_state=seed).as_matrix()
+        x = X @ R / 0.01
+        sig = np.full((6, 3), 2.0)
+        sig[[0, 1, 3, 4], 2] = np.inf
+        given = np.where(np.isinf(sig), np.nan, X + rng.normal(0, 2, X.shape))
+        r = fit_similarity_robust(
+            source=x, target=given, target_sigma=sig, source_sigma=30.0, up=R.T @ [0, 0, 1]
+        )
+        q = r.fit.cofactor_small_rotation[3:6, 3:6]
+        worst = np.degrees(np.sqrt(np.linalg.eigvalsh(q)[-1]))
+        good += _angle_deg(r.fit.rotation, R) < 5 * worst + 1e-3
+    assert good >= 18

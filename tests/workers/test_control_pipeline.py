@@ -1,0 +1,94 @@
+"""Control as surveyors have it, end to end on a small synthetic digital block (slow: pycolmap).
+
+One SfM run; the variants change only points.csv and observations.csv (from ``aerotri synth``
+blocks of the same seed with other control options) and re-run absolute, adjust and report.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from workers.block import read_block
+from workers.errors import InputError
+from workers.options import MatchingOptions, PipelineOptions
+from workers.pipeline import run_pipeline
+from workers.synth import write_block
+
+pytestmark = pytest.mark.slow
+
+OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=3000))
+BASE = dict(seed=7, strips=2, images_per_strip=4, camera="digital", scan_px=900)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    block = tmp_path_factory.mktemp("ctl") / "block"
+    write_block(block, **BASE)  # type: ignore[arg-type]
+    work = tmp_path_factory.mktemp("ctl_run")
+    run_pipeline(read_block(block), work, OPTIONS)
+    return block, work
+
+
+def _variant(base: tuple[Path, Path], tmp: Path, **control: object) -> tuple[Path, Path, dict]:
+    """The base block with the control of a synth block of other control options."""
+    src = tmp / "variant_src"
+    write_block(src, **BASE, **control, targets=False)  # type: ignore[arg-type]
+    block = tmp / "block"
+    shutil.copytree(base[0], block)
+    for name in ("points.csv", "observations.csv"):
+        shutil.copy(src / name, block / name)
+    truth = json.loads((src / "truth" / "block.json").read_text())
+    work = tmp / "work"
+    shutil.copytree(base[1], work)
+    for stage in ("absolute", "adjust", "report"):
+        for f in (work / "stages").glob(f"{stage}.*"):
+            f.unlink()
+    return block, work, truth
+
+
+def test_mislabelled_measurement_is_named_and_handheld_control_kept(
+    base: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A measurement listed under a neighbouring point's name (its point has 3 rays, 2 good)
+    is dropped and named; handheld-GPS control (2 m, heights at a third of the points):
+    no point excluded by a fixed tolerance, the job succeeds."""
+    block, work, truth = _variant(
+        base, tmp_path, mislabelled=1, control_sigma_m=2.0, control_components="xy,xy,xyz"
+    )
+    (bad,) = truth["mislabelled"]
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    warnings = result.report["warnings"]
+    named = [w for w in warnings if bad["listed_as"] in w and bad["image"] in w and "dropped" in w]
+    assert named, warnings
+    absm = json.loads((work / "stages" / "absolute.json").read_text())
+    assert [(d["image"], d["point"]) for d in absm["dropped_observations"]] == [
+        (bad["image"], bad["listed_as"])
+    ]
+    assert absm["excluded_control"] == []
+    print("handheld:", absm["similarity_tests"], absm["datum_assessment"]["rotation_sigma_deg"])
+    pts = {p["name"]: p for p in result.report.get("points", [])} or None
+    del pts
+
+
+def test_nearly_collinear_control_without_heights_names_the_weak_rotation(
+    base: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """Control nearly on a line, 2 m handheld GPS, heights at every third point: the job
+    names the rotation about the line with its sigma, or refuses with the reason."""
+    block, work, _ = _variant(
+        base, tmp_path, control="line", control_sigma_m=2.0, control_components="xy,xy,xyz"
+    )
+    try:
+        result = run_pipeline(read_block(block), work, OPTIONS)
+    except InputError as exc:
+        assert exc.code in ("weak_control", "too_few_control"), exc
+        assert "line" in str(exc), exc
+        print("refused:", exc)
+        return
+    weak = [w for w in result.report["warnings"] if w.startswith("weak datum")]
+    assert any("line on which the control points lie" in w for w in weak), result.report["warnings"]
+    print("weak:", weak)
