@@ -525,7 +525,9 @@ def fit_similarity3d(
             # through the cost at steps 0, 1/2 and 1 gives the step to the minimum along dp
             # (Nocedal & Wright, "Numerical Optimization", 2nd ed., sec. 3.5, quadratic
             # interpolation), taken when it lowers the cost further.
-            def cost_at(a: float) -> tuple[float, FloatArray, FloatArray, float]:
+            def cost_at(
+                a: float, t: FloatArray = t, R: FloatArray = R, s: float = s, dp: FloatArray = dp
+            ) -> tuple[float, FloatArray, FloatArray, float]:
                 t_a = t + a * dp[:3]
                 R_a = rotation_matrix(*(a * dp[3:6])) @ R
                 s_a = s + a * dp[6]

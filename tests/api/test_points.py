@@ -273,11 +273,11 @@ def test_planimetric_points_without_z_and_height_points(env: Env, block: Block) 
     )
     assert r.status_code == 200, r.text
     items = {p["name"]: p for p in r.json()["items"]}
-    assert items["P1"]["Z"] is None and items["P1"]["sigma_xy_m"] == 2.0
+    assert (items["P1"]["Z"], items["P1"]["sigma_xy_m"]) == (None, 2.0)
     assert items["P2"]["Z"] is None
     assert items["H1"]["sigma_z_m"] == 0.001
     listed = {p["name"]: p for p in env.get(f"{block.base}/points").json()["items"]}
-    assert listed["P1"]["Z"] is None and listed["P1"]["components"] == "xy"
+    assert (listed["P1"]["Z"], listed["P1"]["components"]) == (None, "xy")
     text = "name,role,X,Y,Z,components,sigma_xy_m\nP3,check,7,8,,xy,1.5\n"
     r = env.post(f"{block.base}/points", content=text.encode(), headers=CSV)
     assert r.status_code == 200, r.text

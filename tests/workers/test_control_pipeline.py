@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.workers.test_pipeline import _accuracy
 from workers.block import read_block
 from workers.errors import InputError
 from workers.options import MatchingOptions, PipelineOptions
@@ -50,15 +51,11 @@ def _variant(base: tuple[Path, Path], tmp: Path, **control: object) -> tuple[Pat
     return block, work, truth
 
 
-def test_mislabelled_measurement_is_named_and_handheld_control_kept(
-    base: tuple[Path, Path], tmp_path: Path
-) -> None:
-    """A measurement listed under a neighbouring point's name (its point has 3 rays, 2 good)
-    is dropped and named; handheld-GPS control (2 m, heights at a third of the points):
-    no point excluded by a fixed tolerance, the job succeeds."""
-    block, work, truth = _variant(
-        base, tmp_path, mislabelled=1, control_sigma_m=2.0, control_components="xy,xy,xyz"
-    )
+def test_mislabelled_measurement_is_named(base: tuple[Path, Path], tmp_path: Path) -> None:
+    """A measurement listed under a neighbouring point's name (its point then has 3 rays, 2
+    good: the case of the report) is dropped and named, no good ray dropped, and the block is
+    as good as with the clean control (the base run, same tie points)."""
+    block, work, truth = _variant(base, tmp_path, mislabelled=1)
     (bad,) = truth["mislabelled"]
     result = run_pipeline(read_block(block), work, OPTIONS)
     warnings = result.report["warnings"]
@@ -68,10 +65,36 @@ def test_mislabelled_measurement_is_named_and_handheld_control_kept(
     assert [(d["image"], d["point"]) for d in absm["dropped_observations"]] == [
         (bad["image"], bad["listed_as"])
     ]
+    rays = absm["ray_tests"][bad["listed_as"]]
+    assert len(rays["images"]) >= 3
+    assert bad["image"] not in rays["used"]
+    acc, ref = _accuracy(block, work), _accuracy(base[0], base[1])
+    print("mislabelled:", named, "\naccuracy:", acc, "\nreference:", ref)
+    assert acc["oriented"] == acc["images"]
+    assert acc["centre"] <= 1.3 * ref["centre"] + 0.1
+
+
+def test_handheld_gps_control_is_used_with_its_sigma(
+    base: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """Handheld-GPS control: 2 m noise and sigma, heights at a third of the points (the
+    rest components 'xy', no Z in points.csv): no point excluded by a fixed tolerance, the
+    similarity converges, the results carry null for a height not given."""
+    block, work, _ = _variant(base, tmp_path, control_sigma_m=2.0, control_components="xy,xy,xyz")
+    assert any(p.Z is None for p in read_block(block).points)
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    absm = json.loads((work / "stages" / "absolute.json").read_text())
     assert absm["excluded_control"] == []
-    print("handheld:", absm["similarity_tests"], absm["datum_assessment"]["rotation_sigma_deg"])
-    pts = {p["name"]: p for p in result.report.get("points", [])} or None
-    del pts
+    assert absm["dropped_observations"] == []
+    adj = json.loads((work / "stages" / "adjust.json").read_text())
+    xy_pts = [p for p in adj["points"] if p["role"] == "control" and p["given"]["Z"] is None]
+    assert xy_pts
+    assert all(p["residual"]["dZ"] is None for p in xy_pts)
+    assert all(p["residual"]["dX"] is not None for p in xy_pts)
+    acc = _accuracy(block, work)
+    weak = [w for w in result.report["warnings"] if w.startswith("weak datum")]
+    print("handheld:", acc, "\nsimilarity tests:", absm["similarity_tests"], "\n", weak)
+    assert acc["oriented"] == acc["images"]
 
 
 def test_nearly_collinear_control_without_heights_names_the_weak_rotation(
@@ -85,9 +108,13 @@ def test_nearly_collinear_control_without_heights_names_the_weak_rotation(
     try:
         result = run_pipeline(read_block(block), work, OPTIONS)
     except InputError as exc:
-        assert exc.code in ("weak_control", "too_few_control"), exc
-        assert "line" in str(exc), exc
-        print("refused:", exc)
+        refused = exc
+    else:
+        refused = None
+    if refused is not None:
+        assert refused.code in ("weak_control", "too_few_control"), refused
+        assert "line" in str(refused), refused
+        print("refused:", refused)
         return
     weak = [w for w in result.report["warnings"] if w.startswith("weak datum")]
     assert any("line on which the control points lie" in w for w in weak), result.report["warnings"]

@@ -59,7 +59,7 @@ def test_handheld_planimetric_control_converges_from_any_orientation(seed: int) 
 def test_a_wrong_point_is_named_by_its_own_sigma(seed: int) -> None:
     """One point 30 m off among points of 2 m sigma is excluded; a 30 m error is not
     excluded when that point's stated sigma is 20 m (no fixed distance)."""
-    rng, X, x, R, s, up = _scene(seed)
+    rng, X, x, R, _s, up = _scene(seed)
     sig = np.full((10, 3), 2.0)
     given = X + rng.normal(0, 2.0, X.shape)
     given[4, :2] += [30.0, -5.0]
@@ -74,7 +74,7 @@ def test_a_wrong_point_is_named_by_its_own_sigma(seed: int) -> None:
 
 def test_millimetre_control_and_model_precision() -> None:
     """5 mm control: a 5 cm error is found; with a 10 cm model precision it is not."""
-    rng, X, x, R, s, up = _scene(11)
+    rng, X, x, _R, s, _up = _scene(11)
     sig = np.full((10, 3), 0.005)
     given = X + rng.normal(0, 0.005, X.shape)
     given[2, 2] += 0.05
@@ -86,7 +86,7 @@ def test_millimetre_control_and_model_precision() -> None:
 
 def test_height_only_points_fix_the_tilt() -> None:
     """3 full + 4 planimetric + 3 height-only points recover the rotation."""
-    rng, X, x, R, s, up = _scene(5)
+    rng, X, x, R, _s, up = _scene(5)
     sig = np.full((10, 3), 0.02)
     sig[3:7, 2] = np.inf
     sig[7:, :2] = np.inf
@@ -99,7 +99,7 @@ def test_height_only_points_fix_the_tilt() -> None:
 def test_levelled_start_with_up_in_similarity3d() -> None:
     """fit_similarity3d's partial-control start with ``up`` works at any tilt (without it a
     model turned over cannot be started from a levelled assumption)."""
-    rng, X, x, R, s, up = _scene(2)
+    _rng, X, x, R, _s, up = _scene(2)
     W = np.ones((10, 3))
     W[2:, 2] = 0.0  # 2 full points, heights at 2 more points below
     W[8:, :2] = 0.0
@@ -127,14 +127,15 @@ def test_nearly_collinear_control_names_the_rotation_about_its_line() -> None:
     """Control on a line (10 m scatter across 1600 m) with 2 m sigma: the rotation about the
     line is named with its sigma; the predicted sigma agrees with a Monte Carlo of the fit
     (200 runs, within 15 %)."""
-    rng, X, x, R, s, up = _scene(3, line=True)
+    rng, X, x, R, _s, _up = _scene(3, line=True)
     sig = np.full((10, 3), 2.0)
     ext = np.column_stack([rng.uniform(-800, 800, 50), rng.uniform(-500, 500, 50), np.zeros(50)])
     fit = fit_similarity3d(
         source=x, target=X + rng.normal(0, 2, X.shape), weights=np.full(10, 0.25)
     )
     a = assess_datum(fit=fit, target=X, target_sigma=sig, extent=ext)
-    assert a.weak and a.weak[0].kind == "rotation"
+    assert a.weak
+    assert a.weak[0].kind == "rotation"
     assert "line on which the control points lie" in a.weak[0].name
     axis = a.weak[0].axis
     assert abs(axis[0]) > 0.95  # the line runs east-west
@@ -152,21 +153,22 @@ def test_nearly_collinear_control_names_the_rotation_about_its_line() -> None:
 
 
 def test_well_spread_control_has_no_weak_direction_and_far_off_line_refuses() -> None:
-    rng, X, x, R, s, up = _scene(4)
+    rng, X, x, R, s, _up = _scene(4)
     sig = np.full((10, 3), 0.05)
     fit = fit_similarity3d(source=x, target=X, weights=np.full(10, 1 / 0.05**2))
     a = assess_datum(fit=fit, target=X, target_sigma=sig, extent=X)
     assert a.weak == ()
     assert not a.undetermined
     # points within 0.5 m of a line with 2 m heights: the rotation about it is undetermined
-    rng, X, x, R, s, up = _scene(6, line=True)
+    rng, X, x, R, s, _up = _scene(6, line=True)
     X[:, 1] = rng.normal(0, 0.5, 10)
     X[:, 2] = rng.normal(0, 0.5, 10)  # flat: the plan coordinates cannot fix the tilt either
     x = (X - 0) @ R / s
     fit = fit_similarity3d(source=x, target=X, weights=np.full(10, 0.25))
     a = assess_datum(fit=fit, target=X, target_sigma=2.0, extent=X * [1, 0, 1] + [0, 500, 0])
     assert a.undetermined
-    assert a.reason is not None and "does not determine the datum" in a.reason
+    assert a.reason is not None
+    assert "does not determine the datum" in a.reason
 
 
 def test_one_corner_control_names_the_vertical_rotation_or_scale() -> None:

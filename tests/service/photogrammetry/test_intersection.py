@@ -196,7 +196,7 @@ def test_consensus_of_good_rays_keeps_all_and_the_statistic_is_chi2() -> None:
 
     stats = []
     for seed in range(200):
-        C, R, X, xy, _ = _rays(seed, 4)
+        C, R, _X, xy, _ = _rays(seed, 4)
         r = intersect_consensus(
             image_mm=xy,
             image_index=np.arange(4),
@@ -217,9 +217,11 @@ def test_two_rays_that_disagree_have_no_consensus_and_two_that_agree_are_unteste
     C, R, X, xy, proj = _rays(1, 2)
     kw = dict(image_index=np.arange(2), position=C, rotation=R, focal_mm=150.0, sigma_mm=0.005)
     r = intersect_consensus(image_mm=xy, **kw)  # type: ignore[arg-type]
-    assert r.status == "two_rays" and r.inliers.all()
+    assert r.status == "two_rays"
+    assert r.inliers.all()
     bad = xy.copy()
     bad[1] = proj(X + np.array([0.0, 30.0, 0.0]), 1)  # across the base: a y-parallax
     r = intersect_consensus(image_mm=bad, **kw)  # type: ignore[arg-type]
     assert r.status == "no_consensus"
-    assert r.point is None and not r.inliers.any()
+    assert r.point is None
+    assert not r.inliers.any()
