@@ -88,14 +88,16 @@ class JobOptions(_Options):
     control_observation_tolerance_px: float = Field(
         5.0,
         gt=0,
-        description="A control measurement this far off the intersection of its "
-        "other measurements is dropped and named.",
+        description="Floor of the test of a control point's rays: a measurement outside "
+        "the consensus of its point's rays (tested by their own precision) is dropped and "
+        "named only when it is also this far off.",
     )
     control_tolerance_m: float = Field(
         0.5,
         gt=0,
-        description="Leave-one-out tolerance of a control point in the 7-parameter "
-        "fit (plus 5 robust spreads of the others).",
+        description="Ignored since control points are tested by their own stated sigmas "
+        "(sigma_xy_m, sigma_z_m) and the model's precision, not a fixed distance; accepted "
+        "so that earlier job options still validate.",
     )
     default_gnss_sigma_m: float = Field(
         0.5, gt=0, description="Sigma of a GNSS position given without sigma_position_m."

@@ -10,7 +10,8 @@ The folder layout (``aerotri process BLOCK``, written by ``aerotri synth``)::
                        seed's protocol layout), one file per camera, and
     image_cameras.csv  image,camera: every image with the name of its camera
     images/            the images
-    points.csv         name,role,X,Y,Z[,components,sigma_xy_m,sigma_z_m]
+    points.csv         name,role,X,Y[,Z,components,sigma_xy_m,sigma_z_m] (Z empty for an
+                       "xy" point; X, Y of a "z" point are its approximate position)
     observations.csv   image,point,col,row[,sigma_px]
     fiducials.csv      optional: image,mark,col,row (otherwise the marks are detected)
     approximate.csv    optional GNSS/IMU: image,X,Y,Z,sigma_position_m[,omega,phi,kappa,

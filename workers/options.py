@@ -53,9 +53,9 @@ class PipelineOptions:
     matching: MatchingOptions = field(default_factory=MatchingOptions)
     adjustment: AdjustmentSettings = field(default_factory=AdjustmentSettings)
     min_points_per_image: int = 30
-    #: An image measurement of a control point more than this many pixels off the ray
-    #: intersection of its other measurements is dropped (and named) before the adjustment.
+    #: Floor of the ray consensus test (workers/stages/absolute.py): a measurement outside
+    #: the consensus of its point's rays is dropped (and named) only when also this far off.
     control_observation_tolerance_px: float = 5.0
-    #: A control point whose leave-one-out residual of the 7-parameter fit exceeds this many
-    #: metres plus 5 times the others' robust spread is excluded from the control (and named).
+    #: Ignored: control points are tested by their own stated sigmas and the model's
+    #: precision (workers/stages/absolute.py), not a fixed distance. Kept for old job options.
     control_tolerance_m: float = 0.5

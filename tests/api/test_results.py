@@ -84,7 +84,7 @@ class Done:
     url: str
 
 
-def succeeded_job(env: Env, block: Block) -> Done:
+def succeeded_job(env: Env, block: Block, points: list | None = None) -> Done:
     r = env.post(f"{block.base}/jobs")
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
@@ -111,7 +111,7 @@ def succeeded_job(env: Env, block: Block) -> Done:
         report=REPORT,
         interior=INTERIOR,
         exterior=EXTERIOR,
-        points=POINTS,
+        points=POINTS if points is None else points,
         tie_points_file=rel,
         tie_points_count=len(XYZ),
     )
@@ -294,3 +294,25 @@ def test_exterior_orientation_csv_quotes_a_name_with_a_comma(
     assert [row["image"] for row in rows] == ["b.jpg", 'strip 1, "west".tif']
     assert float(rows[1]["X"]) == 460100.0
     assert float(rows[1]["sigma_kappa"]) == 0.0005
+
+
+def test_points_with_components_not_given_are_null(env: Env, block: Block) -> None:
+    """A planimetric control point (no Z) and a height point: the component not given is
+    null in ``given`` and in ``residual``."""
+    pts = [
+        {"name": "P1", "role": "control", "used_as_control": True,
+         "given": {"X": 460000.0, "Y": 5550000.0, "Z": None},
+         "adjusted": {"X": 460000.5, "Y": 5549999.0, "Z": 301.2},
+         "residual": {"dX": 0.5, "dY": -1.0, "dZ": None}, "images": 3},
+        {"name": "H1", "role": "control", "used_as_control": True,
+         "given": {"X": 460100.0, "Y": 5550100.0, "Z": 300.0},
+         "adjusted": {"X": 460101.0, "Y": 5550100.5, "Z": 300.01},
+         "residual": {"dX": None, "dY": None, "dZ": 0.01}, "images": 2},
+    ]  # fmt: skip
+    done = succeeded_job(env, block, pts)
+    r = env.get(f"{done.url}/points")
+    assert r.status_code == 200, r.text
+    items = {p["name"]: p for p in r.json()["items"]}
+    assert items["P1"]["given"]["Z"] is None
+    assert items["P1"]["residual"] == {"dX": 0.5, "dY": -1.0, "dZ": None}
+    assert items["H1"]["residual"] == {"dX": None, "dY": None, "dZ": 0.01}
