@@ -19,3 +19,23 @@ def test_rmse_skips_components_not_given() -> None:
     assert summary(pts)["check"]["rmse_X"] is None
     lines = points_csv(pts).splitlines()
     assert lines[1].split(",")[5] == ""  # the Z not given is an empty cell
+
+
+def test_two_points_at_the_same_spot_of_an_image_are_named() -> None:
+    from types import SimpleNamespace
+
+    from service.formats.tables import ImageObservation
+    from workers.stages.absolute import _same_spot
+
+    ctx = SimpleNamespace(warnings=[])
+    obs = {
+        "A": [ImageObservation("i1.tif", "A", 100.0, 200.0), ImageObservation("i2.tif", "A", 5, 5)],
+        "B": [
+            ImageObservation("i1.tif", "B", 101.0, 201.5),
+            ImageObservation("i2.tif", "B", 90, 9),
+        ],
+    }
+    _same_spot(ctx, obs)  # type: ignore[arg-type]
+    assert len(ctx.warnings) == 1
+    assert "'A' and 'B'" in ctx.warnings[0]
+    assert "'i1.tif'" in ctx.warnings[0]

@@ -207,3 +207,34 @@ def test_two_heights_and_planimetric_control_converge_for_20_orientations() -> N
         worst = np.degrees(np.sqrt(np.linalg.eigvalsh(q)[-1]))
         good += _angle_deg(r.fit.rotation, R) < 5 * worst + 1e-3
     assert good >= 18
+
+
+def test_leave_one_out_statistic_is_chi2_with_the_model_noise() -> None:
+    """Good points with noise in both the given coordinates (their stated sigma, mixed
+    components) and the model points (``source_sigma``): each point's statistic is chi^2
+    with its number of components, so its mean over 25 seeded sets of 10 points is its
+    degrees of freedom (within 20 %: 250 values; 40 sets gave 0.98); without the model's
+    sigma it is inflated (40 sets: 1.33)."""
+    ratios, ratios_without = [], []
+    for seed in range(25):
+        rng, X, x, _R, s, up = _scene(100 + seed)
+        sig = np.full((10, 3), 0.5)
+        sig[::3, 2] = np.inf  # a third of the points planimetric
+        sig[[1, 5], :2] = np.inf  # two height points
+        x_noisy = x + rng.normal(0, 0.3 / s, x.shape)  # 0.3 m of model noise
+        given = np.where(np.isinf(sig), np.nan, X + rng.normal(0, 1, X.shape) * sig)
+        r = fit_similarity_robust(
+            source=x_noisy,
+            target=given,
+            target_sigma=sig,
+            source_sigma=0.3 / s,
+            up=up,
+            alpha=1e-9,
+        )
+        ratios.extend((r.statistic / r.dof).tolist())
+        r0 = fit_similarity_robust(
+            source=x_noisy, target=given, target_sigma=sig, up=up, alpha=1e-9
+        )
+        ratios_without.extend((r0.statistic / r0.dof).tolist())
+    assert np.mean(ratios) == pytest.approx(1.0, rel=0.2)
+    assert np.mean(ratios_without) > 1.15
