@@ -378,3 +378,45 @@ def test_cli_synth(tmp_path: Path) -> None:
     again = runner.invoke(app, [*args, "--scan-px", "300"])
     assert again.exit_code == 1
     assert "not an empty folder" in again.stderr
+
+
+def test_handheld_control_mislabelled_measurement_and_a_line(tmp_path: Path) -> None:
+    """``--control-sigma-m 2 --control-components xy,xy,xyz --mislabelled 1 --control line``:
+    the given coordinates are off by about their stated 2 m, "xy" points have no Z, the
+    mislabelled measurement is the projection of the other point, and the line layout is
+    nearly collinear."""
+    runner = CliRunner()
+    out = tmp_path / "blk"
+    args = ["synth", str(out), "--camera", "digital", "--images-per-strip", "3", "--scan-px"]
+    extra = ["--control-sigma-m", "2", "--control-components", "xy,xy,xyz", "--mislabelled", "1"]
+    result = runner.invoke(app, [*args, "300", "--seed", "8", *extra])
+    assert result.exit_code == 0, result.output
+    block = read_block(out)
+    rows = (out / "truth" / "points.csv").read_text().splitlines()
+    truth = {r["name"]: r for r in csv.DictReader(rows)}
+    ctl = [p for p in block.points if p.role == "control"]
+    assert [p.components for p in ctl[:3]] == ["xy", "xy", "xyz"]
+    assert all(p.Z is None for p in ctl if p.components == "xy")
+    assert all(p.sigma_xy_m == 2.0 for p in ctl)
+    d = np.array([[p.X - float(truth[p.name]["X"]), p.Y - float(truth[p.name]["Y"])] for p in ctl])
+    assert 0.5 < float(np.sqrt(np.mean(d**2))) < 4.0  # about 2 m
+    (bad,) = json.loads((out / "truth" / "block.json").read_text())["mislabelled"]
+    listed = [o for o in block.observations if o.image == bad["image"]]
+    assert bad["listed_as"] in {o.point for o in listed}
+    assert bad["actually"] not in {o.point for o in listed}
+    line = tmp_path / "line"
+    result = runner.invoke(app, ["synth", str(line), "--camera", "digital", "--scan-px", "300",
+                                 "--control", "line"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    xy = np.array([[p.X, p.Y] for p in read_block(line).points if p.role == "control"])
+    sv = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
+    assert sv[1] / sv[0] < 0.05
+
+
+def test_bad_control_options_are_named() -> None:
+    with pytest.raises(ShapeMismatch, match="control_components"):
+        SynthOptions(control_components="xz")
+    with pytest.raises(ShapeMismatch, match="control_sigma_m"):
+        SynthOptions(control_sigma_m=0.0)
+    with pytest.raises(ShapeMismatch, match="mislabelled"):
+        SynthOptions(mislabelled=-1)
