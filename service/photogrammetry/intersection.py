@@ -7,6 +7,10 @@ Gauss-Newton on the collinearity equations (seed, "Rovnice kolinearity"; Kraus,
 "Photogrammetry", vol. 1, sec. 4.4) with the analytic Jacobians of :mod:`.collinearity`.
 The normal equations of all points are formed and solved at once (one 3 x 3 system per
 point, no Python loop per point).
+
+:func:`intersect_consensus` finds, for one point, the largest set of rays that agree by
+their own precision (all pairs as RANSAC hypotheses) and names the rays outside it, or says
+that there is no consensus (two rays that disagree: no test can say which one is wrong).
 """
 
 from __future__ import annotations

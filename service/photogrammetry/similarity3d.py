@@ -24,10 +24,17 @@ Estimation:
    layouts of partial control (``dof == 0``, e.g. 2 full + 1 height point) can have more
    than one exact solution (the height point fixes the rotation about the line through the
    full points up to two roots); the fit returns the one nearest to the levelled start.
+   With ``up`` (the model's approximate vertical, e.g. the mean of the images' +z' axes) the
+   model is first turned so that ``up`` is vertical (Rodrigues), so that the levelled start
+   holds for a model in any orientation (an SfM model is oriented arbitrarily); with heights
+   at only 1 or 2 points that start takes its tilt from ``up`` alone.
 3. Gauss-Newton on the target residuals with the weights per coordinate (Mikhail, Bethel,
    McGlone, "Introduction to Modern Photogrammetry", App. B and sec. 11.4), the rotation
    updated multiplicatively ``R <- R(d_omega, d_phi, d_kappa) R`` so that there is no gimbal
-   lock in the iteration.
+   lock in the iteration; step halving while the cost rises, and a quadratic line search
+   along the step where a weakly determined direction (planimetric control with few heights)
+   makes the full step oscillate. It stops when the step is at the rounding level or below a
+   millionth of every parameter's a-priori standard deviation.
 
 A weight of 0 removes that target coordinate from the fit (its value must still be finite; it is
 used nowhere, neither in the centroid nor in the start). Statistics: ``dof`` = number of target

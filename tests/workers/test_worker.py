@@ -102,6 +102,8 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
             [
                 PointRecord("A", "control", -743000.5, -1043000.25, 300.0),
                 PointRecord("B", "check", -743100.0, -1043100.0, 301.0, "xy", 0.05, 0.1),
+                PointRecord("C", "control", -743200.0, -1043200.0, None, "xy", 2.0),
+                PointRecord("H", "control", -743300.0, -1043300.0, 299.5, "z", 5.0, 0.003),
             ],
         )
         repo.upsert_observations(
@@ -138,7 +140,12 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
     assert {(q.name, q.role, q.X, q.components, q.sigma_z_m) for q in b.points} == {
         ("A", "control", -743000.5, "xyz", 0.02),
         ("B", "check", -743100.0, "xy", 0.1),
+        ("C", "control", -743200.0, "xy", 0.02),
+        ("H", "control", -743300.0, "z", 0.003),
     }
+    by_name = {q.name: q for q in b.points}
+    assert (by_name["C"].Z, by_name["C"].sigma_xy_m) == (None, 2.0)  # no Z, metres of sigma
+    assert by_name["H"].Z == 299.5
     assert {(o.image, o.point, o.col, o.row, o.sigma_px) for o in b.observations} == {
         ("f1.tif", "A", 10.5, 20.25, 0.3),
         ("d1.png", "B", 5.0, 6.0, 0.5),
