@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.workers.test_pipeline import _accuracy
+from tests.workers.test_pipeline import _accuracy, _write_gnss
 from workers.block import read_block
 from workers.errors import InputError
 from workers.options import MatchingOptions, PipelineOptions
@@ -119,3 +119,21 @@ def test_nearly_collinear_control_without_heights_names_the_weak_rotation(
     weak = [w for w in result.report["warnings"] if w.startswith("weak datum")]
     assert any("line on which the control points lie" in w for w in weak), result.report["warnings"]
     print("weak:", weak)
+
+
+def test_control_without_heights_refuses_or_uses_gnss(
+    base: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """Planimetric control only (a gcp_list.txt of zero heights): the job refuses in the
+    absolute stage with the reason; with GNSS positions of the images it uses them instead
+    and says so."""
+    block, work, _ = _variant(base, tmp_path, control_sigma_m=2.0, control_components="xy")
+    with pytest.raises(InputError, match="no control point has a height") as info:
+        run_pipeline(read_block(block), work, OPTIONS)
+    assert info.value.stage == "absolute"
+    _write_gnss(block, 0.5, imu=False, seed=1)
+    result = run_pipeline(read_block(block), work, OPTIONS)
+    assert any("GNSS positions used" in w for w in result.report["warnings"])
+    acc = _accuracy(block, work)
+    print("xy control + GNSS:", acc)
+    assert acc["oriented"] == acc["images"]
