@@ -42,7 +42,7 @@ from service.photogrammetry.control import (
     fit_similarity_robust,
 )
 from service.photogrammetry.errors import PhotogrammetryError
-from service.photogrammetry.intersection import intersect_consensus
+from service.photogrammetry.intersection import intersect, intersect_consensus
 from service.photogrammetry.rotation import rotation_from_cam_from_world
 
 from ..errors import InputError, StageFailed
@@ -177,22 +177,24 @@ def absolute(ctx: StageContext) -> None:
                 "a measurement of another target?"
             )
         keep = np.flatnonzero(inliers)
-        if not np.array_equal(inliers, cons.inliers):
-            again = intersect_consensus(
-                image_mm=xy[keep],
-                image_index=ii[keep],
-                position=C,
-                rotation=R,
-                focal_mm=f,
-                principal_point_mm=pp,
-                sigma_mm=sig[keep],
-                alpha=1e-12,
-            )
-            point, cov = again.point, again.covariance
-        else:
-            point, cov = cons.point, cons.covariance
-        if point is None or cov is None:  # pragma: no cover - consensus always intersects
-            continue
+        point, cov = cons.point, cons.covariance
+        if point is None or cov is None or not np.array_equal(inliers, cons.inliers):
+            # rays within the floor taken back: the intersection of all kept rays
+            try:
+                res = intersect(
+                    image_mm=xy[keep],
+                    point_index=np.zeros(keep.size, dtype=np.int64),
+                    image_index=ii[keep],
+                    position=C,
+                    rotation=R,
+                    focal_mm=f,
+                    principal_point_mm=pp,
+                    weights=1.0 / sig[keep] ** 2,
+                )
+            except PhotogrammetryError as exc:
+                ctx.warnings.append(f"{label}: {exc}; left out")
+                continue
+            point, cov = res.points[0], res.cofactor[0]
         ray_tests[p.name] = {
             "status": cons.status,
             "images": imgs,
