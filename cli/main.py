@@ -71,7 +71,8 @@ def synth(
     seed: int = typer.Option(0, help="Seed of everything: the same options give the same files."),
     noise_px: float = typer.Option(0.3, help="Noise of the control/check measurements (px)."),
     control: str = typer.Option(
-        "corners+edges", help="Control layout: corners, corners+edges, or a number of points."
+        "corners+edges",
+        help="Control layout: corners, corners+edges, line (nearly collinear), or a count.",
     ),
     check_points: int = typer.Option(6, help="Number of check points."),
     wrong_control: int = typer.Option(
@@ -87,6 +88,15 @@ def synth(
     targets: bool = typer.Option(True, help="Paint targets at control and check points."),
     protocol: bool = typer.Option(
         True, help="Write the camera file; --no-protocol: digital cameras come from EXIF."
+    ),
+    control_sigma_m: float | None = typer.Option(
+        None, help="Noise and stated sigma of the given control (m); e.g. 2 for a handheld GPS."
+    ),
+    control_components: str = typer.Option(
+        "xyz", help="Control components: xyz, xy (heights unknown), z, or a list like xy,xy,xyz."
+    ),
+    mislabelled: int = typer.Option(
+        0, help="Image measurements listed under a neighbouring control point's name."
     ),
 ) -> None:
     """Render a synthetic aerial block with known truth (images, camera, points, truth/)."""
@@ -118,6 +128,9 @@ def synth(
             terrain_relief_m=relief_m,
             targets=targets,
             protocol=protocol,
+            control_sigma_m=control_sigma_m,
+            control_components=control_components,
+            mislabelled=mislabelled,
         )
     except (FileExistsError, CRSError, ValueError, TypeError) as exc:
         typer.echo(f"aerotri synth: {exc}", err=True)

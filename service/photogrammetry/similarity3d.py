@@ -24,10 +24,17 @@ Estimation:
    layouts of partial control (``dof == 0``, e.g. 2 full + 1 height point) can have more
    than one exact solution (the height point fixes the rotation about the line through the
    full points up to two roots); the fit returns the one nearest to the levelled start.
+   With ``up`` (the model's approximate vertical, e.g. the mean of the images' +z' axes) the
+   model is first turned so that ``up`` is vertical (Rodrigues), so that the levelled start
+   holds for a model in any orientation (an SfM model is oriented arbitrarily); with heights
+   at only 1 or 2 points that start takes its tilt from ``up`` alone.
 3. Gauss-Newton on the target residuals with the weights per coordinate (Mikhail, Bethel,
    McGlone, "Introduction to Modern Photogrammetry", App. B and sec. 11.4), the rotation
    updated multiplicatively ``R <- R(d_omega, d_phi, d_kappa) R`` so that there is no gimbal
-   lock in the iteration.
+   lock in the iteration; step halving while the cost rises, and a quadratic line search
+   along the step where a weakly determined direction (planimetric control with few heights)
+   makes the full step oscillate. It stops when the step is at the rounding level or below a
+   millionth of every parameter's a-priori standard deviation.
 
 A weight of 0 removes that target coordinate from the fit (its value must still be finite; it is
 used nowhere, neither in the centroid nor in the start). Statistics: ``dof`` = number of target
@@ -297,8 +304,25 @@ def _umeyama(xs: FloatArray, xt: FloatArray, w: FloatArray) -> tuple[FloatArray,
     return mt - s * (R @ ms), R, s
 
 
+def _rotation_to_z(up: FloatArray) -> FloatArray:
+    """The rotation that takes the direction ``up`` to +Z (Rodrigues' formula about
+    ``up x e_z``; a half turn about X when ``up`` points down)."""
+    n = float(np.linalg.norm(up))
+    if not n > 0:
+        raise ShapeMismatch("up: must be a non-zero vector")
+    u = up / n
+    ez = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(u, ez)
+    s, c = float(np.linalg.norm(axis)), float(u @ ez)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    K = skew((axis / s)[None, :])[0]
+    out: FloatArray = np.eye(3) + s * K + (1.0 - c) * (K @ K)
+    return out
+
+
 def _levelled_start(
-    xs: FloatArray, xt: FloatArray, W: FloatArray
+    xs: FloatArray, xt: FloatArray, W: FloatArray, *, allow_untilted: bool = False
 ) -> tuple[FloatArray, FloatArray, float] | None:
     """Start from planimetric and height control, assuming a roughly levelled model.
 
@@ -309,7 +333,8 @@ def _levelled_start(
     """
     plan = (W[:, 0] > 0) & (W[:, 1] > 0)
     height = W[:, 2] > 0
-    if np.count_nonzero(plan) < 2 or np.count_nonzero(height) < 3:
+    n_height = np.count_nonzero(height)
+    if np.count_nonzero(plan) < 2 or n_height < (1 if allow_untilted else 3):
         return None
     w = np.minimum(W[plan, 0], W[plan, 1])
     z = xs[plan, 0] + 1j * xs[plan, 1]
@@ -327,6 +352,9 @@ def _levelled_start(
     Rz = rotation_matrix(0.0, 0.0, kappa)
     q = xs[height] @ Rz.T
     wz = np.sqrt(W[height, 2])
+    if n_height < 3:  # no tilt from the heights: the given up direction, height shift only
+        tz = float(wz**2 @ (xt[height, 2] - s * q[:, 2]) / (wz @ wz))
+        return np.array([t_xy.real, t_xy.imag, tz]), Rz, s
     A = np.stack([np.ones(q.shape[0]), s * q[:, 1], -s * q[:, 0]], axis=1) * wz[:, None]
     rhs = (xt[height, 2] - s * q[:, 2]) * wz
     sol, _, rank, _ = np.linalg.lstsq(A, rhs, rcond=None)
@@ -342,6 +370,7 @@ def fit_similarity3d(
     target: ArrayLike,
     weights: ArrayLike | None = None,
     max_iterations: int = 50,
+    up: ArrayLike | None = None,
 ) -> Similarity3DFit:
     """Fit ``target ~ translation + scale * rotation @ source`` by weighted least squares.
 
@@ -356,6 +385,13 @@ def fit_similarity3d(
         A height-only control point has ``(0, 0, w)``, a planimetric one ``(w, w, 0)``.
     max_iterations : int
         Limit of the Gauss-Newton iterations.
+    up : (3,), optional
+        A source-frame direction that is roughly the target's +Z (e.g. from the model's
+        projection centres towards the sky, for an aerial block). With it the start for
+        partial control (too few points with all three coordinates) rotates the source so
+        that ``up`` is vertical before the levelled start, so that it works for a model in
+        any orientation; with heights at fewer than 3 points the tilt of that start is
+        taken from ``up`` alone (then iterated). Without it the model is assumed levelled.
 
     Returns
     -------
@@ -432,7 +468,13 @@ def fit_similarity3d(
             if np.all(full):
                 raise
     if start is None:
-        start = _levelled_start(xs_n, xt_n, W)
+        if up is not None:
+            R0 = _rotation_to_z(as_float_array("up", up).reshape(3))
+            got = _levelled_start(xs_n @ R0.T, xt_n, W, allow_untilted=True)
+            if got is not None:
+                start = (got[0], got[1] @ R0, got[2])
+        else:
+            start = _levelled_start(xs_n, xt_n, W)
     if start is None:
         raise DegenerateConfiguration(
             "weights: no start possible; need 3 non-collinear points with all three "
@@ -462,10 +504,14 @@ def fit_similarity3d(
     for iterations in range(1, max_iterations + 1):  # noqa: B007
         A, b, J = design(t, R, s)
         cost = float(b @ b)
-        dp, _ = _weighted_lstsq(A, b, _NAMES_N, what)
+        dp, Qstep = _weighted_lstsq(A, b, _NAMES_N, what)
         # Largest change of a modelled coordinate (normalised units, O(1)): converged when it
-        # is at the rounding level.
-        converged = float(np.abs(J @ dp).max()) <= _STEP_TOL
+        # is at the rounding level, or when every parameter's step is below a millionth of
+        # its own a-priori standard deviation (a weakly determined direction, whose step
+        # rounding keeps above the first level, is then statistically still).
+        converged = float(np.abs(J @ dp).max()) <= _STEP_TOL or bool(
+            np.all(np.abs(dp) <= 1e-6 * np.sqrt(np.abs(np.diag(Qstep))))
+        )
         step = 1.0
         for _ in range(40):
             t_new = t + step * dp[:3]
@@ -479,6 +525,29 @@ def fit_similarity3d(
             step *= 0.5
         else:
             raise NoConvergence(f"{what}: Gauss-Newton found no step that lowers the cost")
+        if step == 1.0 and not converged:
+            # Along a weakly determined direction (e.g. the tilt of planimetric control with
+            # few heights) the neglected second-order term is as large as J'PJ and the full
+            # Gauss-Newton step over- or undershoots (oscillating or crawling). A parabola
+            # through the cost at steps 0, 1/2 and 1 gives the step to the minimum along dp
+            # (Nocedal & Wright, "Numerical Optimization", 2nd ed., sec. 3.5, quadratic
+            # interpolation), taken when it lowers the cost further.
+            def cost_at(
+                a: float, t: FloatArray = t, R: FloatArray = R, s: float = s, dp: FloatArray = dp
+            ) -> tuple[float, FloatArray, FloatArray, float]:
+                t_a = t + a * dp[:3]
+                R_a = rotation_matrix(*(a * dp[3:6])) @ R
+                s_a = s + a * dp[6]
+                return float(np.sum((sqw * residual(t_a, R_a, s_a)) ** 2)), t_a, R_a, s_a
+
+            c1 = float(np.sum(b_new**2))
+            ch = cost_at(0.5)[0]
+            curv = 2.0 * (c1 - 2.0 * ch + cost)  # c(a) = cost + g a + curv a^2
+            if curv > 0:
+                a_star = float(np.clip((3.0 * cost + c1 - 4.0 * ch) / (2.0 * curv), 0.05, 8.0))
+                c_star, t_a, R_a, s_a = cost_at(a_star)
+                if s_a > 0 and c_star < min(c1, ch):
+                    t_new, R_new, s_new = t_a, R_a, s_a
         t, R, s = t_new, R_new, s_new
         if converged:
             break
