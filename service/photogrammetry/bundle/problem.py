@@ -10,7 +10,12 @@ point or observation (DESIGN.md "Bundle block adjustment"):
 - observations ``m``: image coordinates (mm) of a point in an image, with sigmas (mm);
 - control: given coordinates of control points with per-component sigmas (m); a component
   that is not given (xy-only or z-only control) has sigma ``inf``;
-- optional GNSS projection centres and IMU attitudes with sigmas.
+- optional GNSS projection centres and IMU attitudes with sigmas;
+- optional weighted priors on each camera's self-calibration parameters (f, x0, y0, K1, K2,
+  K3, P1, P2 of :func:`._kernels._design`): a value and a sigma per parameter, ``inf`` free,
+  0 held at the value, finite a weighted observation ``prior = parameter`` that counts in the
+  redundancy (used only for the parameters that :attr:`.solver.AdjustmentOptions.self_calibration`
+  estimates).
 
 Check points are measured in images but never enter the adjustment: their observations are
 kept apart and the points are intersected with the adjusted images afterwards.
@@ -18,8 +23,10 @@ kept apart and the points are intersected with the adjusted images afterwards.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -74,7 +81,14 @@ class BundleProblem:
         Observed projection centres of some images (``(g,)``, ``(g, 3)``, ``(g, 3)``).
     imu_image, imu_angles, imu_sigma_rad
         Observed omega, phi, kappa of some images (``(a,)``, ``(a, 3)``, ``(a, 3)``).
-    image_names, point_names
+    calibration_prior : (c, 8)
+        Prior values of each camera's f, x0, y0 (mm), K1, K2, K3, P1, P2 (mm at the
+        normalising radius, :func:`._kernels._design`); default: the start (``focal_mm``,
+        ``principal_point_mm``, no distortion).
+    calibration_prior_sigma : (c, 8)
+        Their standard deviations (same units): ``inf`` free (the default), 0 held at the
+        prior value, finite a weighted prior observation.
+    image_names, point_names, camera_names
         Names used in messages and results.
     """
 
@@ -100,6 +114,25 @@ class BundleProblem:
     imu_sigma_rad: FloatArray
     image_names: tuple[str, ...]
     point_names: tuple[str, ...]
+    calibration_prior: FloatArray = field(default_factory=lambda: np.zeros((0, 8)))
+    calibration_prior_sigma: FloatArray = field(default_factory=lambda: np.zeros((0, 8)))
+    camera_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        c = int(self.focal_mm.shape[0])
+        if self.calibration_prior.shape != (c, 8):
+            prior = np.zeros((c, 8))
+            prior[:, 0] = self.focal_mm
+            prior[:, 1:3] = self.principal_point_mm
+            object.__setattr__(self, "calibration_prior", readonly(prior))
+        if self.calibration_prior_sigma.shape != (c, 8):
+            object.__setattr__(self, "calibration_prior_sigma", readonly(np.full((c, 8), np.inf)))
+        if len(self.camera_names) != c:
+            object.__setattr__(self, "camera_names", tuple(f"#{i}" for i in range(c)))
+
+    @property
+    def n_cameras(self) -> int:
+        return int(self.focal_mm.shape[0])
 
     @property
     def n_images(self) -> int:
@@ -182,11 +215,17 @@ def problem_from_arrays(
     imu_sigma_rad: ArrayLike | None = None,
     image_names: tuple[str, ...] | list[str] | None = None,
     point_names: tuple[str, ...] | list[str] | None = None,
+    calibration_prior: ArrayLike | None = None,
+    calibration_prior_sigma: ArrayLike | None = None,
+    camera_names: Sequence[str] | NDArray[Any] | None = None,
 ) -> BundleProblem:
     """Validate arrays into a :class:`BundleProblem`.
 
     Sigmas broadcast: a scalar, one per row or one per component. ``control_sigma_m`` may be
     ``inf`` for components that are not given (``components: "xy"`` or ``"z"`` in API.md).
+    ``calibration_prior`` and ``calibration_prior_sigma`` are ``(c, 8)`` (one row per camera,
+    columns f, x0, y0, K1, K2, K3, P1, P2) or broadcast to it; sigmas ``>= 0`` (``inf`` free,
+    0 held).
 
     Raises
     ------
@@ -246,6 +285,37 @@ def problem_from_arrays(
     pnames = tuple(point_names) if point_names is not None else tuple(f"#{j}" for j in range(n))
     if len(inames) != k or len(pnames) != n:
         raise ShapeMismatch("image_names/point_names: one name per image and per point")
+    cnames = (
+        tuple(str(x) for x in camera_names)
+        if camera_names is not None
+        else tuple(f"#{i}" for i in range(c))
+    )
+    if len(cnames) != c:
+        raise ShapeMismatch(f"camera_names: expected {c} names, got {len(cnames)}")
+    start = np.zeros((c, 8))
+    start[:, 0] = f
+    start[:, 1:3] = pp
+    qprior = (
+        start if calibration_prior is None else _cal_rows("calibration_prior", calibration_prior, c)
+    )
+    if not np.all(np.isfinite(qprior)):
+        bad = np.argwhere(~np.isfinite(qprior))[0]
+        raise NonFiniteInput(
+            f"calibration_prior: not finite at camera {cnames[bad[0]]!r}, {_CAL[bad[1]]}"
+        )
+    if np.any(qprior[:, 0] <= 0):
+        raise ShapeMismatch("calibration_prior: f must be > 0")
+    qsig = (
+        np.full((c, 8), np.inf)
+        if calibration_prior_sigma is None
+        else _cal_rows("calibration_prior_sigma", calibration_prior_sigma, c)
+    )
+    if np.isnan(qsig).any() or np.any(qsig < 0):
+        bad = np.argwhere(np.isnan(qsig) | (qsig < 0))[0]
+        raise ShapeMismatch(
+            f"calibration_prior_sigma: must be >= 0 (inf free, 0 held) at camera "
+            f"{cnames[bad[0]]!r}, {_CAL[bad[1]]}"
+        )
     return BundleProblem(
         image_camera=cam,
         position=readonly(C),
@@ -269,4 +339,20 @@ def problem_from_arrays(
         imu_sigma_rad=readonly(asig),
         image_names=inames,
         point_names=pnames,
+        calibration_prior=readonly(qprior),
+        calibration_prior_sigma=readonly(qsig),
+        camera_names=cnames,
     )
+
+
+#: Self-calibration parameters of a camera (columns of the prior arrays).
+_CAL = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
+
+
+def _cal_rows(name: str, value: ArrayLike, c: int) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    try:
+        out = np.array(np.broadcast_to(arr, (c, 8)))
+    except ValueError:
+        raise ShapeMismatch(f"{name}: expected shape ({c}, 8) or (8,), got {arr.shape}") from None
+    return out

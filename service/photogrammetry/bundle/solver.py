@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal, TypeVar
+from typing import Literal, TypedDict, TypeVar
 
 import numpy as np
 import scipy.linalg
@@ -44,7 +45,16 @@ from ..rotation import rotation_derivatives, rotation_matrix
 from . import _kernels, _kernels_stats
 from .problem import BundleProblem, PointRole
 
-__all__ = ["AdjustmentOptions", "BundleResult", "Rejection", "adjust"]
+__all__ = [
+    "AdjustmentOptions",
+    "BundleNoConvergence",
+    "BundleResult",
+    "CalibrationCorrelation",
+    "ConvergenceDiagnosis",
+    "ParameterUpdate",
+    "Rejection",
+    "adjust",
+]
 
 IntArray = NDArray[np.int64]
 _T = TypeVar("_T")
@@ -52,6 +62,11 @@ _T = TypeVar("_T")
 CalibrationGroup = Literal["focal", "principal_point", "radial", "decentring"]
 #: Self-calibration parameters of a camera, in the order of the design rows.
 CALIBRATION_PARAMETERS = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
+#: Units of the calibration parameters (K and P in mm at the normalising radius r0).
+CALIBRATION_UNITS = ("mm", "mm", "mm", "mm@r0", "mm@r0", "mm@r0", "mm@r0", "mm@r0")
+#: Exterior orientation elements of an image, in the order of the design rows.
+EXTERIOR_ELEMENTS = ("X0", "Y0", "Z0", "omega", "phi", "kappa")
+_EO_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 _GROUP_COLUMNS: dict[str, tuple[int, ...]] = {
     "focal": (0,),
     "principal_point": (1, 2),
@@ -61,6 +76,14 @@ _GROUP_COLUMNS: dict[str, tuple[int, ...]] = {
 
 #: Above this many images the reduced camera system is solved by sparse LU, below it dense.
 DENSE_LIMIT_IMAGES = 50
+
+#: Early stop (see :meth:`_Solver.run`): trial steps rejected in a row that mean divergence.
+DIVERGE_REJECTIONS = 6
+#: Accepted steps before the rate of the cost decrease is judged.
+CRAWL_MIN_ITERATIONS = 10
+#: Relative cost decrease per step below which a slowly shrinking decrease means crawling on
+#: a plateau (above it the cost still falls fast, as far from the solution).
+CRAWL_PLATEAU = 1e-3
 
 _SINGULAR = (
     "reduced camera system is singular: the datum is not fixed or a part of the block is not "
@@ -100,6 +123,23 @@ class AdjustmentOptions:
         (P1, P2) of the model in :func:`._kernels._design` (radii normalised by ``r0``, the
         largest image radius of the camera's observations). PITFALLS.md: a flat nadir block
         cannot separate f from the flying height; control hides it at the check points.
+        Priors on the parameters: :attr:`.problem.BundleProblem.calibration_prior` and
+        ``calibration_prior_sigma``.
+    hold_undetermined, hold_correlation, hold_information
+        With self-calibration, parameters the block cannot determine are held at their prior
+        value (named in the warnings) and the block adjusted again without them (see
+        :func:`adjust`, "Held calibration parameters"): those whose correlation with the
+        common part of an exterior orientation element of the camera's images exceeds
+        ``hold_correlation`` in absolute value, and those with a prior whose a-posteriori
+        sigma (cofactor, before the sigma0 scaling) exceeds ``hold_information`` times the
+        prior's sigma. The correlation rule applies only to parameters whose relative sigma
+        (cofactor sigma over f for f, x0, y0; over r0 for the distortion) exceeds
+        ``hold_sigma_fraction`` (0.5 %: PITFALLS.md's drift of f is 1-2 %; a block with
+        relief determines f to 0.2 % or better while its correlation with the flying height
+        is still 0.999).
+    early_stop
+        Stop as soon as non-convergence is clear (diverging or crawling, see
+        :meth:`_Solver.run`) instead of at ``max_iterations``.
     num_threads
         Threads that form the normal equations and the Schur complement (numba kernels
         without the GIL, each over its own range of points).
@@ -130,6 +170,11 @@ class AdjustmentOptions:
     self_calibration: tuple[CalibrationGroup, ...] = ()
     pcg_tolerance: float = 1e-12
     pcg_max_iterations: int = 2000
+    hold_undetermined: bool = True
+    hold_correlation: float = 0.95
+    hold_information: float = 0.9
+    hold_sigma_fraction: float = 0.005
+    early_stop: bool = True
 
 
 @dataclass(frozen=True)
@@ -146,6 +191,77 @@ class Rejection:
     point: str
     normalized_residual: float
     residual: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class CalibrationCorrelation:
+    """A correlation of a self-calibration parameter with the exterior orientation.
+
+    ``image`` None: with the common part of ``element`` over the camera's ``images`` images
+    (their mean: the mean Z0 is the flying height of the focal length / flying height trap,
+    the mean omega, phi, X0, Y0 those of the principal point / attitude trap); else with that
+    one image's element.
+    """
+
+    camera: str
+    parameter: str
+    element: str
+    image: str | None
+    images: int
+    correlation: float
+
+
+@dataclass(frozen=True)
+class ParameterUpdate:
+    """One unknown's update: ``normalized`` is ``|update| sqrt(N_ii)``, the update in units of
+    the parameter's conditional standard deviation (the whitened cost change it alone makes)."""
+
+    parameter: str
+    update: float
+    unit: str
+    normalized: float
+
+
+@dataclass(frozen=True)
+class ConvergenceDiagnosis:
+    """Why an adjustment did not converge (see :class:`BundleNoConvergence`).
+
+    Attributes
+    ----------
+    reason
+        Diverging, crawling or the iteration limit (:meth:`_Solver.run`).
+    iterations, cost
+        Iterations of the failed run and its last accepted cost.
+    largest_updates
+        The largest updates of the last trial step (images' exterior orientation elements,
+        calibration parameters and the largest point update).
+    largest_changes
+        The largest changes over the last (up to ten) accepted steps: the drift.
+    condition
+        Condition number of the undamped reduced system (bordered by the calibration
+        parameters) after Jacobi scaling; None for systems too large for a dense eigen
+        decomposition.
+    weakest_directions
+        Its eigenvectors of the smallest eigenvalues, each described by the named parameters
+        that carry most of it (share of the squared vector).
+    """
+
+    reason: str
+    iterations: int
+    cost: float
+    largest_updates: tuple[ParameterUpdate, ...]
+    largest_changes: tuple[ParameterUpdate, ...]
+    condition: float | None
+    weakest_directions: tuple[str, ...]
+
+
+class BundleNoConvergence(NoConvergence):
+    """The bundle adjustment did not converge; :attr:`diagnosis` says which parameters or
+    images are to blame (a :class:`NoConvergence`, so callers that catch that still do)."""
+
+    def __init__(self, message: str, diagnosis: ConvergenceDiagnosis) -> None:
+        super().__init__(message)
+        self.diagnosis = diagnosis
 
 
 @dataclass(frozen=True)
@@ -188,6 +304,19 @@ class BundleResult:
         radius ``r0``: the conventional ``k1 = K1 / r0^2``, ``k2 = K2 / r0^4``,
         ``k3 = K3 / r0^6``, ``p1 = P1 / r0``, ``p2 = P2 / r0``), their covariance (c, 8, 8;
         zero rows for parameters not estimated) and ``r0`` (mm).
+    calibration_initial, calibration_sigma, calibration_correlation
+        With self-calibration: the start values (c, 8), the standard deviations (c, 8; 0 for
+        parameters not estimated) and each camera's correlation matrix (c, 8, 8).
+    calibration_estimated, calibration_held
+        (c, 8) masks: parameters estimated in the final adjustment, and those held at their
+        prior by the rule of :func:`adjust` (named in ``warnings``).
+    calibration_exterior_correlations
+        For each estimated parameter, its largest correlation with the common part of an
+        exterior orientation element and with a single image's element; and, for held
+        parameters, the correlation that held them (measured before holding).
+    calibration_condition
+        (c,) condition number of each camera's calibration correlation matrix (estimated
+        parameters).
     cost_history
         ``(seconds, cost)`` after each accepted step of the last adjustment round (seconds
         from the start of that round's iterations).
@@ -224,6 +353,13 @@ class BundleResult:
     calibration: FloatArray | None = None
     covariance_calibration: FloatArray | None = None
     calibration_radius_mm: FloatArray | None = None
+    calibration_initial: FloatArray | None = None
+    calibration_sigma: FloatArray | None = None
+    calibration_correlation: FloatArray | None = None
+    calibration_estimated: NDArray[np.bool_] | None = None
+    calibration_held: NDArray[np.bool_] | None = None
+    calibration_exterior_correlations: tuple[CalibrationCorrelation, ...] = ()
+    calibration_condition: FloatArray | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -337,6 +473,8 @@ class _Data:
     imu_idx: IntArray
     imu_ang: FloatArray
     imu_sig: FloatArray
+    cal_prior: FloatArray  # (c, 8) prior values of the self-calibration parameters
+    cal_w: FloatArray  # (c, 8) 1 / prior sigma of estimated parameters with a prior, else 0
 
 
 def _wrap(a: FloatArray) -> FloatArray:
@@ -367,6 +505,12 @@ def _prior_terms(st: _State, d: _Data) -> tuple[FloatArray, FloatArray, FloatArr
     lg = (d.gnss_xyz - st.C[d.gnss_idx]) / d.gnss_sig
     la = _wrap(d.imu_ang - st.ang[d.imu_idx]) / d.imu_sig
     return lc, lg, la
+
+
+def _calib_prior(st: _State, d: _Data) -> FloatArray:
+    """Whitened residuals ``(prior - q) / sigma`` of the self-calibration priors (c, 8)."""
+    out: FloatArray = (d.cal_prior - st.cal) * d.cal_w
+    return out
 
 
 _POOL: ThreadPoolExecutor | None = None
@@ -442,7 +586,8 @@ def _cost(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> fl
         return np.inf
     _, rho = _robust_weights(lres, options)
     lc, lg, la = _prior_terms(st, d)
-    return float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
+    lq = _calib_prior(st, d)
+    return float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2) + np.sum(lq**2))
 
 
 @dataclass
@@ -461,6 +606,7 @@ class _Linear:
     Uq: FloatArray
     Uqq: FloatArray
     gq: FloatArray
+    lq: FloatArray  # (c, 8) whitened calibration prior residuals
 
 
 def _linearize(
@@ -495,8 +641,9 @@ def _linearize(
     idle = np.diff(s.ptr) == 0
     V[idle] = np.eye(3)
     gp[idle] = 0.0
-    cost = float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
-    return _Linear(lres, wt, U, V, W, gc, gp, R, dR, cost, Wq, Uq, Uqq, gq)
+    lq = _calib_prior(st, d)
+    cost = float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2) + np.sum(lq**2))
+    return _Linear(lres, wt, U, V, W, gc, gp, R, dR, cost, Wq, Uq, Uqq, gq, lq)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -597,6 +744,8 @@ class _Solver:
         self.fixed_diag = s.csc_diag[fixed_mask[rows[s.csc_diag]]]
         self.fixed_mask = fixed_mask
         self.chosen: str = "choose"
+        self.pause_at_plateau = False
+        self.paused = False
 
     def reduced(
         self, lin: _Linear, lam: float
@@ -668,6 +817,10 @@ class _Solver:
         Seq = Seq4.transpose(0, 2, 1, 3).reshape(6 * k, 8 * c)
         Sqq = Sqq4.transpose(0, 2, 1, 3).reshape(8 * c, 8 * c)
         bq = bq.reshape(-1)
+        # Weighted priors on the calibration parameters (observations q = prior, sigma).
+        wq = self.d.cal_w.reshape(-1)
+        Sqq[np.diag_indices_from(Sqq)] += wq**2
+        bq += wq * lin.lq.reshape(-1)
         if lam > 0:
             dq = np.diagonal(Sqq).copy()
             Sqq[np.diag_indices_from(Sqq)] += lam * np.clip(dq, 1e-6, 1e32)
@@ -797,14 +950,42 @@ class _Solver:
         return self.solve(data, rhs, G)
 
     def run(self, st: _State) -> tuple[_State, _Linear, int, bool]:
+        """Levenberg-Marquardt from ``st``; the last state, its linearisation, the iteration
+        count and whether it converged.
+
+        Besides the iteration limit it stops early (not converged; the reason in
+        :attr:`failure`, the last step in :attr:`last_step`) when failure is clear:
+
+        - *damping exploding*: ``DIVERGE_REJECTIONS`` trial steps in a row increased the cost
+          (or put a point behind its image) although the Gauss-Newton model predicted a
+          decrease of more than ``1e-8`` of the cost: the model does not describe the problem
+          at this point (a start far off);
+        - *crawling*: after ``CRAWL_MIN_ITERATIONS`` accepted steps, the cost decrease per
+          step shrinks only by the factor ``r`` (the geometric mean over the last four steps)
+          with ``r > 0.5`` (linear, not Gauss-Newton's quadratic convergence) while the
+          relative decrease ``d`` is below ``CRAWL_PLATEAU`` (a plateau): at that rate
+          ``log(ftol cost / d) / log r`` more steps are needed to bring the relative decrease
+          ``d`` below the function tolerance, and more than twice the iterations left means it
+          will not converge (a parameter direction the block hardly determines, along which
+          the damped steps creep).
+        """
         o = self.options
         lam = o.initial_damping
         nu = 2.0
         t_run = time.perf_counter()
         lin = _linearize(st, self.s, self.d, o, self.calib)
         self.history: list[tuple[float, float]] = [(time.perf_counter() - t_run, lin.cost)]
+        self.failure: str | None = None
+        self.paused = False
+        # Exterior orientation and calibration of the last accepted states (the drift).
+        self.recent: deque[tuple[FloatArray, FloatArray, FloatArray]] = deque(maxlen=11)
+        self.recent.append((st.C, st.ang, st.cal))
+        self.last_step: tuple[FloatArray, FloatArray, FloatArray] | None = None
         it = 0
         converged = False
+        rejected = 0
+        pred_first = 0.0
+        decreases: list[float] = []
         while it < o.max_iterations:
             it += 1
             G = _nullspace(st)[0] if self.inner else None
@@ -839,7 +1020,8 @@ class _Solver:
             if self.calib:
                 gq = np.zeros((self.n_cam, 8))
                 np.add.at(gq, self.d.cam, lin.gq)
-                Dq = np.zeros((self.n_cam, 8))
+                gq += self.d.cal_w * lin.lq
+                Dq = self.d.cal_w**2
                 np.add.at(Dq, self.d.cam, np.diagonal(lin.Uqq, axis1=1, axis2=2))
                 Dq = np.clip(Dq, 1e-6, 1e32)
                 mask = self.cal_mask
@@ -848,13 +1030,16 @@ class _Solver:
             rho = actual / pred if pred > 0 else -1.0
             step = float(np.sqrt(np.sum(dc**2) + np.sum(dp**2) + np.sum(dq_cam**2)))
             size = float(np.sqrt(np.sum(st.C**2) + np.sum(st.ang**2) + np.sum(st.X**2)))
+            self.last_step = (dc, dq_cam, dp)
             if np.isfinite(new_cost) and rho > 1e-3:
                 st = new
+                self.recent.append((st.C, st.ang, st.cal))
                 old_cost = lin.cost
                 lin = _linearize(st, self.s, self.d, o, self.calib)
                 self.history.append((time.perf_counter() - t_run, lin.cost))
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
+                rejected = 0
                 small_cost = abs(old_cost - lin.cost) <= o.function_tolerance * max(
                     old_cost, 1e-300
                 )
@@ -863,12 +1048,45 @@ class _Solver:
                 if small_cost or small_step or grad <= o.gradient_tolerance:
                     converged = True
                     break
+                decreases.append((old_cost - lin.cost) / max(old_cost, 1e-300))
+                if self.pause_at_plateau and decreases[-1] < 1e-2:
+                    self.paused = True  # for the caller's hold rule, then run again
+                    break
+                if o.early_stop and len(decreases) >= CRAWL_MIN_ITERATIONS:
+                    rate = (decreases[-1] / max(decreases[-5], 1e-300)) ** 0.25
+                    if rate > 0.5 and decreases[-1] < CRAWL_PLATEAU:
+                        need = (
+                            np.inf
+                            if rate >= 1.0
+                            else np.log(o.function_tolerance / decreases[-1]) / np.log(rate)
+                        )
+                        if need > 2 * (o.max_iterations - it):
+                            self.failure = (
+                                f"crawling: after {it} iterations the cost decrease per step "
+                                f"shrinks only by a factor {rate:.2f} (relative decrease "
+                                f"{decreases[-1]:.1e}); about {need:.0f} more iterations would "
+                                f"be needed, {o.max_iterations - it} are left"
+                            )
+                            break
             else:
+                if rejected == 0:
+                    pred_first = pred / max(lin.cost, 1e-300)
+                rejected += 1
                 lam *= nu
                 nu *= 2.0
                 if step <= o.parameter_tolerance * (size + o.parameter_tolerance) or lam > 1e16:
                     converged = True  # no better point within rounding
                     break
+                if o.early_stop and rejected >= DIVERGE_REJECTIONS and pred_first > 1e-8:
+                    self.failure = (
+                        f"diverging: {rejected} trial steps in a row increased the cost "
+                        f"{'(or put points behind an image) ' if not np.isfinite(new_cost) else ''}"
+                        f"although the linearised model predicted a decrease of "
+                        f"{100 * pred_first:.2g} % of it; the damping grew to {lam:.1e}"
+                    )
+                    break
+        if not converged and self.failure is None and not self.paused:
+            self.failure = f"no convergence in {o.max_iterations} iterations"
         return st, lin, it, converged
 
 
@@ -953,6 +1171,14 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
                 f"{', '.join(_GROUP_COLUMNS)})"
             )
         cal_mask[:, list(_GROUP_COLUMNS[group])] = True
+    cal_prior = np.array(problem.calibration_prior)
+    cal_prior_sig = np.array(problem.calibration_prior_sigma)
+    given_held = cal_mask & (cal_prior_sig == 0)  # held at the prior by the caller
+    cal_mask &= ~given_held
+    cal0[given_held] = cal_prior[given_held]
+    cal_held = np.zeros_like(cal_mask)  # held by the rule (docstring)
+    held_notes: list[CalibrationCorrelation] = []
+    cal_initial = cal0.copy()
     obs_cam = problem.image_camera[problem.obs_image]
     radius = np.hypot(*(problem.obs_mm - problem.principal_point_mm[obs_cam]).T)
     r0_cam = np.maximum(
@@ -964,6 +1190,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     converged = False
     datum = "control"
     rounds = 0
+    prechecked = False
     while True:
         used = np.flatnonzero(used_mask)
         _check_geometry(problem, used)
@@ -985,6 +1212,12 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             imu_idx=problem.imu_image,
             imu_ang=problem.imu_angles,
             imu_sig=problem.imu_sigma_rad,
+            cal_prior=cal_prior,
+            cal_w=np.where(
+                cal_mask & np.isfinite(cal_prior_sig) & (cal_prior_sig > 0),
+                1.0 / np.where(cal_prior_sig > 0, cal_prior_sig, 1.0),
+                0.0,
+            ),
         )
         has_datum = bool(ctrl_idx.size or d.gnss_idx.size)
         if has_datum:
@@ -1017,15 +1250,48 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             continue
         solver = _Solver(s, d, o, fixed_arr, datum == "inner constraints", k, cal_mask)
         t0 = time.perf_counter()
+        solver.pause_at_plateau = solver.calib and o.hold_undetermined and not prechecked
         st, lin, its, converged = solver.run(st)
         timings["iterations"] = timings.get("iterations", 0.0) + time.perf_counter() - t0
         total_iterations += its
+        if solver.paused:
+            # The hold rule once on the way, when the cost first levels off (the geometry is
+            # then that of the solution; at a start from zero distortion the block is domed
+            # and f looks determined), so that the iterations do not creep along f / Z0.
+            prechecked = True
+            t0 = time.perf_counter()
+            try:
+                Q0: FloatArray | None = _cofactor(st, lin, solver, datum, "on the way")[0]
+            except DegenerateConfiguration:
+                Q0 = None
+            timings["calibration check"] = time.perf_counter() - t0
+            if Q0 is not None:
+                cs0 = _calibration_stats(Q0, 1.0, k, d.cam, cal_mask, problem, _cal_scale(st, d))
+                newly, notes = _undetermined(problem, cs0, cal_mask, cal_prior_sig, o)
+                if newly.any():
+                    cal_mask &= ~newly
+                    cal_held |= newly
+                    st.cal[newly] = cal_prior[newly]
+                    held_notes.extend(notes)
+                    warnings.extend(_held_messages(problem, notes, cal_prior, cs0))
+                    continue
+            solver.pause_at_plateau = False
+            t0 = time.perf_counter()
+            st, lin, its, converged = solver.run(st)
+            timings["iterations"] += time.perf_counter() - t0
+            total_iterations += its
         if not converged:
-            raise NoConvergence(
-                f"bundle adjustment: no convergence in {o.max_iterations} iterations "
-                f"(cost {lin.cost:.6g})"
-            )
+            raise _no_convergence(problem, solver, st, lin, its)
         stats = _statistics(problem, st, s, d, lin, solver, o, datum, fixed_arr.size, timings)
+        if solver.calib and o.hold_undetermined and stats.cal is not None:
+            newly, notes = _undetermined(problem, stats.cal, cal_mask, cal_prior_sig, o)
+            if newly.any():
+                cal_mask &= ~newly
+                cal_held |= newly
+                st.cal[newly] = cal_prior[newly]
+                held_notes.extend(notes)
+                warnings.extend(_held_messages(problem, notes, cal_prior, stats.cal))
+                continue  # adjust again with the held parameters fixed
         rounds += 1
         if not o.blunder_detection or len(rejections) >= o.max_rejections:
             break
@@ -1116,6 +1382,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     timings["total"] = time.perf_counter() - t_start
     cov_e = stats.cov_e
     cov_p = stats.cov_p
+    has_cal = solver.calib or bool(cal_held.any())
     return BundleResult(
         position=readonly(st.C),
         angles=readonly(st.ang),
@@ -1143,11 +1410,21 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         timings=timings,
         warnings=tuple(warnings),
         cost_history=tuple(solver.history),
-        calibration=readonly(st.cal) if solver.calib else None,
+        calibration=readonly(st.cal) if has_cal else None,
         covariance_calibration=(
-            None if stats.cov_q is None or not solver.calib else readonly(stats.cov_q)
+            None
+            if not has_cal
+            else readonly(stats.cov_q if stats.cov_q is not None else np.zeros((n_cam, 8, 8)))
         ),
-        calibration_radius_mm=readonly(r0_cam) if solver.calib else None,
+        calibration_radius_mm=readonly(r0_cam) if has_cal else None,
+        **_calibration_fields(
+            has_cal,
+            stats,
+            cal_initial,
+            cal_mask,
+            cal_held,
+            held_notes,
+        ),
     )
 
 
@@ -1167,6 +1444,7 @@ class _Stats:
     cov_p: FloatArray | None = None
     qcc: FloatArray | None = None
     cov_q: FloatArray | None = None
+    cal: _CalStats | None = None
 
 
 def _reduced_index(k: int, cam: IntArray, calib: bool) -> NDArray[np.int64]:
@@ -1240,6 +1518,41 @@ def _check_point_covariance(
     return out
 
 
+def _cofactor(
+    st: _State, lin: _Linear, solver: _Solver, datum: str, where: str = "at the solution"
+) -> tuple[FloatArray, FloatArray]:
+    """The dense cofactor matrix ``Q`` of the (bordered) reduced system and ``V^-1``."""
+    s, k, calib = solver.s, solver.k, solver.calib
+    Vinv, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
+    N = scipy.sparse.csc_matrix((data, s.csc_indices, s.csc_indptr), shape=(6 * k, 6 * k))
+    M = N.toarray()
+    nq = 8 * solver.n_cam if calib else 0
+    if calib:
+        M = np.block([[M, Seq], [Seq.T, Sqq]])
+    G = H = None
+    if datum == "inner constraints":
+        G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in _nullspace(st))
+        M += G @ G.T
+    # The inverse from the Cholesky factor in place (LAPACK dpotrf + dpotri: n^3 flops, a
+    # third of solving for the identity).
+    L, info = scipy.linalg.lapack.dpotrf(M, lower=True, overwrite_a=True, clean=False)
+    if info == 0:
+        Q, info = scipy.linalg.lapack.dpotri(L, lower=True, overwrite_c=True)
+    if info != 0:
+        raise DegenerateConfiguration(f"reduced camera system is singular {where}")
+    Q = np.tril(Q) + np.tril(Q, -1).T
+    if G is not None and H is not None:
+        # Covariance under the inner constraints G'dx = 0 (Koch, "Parameter estimation and
+        # hypothesis testing in linear models", sec. 3.4): (N + GG')^-1 - H (H'GG'H)^-1 H'.
+        HG = H.T @ G
+        Q -= H @ np.linalg.solve(HG @ HG.T, H.T)
+    held = np.concatenate([solver.fixed_mask, ~solver.cal_mask.reshape(-1)[:nq]])
+    Q[held, :] = 0.0
+    Q[:, held] = 0.0
+    Q = np.ascontiguousarray(Q)
+    return Q, Vinv
+
+
 def _statistics(
     problem: BundleProblem,
     st: _State,
@@ -1259,6 +1572,7 @@ def _statistics(
     m_used = len(s.order)
     n_ctrl_eq = int(np.isfinite(d.ctrl_sig).sum())
     n_eq = 2 * m_used + n_ctrl_eq + 3 * len(d.gnss_idx) + 3 * len(d.imu_idx)
+    n_eq += int(np.count_nonzero(d.cal_w))  # calibration priors of estimated parameters
     active_points = np.zeros(n, dtype=bool)
     active_points[s.op] = True
     n_cal = int(solver.cal_mask.sum())
@@ -1273,6 +1587,7 @@ def _statistics(
     vpv = float(np.sum(lin.wt[:, None] * lres**2))
     lc, lg, la = _prior_terms(st, d)
     vpv += float(np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
+    vpv += float(np.sum(_calib_prior(st, d) ** 2))
     sigma0 = float(np.sqrt(vpv / redundancy))
     v_mm = lres * d.sig
     out = _Stats(
@@ -1287,36 +1602,10 @@ def _statistics(
         w_ctrl=np.zeros((len(d.ctrl_idx), 3)),
         v_ctrl=np.where(np.isfinite(d.ctrl_sig), st.X[d.ctrl_idx] - d.ctrl_xyz, 0.0),
     )
-    need_q = o.compute_covariance or o.blunder_detection
+    need_q = o.compute_covariance or o.blunder_detection or calib
     if not need_q:
         return out
-    Vinv, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
-    N = scipy.sparse.csc_matrix((data, s.csc_indices, s.csc_indptr), shape=(6 * k, 6 * k))
-    M = N.toarray()
-    nq = 8 * solver.n_cam if calib else 0
-    if calib:
-        M = np.block([[M, Seq], [Seq.T, Sqq]])
-    G = H = None
-    if datum == "inner constraints":
-        G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in _nullspace(st))
-        M += G @ G.T
-    # The inverse from the Cholesky factor in place (LAPACK dpotrf + dpotri: n^3 flops, a
-    # third of solving for the identity).
-    L, info = scipy.linalg.lapack.dpotrf(M, lower=True, overwrite_a=True, clean=False)
-    if info == 0:
-        Q, info = scipy.linalg.lapack.dpotri(L, lower=True, overwrite_c=True)
-    if info != 0:
-        raise DegenerateConfiguration("reduced camera system is singular at the solution")
-    Q = np.tril(Q) + np.tril(Q, -1).T
-    if G is not None and H is not None:
-        # Covariance under the inner constraints G'dx = 0 (Koch, "Parameter estimation and
-        # hypothesis testing in linear models", sec. 3.4): (N + GG')^-1 - H (H'GG'H)^-1 H'.
-        HG = H.T @ G
-        Q -= H @ np.linalg.solve(HG @ HG.T, H.T)
-    held = np.concatenate([solver.fixed_mask, ~solver.cal_mask.reshape(-1)[:nq]])
-    Q[held, :] = 0.0
-    Q[:, held] = 0.0
-    Q = np.ascontiguousarray(Q)
+    Q, Vinv = _cofactor(st, lin, solver, datum)
     ridx = _reduced_index(k, d.cam, calib)
     Wr = np.ascontiguousarray(np.concatenate([lin.W, lin.Wq], axis=1)) if calib else lin.W
     Qpp = _kernels.point_covariances(Wr, Vinv, Q, s.ptr, s.oi, ridx)
@@ -1327,9 +1616,12 @@ def _statistics(
         cov_p[active_points] = sigma0**2 * Qpp[active_points]
         out.cov_p = cov_p
         out.qcc = Q
-        if calib:
-            ci = 6 * k + 8 * np.arange(solver.n_cam)[:, None] + np.arange(8)[None, :]
-            out.cov_q = sigma0**2 * Q[ci[:, :, None], ci[:, None, :]]
+    if calib:
+        ci = 6 * k + 8 * np.arange(solver.n_cam)[:, None] + np.arange(8)[None, :]
+        out.cov_q = sigma0**2 * Q[ci[:, :, None], ci[:, None, :]]
+        out.cal = _calibration_stats(
+            Q, sigma0, k, d.cam, solver.cal_mask, problem, _cal_scale(st, d)
+        )
     timings["covariance"] = timings.get("covariance", 0.0) + time.perf_counter() - t0
     if o.blunder_detection:
         t1 = time.perf_counter()
@@ -1417,3 +1709,390 @@ def _snoop(
             )
         )
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Self-calibration: correlations, held parameters, result fields.
+
+
+@dataclass
+class _CalStats:
+    sd_cofactor: FloatArray  # (c, 8) sqrt(Q_pp), before the sigma0 scaling
+    sd: FloatArray  # (c, 8) sigma0 sqrt(Q_pp)
+    corr: FloatArray  # (c, 8, 8)
+    common: FloatArray  # (c, 8) largest |correlation| with a common exterior element
+    common_element: IntArray  # (c, 8) that element
+    correlations: list[CalibrationCorrelation]
+    condition: FloatArray  # (c,)
+    sd_relative: FloatArray  # (c, 8) sd_cofactor / (f for f, x0, y0; r0 for K, P)
+
+
+def _calibration_stats(
+    Q: FloatArray,
+    sigma0: float,
+    k: int,
+    cam: IntArray,
+    mask: NDArray[np.bool_],
+    problem: BundleProblem,
+    scale: FloatArray,
+) -> _CalStats:
+    """Standard deviations, correlations and the correlations with the exterior orientation
+    of the calibration parameters, from the cofactor matrix ``Q`` of the bordered reduced
+    system (exterior orientation ``0 .. 6k``, then 8 per camera).
+
+    The common part of element ``e`` over the camera's images ``I`` is their mean
+    ``h_e = sum_(i in I) e_i / |I|``, so ``cov(q, h_e) = mean_i Q_(q, e_i)`` and
+    ``var(h_e) = mean_(i, i') Q_(e_i, e_i')`` (propagation of variances).
+    """
+    c = mask.shape[0]
+    sd_cof = np.zeros((c, 8))
+    corr = np.zeros((c, 8, 8))
+    common = np.zeros((c, 8))
+    common_el = np.zeros((c, 8), dtype=np.int64)
+    cond = np.ones(c)
+    found: list[CalibrationCorrelation] = []
+    q_eo = np.diagonal(Q)[: 6 * k].reshape(k, 6)
+    for ci in range(c):
+        q = 6 * k + 8 * ci + np.arange(8)
+        Qc = Q[np.ix_(q, q)]
+        sd = np.sqrt(np.clip(np.diag(Qc), 0.0, None))
+        est = mask[ci] & (sd > 0)
+        sd_cof[ci] = np.where(est, sd, 0.0)
+        D = np.where(est, sd, 1.0)
+        corr[ci] = np.where(est[:, None] & est[None, :], Qc / np.outer(D, D), 0.0)
+        if est.sum() > 1:
+            ev = np.linalg.eigvalsh(corr[ci][np.ix_(est, est)])
+            cond[ci] = float(ev[-1] / max(ev[0], 1e-300))
+        imgs = np.flatnonzero(cam == ci)
+        if not imgs.size or not est.any():
+            continue
+        eo = 6 * imgs[:, None] + np.arange(6)[None, :]  # (t, 6)
+        Qqe = Q[np.ix_(q, eo.ravel())].reshape(8, imgs.size, 6)
+        sd_e = np.sqrt(np.clip(q_eo[imgs], 0.0, None))  # (t, 6)
+        den = D[:, None, None] * sd_e[None]
+        single = np.divide(Qqe, den, out=np.zeros_like(Qqe), where=den > 0)
+        var_m = np.array([Q[np.ix_(eo[:, e], eo[:, e])].mean() for e in range(6)])
+        sd_m = np.sqrt(np.clip(var_m, 0.0, None))
+        den_m = D[:, None] * sd_m[None, :]
+        cm = np.divide(Qqe.mean(axis=1), den_m, out=np.zeros((8, 6)), where=den_m > 1e-300)
+        cm = np.clip(cm, -1.0, 1.0)
+        cname = problem.camera_names[ci]
+        for p in np.flatnonzero(est):
+            e = int(np.argmax(np.abs(cm[p])))
+            common[ci, p] = abs(cm[p, e])
+            common_el[ci, p] = e
+            found.append(
+                CalibrationCorrelation(
+                    camera=cname,
+                    parameter=CALIBRATION_PARAMETERS[p],
+                    element=EXTERIOR_ELEMENTS[e],
+                    image=None,
+                    images=int(imgs.size),
+                    correlation=float(cm[p, e]),
+                )
+            )
+            t, e2 = np.unravel_index(int(np.argmax(np.abs(single[p]))), single[p].shape)
+            found.append(
+                CalibrationCorrelation(
+                    camera=cname,
+                    parameter=CALIBRATION_PARAMETERS[p],
+                    element=EXTERIOR_ELEMENTS[int(e2)],
+                    image=problem.image_names[int(imgs[t])],
+                    images=1,
+                    correlation=float(np.clip(single[p, t, e2], -1.0, 1.0)),
+                )
+            )
+    return _CalStats(
+        sd_cofactor=sd_cof,
+        sd=sigma0 * sd_cof,
+        corr=corr,
+        common=common,
+        common_element=common_el,
+        correlations=found,
+        condition=cond,
+        sd_relative=sd_cof / scale,
+    )
+
+
+def _cal_scale(st: _State, d: _Data) -> FloatArray:
+    """(c, 8) scale of each parameter's sigma for the hold rule: f for f, x0, y0 (relative
+    focal length, angle); the normalising radius r0 for K1-K3, P1-P2 (displacement at r0
+    relative to r0)."""
+    c = st.cal.shape[0]
+    r0 = np.ones(c)
+    r0[d.cam] = d.r0
+    f = np.abs(st.cal[:, 0])
+    return np.column_stack([f, f, f, r0, r0, r0, r0, r0])
+
+
+def _undetermined(
+    problem: BundleProblem,
+    cs: _CalStats,
+    mask: NDArray[np.bool_],
+    prior_sigma: FloatArray,
+    o: AdjustmentOptions,
+) -> tuple[NDArray[np.bool_], list[CalibrationCorrelation]]:
+    """The estimated calibration parameters that the block does not determine (the rule of
+    :func:`adjust`), and for each the correlation that held it (``correlation`` NaN when held
+    for the information rule: then ``element`` is ``"prior"`` and ``images`` 0)."""
+    finite = np.isfinite(prior_sigma) & (prior_sigma > 0)
+    ratio = np.where(finite, cs.sd_cofactor / np.where(finite, prior_sigma, 1.0), 0.0)
+    by_corr = mask & (cs.common > o.hold_correlation) & (cs.sd_relative > o.hold_sigma_fraction)
+    by_info = mask & finite & (ratio > o.hold_information) & ~by_corr
+    notes: list[CalibrationCorrelation] = []
+    for ci, p in zip(*np.nonzero(by_corr | by_info), strict=True):
+        imgs = int(np.sum(problem.image_camera == ci))
+        if by_corr[ci, p]:
+            e = int(cs.common_element[ci, p])
+            r = next(
+                x.correlation
+                for x in cs.correlations
+                if x.camera == problem.camera_names[ci]
+                and x.parameter == CALIBRATION_PARAMETERS[p]
+                and x.image is None
+            )
+            notes.append(
+                CalibrationCorrelation(
+                    camera=problem.camera_names[ci],
+                    parameter=CALIBRATION_PARAMETERS[p],
+                    element=EXTERIOR_ELEMENTS[e],
+                    image=None,
+                    images=imgs,
+                    correlation=r,
+                )
+            )
+        else:
+            notes.append(
+                CalibrationCorrelation(
+                    camera=problem.camera_names[ci],
+                    parameter=CALIBRATION_PARAMETERS[p],
+                    element="prior",
+                    image=None,
+                    images=0,
+                    correlation=float(ratio[ci, p]),
+                )
+            )
+    return by_corr | by_info, notes
+
+
+def _held_messages(
+    problem: BundleProblem,
+    notes: list[CalibrationCorrelation],
+    prior: FloatArray,
+    cs: _CalStats,
+) -> list[str]:
+    out = []
+    for x in notes:
+        ci = problem.camera_names.index(x.camera)
+        p = CALIBRATION_PARAMETERS.index(x.parameter)
+        val = f"{prior[ci, p]:.6g} {CALIBRATION_UNITS[p]}"
+        if x.element == "prior":
+            why = (
+                f"its a-posteriori sigma is {x.correlation:.2f} of its prior sigma: the block "
+                "adds little to the prior"
+            )
+        else:
+            trap = {
+                "Z0": " (the focal length / flying height trap)",
+                "omega": " (the principal point / attitude trap)",
+                "phi": " (the principal point / attitude trap)",
+            }.get(x.element, "")
+            why = (
+                f"correlation {x.correlation:+.3f} with the mean {x.element} of its "
+                f"{x.images} images{trap}"
+            )
+        out.append(
+            f"camera '{x.camera}': self-calibration parameter {x.parameter} is not determined "
+            f"by the block and was held at its prior {val}: {why}"
+        )
+    return out
+
+
+class _CalibrationFields(TypedDict, total=False):
+    calibration_initial: FloatArray
+    calibration_sigma: FloatArray
+    calibration_correlation: FloatArray
+    calibration_estimated: NDArray[np.bool_]
+    calibration_held: NDArray[np.bool_]
+    calibration_exterior_correlations: tuple[CalibrationCorrelation, ...]
+    calibration_condition: FloatArray
+
+
+def _calibration_fields(
+    calib: bool,
+    stats: _Stats,
+    initial: FloatArray,
+    mask: NDArray[np.bool_],
+    held: NDArray[np.bool_],
+    held_notes: list[CalibrationCorrelation],
+) -> _CalibrationFields:
+    if not calib:
+        return {}
+    cs = stats.cal
+    c = mask.shape[0]
+    return {
+        "calibration_initial": readonly(initial),
+        "calibration_sigma": readonly(cs.sd if cs is not None else np.zeros((c, 8))),
+        "calibration_correlation": readonly(cs.corr if cs is not None else np.zeros((c, 8, 8))),
+        "calibration_estimated": mask.copy(),
+        "calibration_held": held.copy(),
+        "calibration_exterior_correlations": tuple(
+            (cs.correlations if cs is not None else []) + held_notes
+        ),
+        "calibration_condition": readonly(cs.condition if cs is not None else np.ones(c)),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Non-convergence: which parameters or images are to blame.
+
+
+def _parameter_names(problem: BundleProblem) -> list[str]:
+    names = [
+        f"image '{problem.image_names[i]}' {EXTERIOR_ELEMENTS[e]}"
+        for i in range(problem.n_images)
+        for e in range(6)
+    ]
+    names += [
+        f"camera '{problem.camera_names[c]}' {CALIBRATION_PARAMETERS[p]}"
+        for c in range(problem.n_cameras)
+        for p in range(8)
+    ]
+    return names
+
+
+def _describe_direction(v: FloatArray, problem: BundleProblem, names: list[str]) -> str:
+    """The parameters carrying most of ``v`` (share of ``v^2``): exterior elements summed
+    over images (one image named when it holds most of its element's share) from 5 %,
+    calibration parameters from 1 % (one of them against the elements of many images)."""
+    k = problem.n_images
+    e2 = v**2 / max(float(np.sum(v**2)), 1e-300)
+    parts: list[tuple[float, str]] = []
+    eo = e2[: 6 * k].reshape(k, 6)
+    for e in range(6):
+        tot = float(eo[:, e].sum())
+        if tot < 0.05:
+            continue
+        i = int(np.argmax(eo[:, e]))
+        if eo[i, e] > 0.5 * tot:
+            parts.append((tot, f"image '{problem.image_names[i]}' {EXTERIOR_ELEMENTS[e]}"))
+        else:
+            cnt = int(np.sum(np.cumsum(np.sort(eo[:, e])[::-1]) < 0.9 * tot)) + 1
+            parts.append((tot, f"{EXTERIOR_ELEMENTS[e]} of {cnt} images"))
+    for j in np.flatnonzero(e2[6 * k :] >= 0.01):
+        parts.append((float(e2[6 * k + j]), names[6 * k + j]))
+    parts.sort(key=lambda x: -x[0])
+    return ", ".join(f"{name} {100 * w:.2g} %" for w, name in parts[:5])
+
+
+def _no_convergence(
+    problem: BundleProblem, solver: _Solver, st: _State, lin: _Linear, its: int
+) -> BundleNoConvergence:
+    """The error of a failed run with its :class:`ConvergenceDiagnosis`.
+
+    Updates are normalised by the square root of the undamped normal matrix diagonal (the
+    reduced camera system's for the exterior orientation, the bordering block's for the
+    calibration, the point blocks' for points). The weakest directions are the eigenvectors
+    of the two smallest eigenvalues of the Jacobi-scaled bordered reduced system
+    ``D^-1/2 M D^-1/2`` (its condition number: largest over smallest eigenvalue), with the
+    inner constraints added for a free network; computed densely up to 3000 unknowns.
+    """
+    k, c = problem.n_images, problem.n_cameras
+    names = _parameter_names(problem)
+    _, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
+    diag = np.concatenate(
+        [data[solver.s.csc_diag], np.diag(Sqq) if solver.calib else np.ones(8 * c)]
+    )
+    mask = np.concatenate([~solver.fixed_mask, solver.cal_mask.reshape(-1)])
+
+    def top(x: FloatArray, how_many: int) -> tuple[ParameterUpdate, ...]:
+        """The largest normalised entries: ``how_many`` exterior orientation elements, then
+        the three largest calibration parameters (always named: they are the usual
+        suspects)."""
+        z = np.abs(x) * np.sqrt(np.clip(diag, 0.0, None)) * mask
+        z_eo = z.copy()
+        z_eo[6 * k :] = 0.0
+        z_q = z.copy()
+        z_q[: 6 * k] = 0.0
+        units = list(_EO_UNITS) * k + list(CALIBRATION_UNITS) * c
+        return tuple(
+            ParameterUpdate(
+                parameter=names[a], update=float(x[a]), unit=units[a], normalized=float(z[a])
+            )
+            for a in list(np.argsort(-z_eo)[:how_many]) + list(np.argsort(-z_q)[:3])
+            if z[a] > 0
+        )
+
+    updates: tuple[ParameterUpdate, ...] = ()
+    if solver.last_step is not None:
+        dc, dq, dp = solver.last_step
+        updates = top(np.concatenate([dc.reshape(-1), dq.reshape(-1)]), 5)
+        vd = np.sqrt(np.clip(np.diagonal(lin.V, axis1=1, axis2=2), 0.0, None))
+        zp = np.linalg.norm(dp * vd, axis=1)
+        j = int(np.argmax(zp)) if zp.size else -1
+        if j >= 0 and zp[j] > 0:
+            updates += (
+                ParameterUpdate(
+                    parameter=f"point '{problem.point_names[j]}'",
+                    update=float(np.linalg.norm(dp[j])),
+                    unit="m",
+                    normalized=float(zp[j]),
+                ),
+            )
+    C0, ang0, cal0 = solver.recent[0]
+    change = np.concatenate(
+        [
+            np.column_stack([st.C - C0, _wrap(st.ang - ang0)]).reshape(-1),
+            (st.cal - cal0).reshape(-1),
+        ]
+    )
+    changes = top(change, 3)
+    condition: float | None = None
+    weakest: list[str] = []
+    n_eo = 6 * k
+    if n_eo + 8 * c <= 3000:
+        M = scipy.sparse.csc_matrix(
+            (data, solver.s.csc_indices, solver.s.csc_indptr), shape=(n_eo, n_eo)
+        ).toarray()
+        if solver.inner:
+            G = _nullspace(st)[0]
+            M += G @ G.T
+        full = np.eye(n_eo + 8 * c)
+        full[:n_eo, :n_eo] = M
+        if solver.calib:
+            full[:n_eo, n_eo:] = Seq
+            full[n_eo:, :n_eo] = Seq.T
+            full[n_eo:, n_eo:] = Sqq
+        dd = np.sqrt(np.clip(np.diag(full), 1e-300, None))
+        w, vecs = np.linalg.eigh(full / np.outer(dd, dd))
+        condition = float(w[-1] / max(w[0], 1e-300 * w[-1]))
+        for a in range(min(2, len(w))):
+            weakest.append(
+                f"eigenvalue {w[a]:.2e}: " + _describe_direction(vecs[:, a], problem, names)
+            )
+    reason = solver.failure or "no convergence"
+    diagnosis = ConvergenceDiagnosis(
+        reason=reason,
+        iterations=its,
+        cost=float(lin.cost),
+        largest_updates=updates,
+        largest_changes=changes,
+        condition=condition,
+        weakest_directions=tuple(weakest),
+    )
+
+    def fmt(u: ParameterUpdate) -> str:
+        return f"{u.parameter} {u.update:+.3g} {u.unit} ({u.normalized:.3g} sigma)"
+
+    msg = f"bundle adjustment: no convergence: {reason} (cost {lin.cost:.6g})"
+    if updates:
+        msg += "; largest updates of the last step: " + ", ".join(fmt(u) for u in updates)
+    if changes:
+        msg += f"; largest changes over the last {len(solver.recent) - 1} steps: " + ", ".join(
+            fmt(u) for u in changes
+        )
+    if condition is not None:
+        msg += f"; reduced system condition {condition:.2e}, weakest directions: " + "; ".join(
+            weakest
+        )
+    return BundleNoConvergence(msg, diagnosis)

@@ -1,0 +1,297 @@
+"""Self-calibration with weighted priors, held parameters, correlations and the diagnosis of
+a failed adjustment, on seeded synthetic blocks with known truth (service.photogrammetry.
+simulate) and a finite-difference reference written here from the model's docstring."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from service.photogrammetry.bundle.problem import BundleProblem, problem_from_arrays
+from service.photogrammetry.bundle.solver import (
+    AdjustmentOptions,
+    BundleNoConvergence,
+    adjust,
+)
+from service.photogrammetry.collinearity import project
+from service.photogrammetry.errors import NoConvergence, NonFiniteInput, ShapeMismatch
+from service.photogrammetry.rotation import rotation_matrix
+from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+
+ALL = ("focal", "principal_point", "radial", "decentring")
+PIXEL = 0.006  # mm: 4000 x 3000 px on 24 x 18 mm, a 12 MP frame
+CORNER = 15.0  # mm, the half diagonal
+
+
+def _consumer_block(seed: int, *, relief: float = 5.0) -> tuple[SyntheticBlock, float]:
+    """A 3 x 8 block of a 12 MP, 30 mm consumer camera at 300 m over flat ground, 10 control
+    points, 0.25 px noise, start points intersected; the image coordinates carry a barrel
+    distortion of 60 px at the frame corner (k1 = -0.36 mm / 15^3 mm^3)."""
+    b = simulate_block(
+        rng_seed=seed,
+        strips=3,
+        images_per_strip=8,
+        focal_mm=30.0,
+        format_mm=(18.0, 24.0),
+        pixel_mm=PIXEL,
+        flying_height_m=300.0,
+        terrain_relief_m=relief,
+        tilt_sigma_deg=1.0,
+        image_sigma_mm=0.0015,
+        control=10,
+        tie_points_per_image=200,
+        initial_points="intersect",
+        initial_position_sigma_m=5.0,
+        initial_angle_sigma_deg=2.0,
+    )
+    k1 = -60 * PIXEL / CORNER**3
+    return b, k1
+
+
+def _distorted(b: SyntheticBlock, k1: float, **changes: object) -> BundleProblem:
+    p = b.problem
+    u = np.asarray(p.obs_mm)
+    fields = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+    fields.update(obs_mm=u * (1 + k1 * (u**2).sum(axis=1))[:, None], **changes)
+    fields.pop("calibration_prior")
+    return problem_from_arrays(**fields)
+
+
+def _radial_px(cal: np.ndarray, r0: float, r: np.ndarray) -> np.ndarray:
+    rho = r / r0
+    return r * (cal[3] * rho**2 + cal[4] * rho**4 + cal[5] * rho**6) / PIXEL
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_strong_distortion_from_zero_with_priors_converges(seed: int) -> None:
+    """60 px of barrel distortion at the corner, the start without distortion, f 1 % off and
+    the principal point 70 um off; priors: f 3 % (0.9 mm), principal point 0.3 mm,
+    distortion free. The flat block cannot determine f (its correlation with the mean flying
+    height is 0.9999): it is held at its prior and named; the adjustment then converges in
+    at most 25 iterations (19 and 20 here; 31-62 with f left free, whose crawl along the
+    flying height ends 0.4-1.2 % off the truth), the radial distortion within 0.25 px of the
+    truth up to 0.85 of the largest measured radius, the principal point within 3 sigma."""
+    b, k1 = _consumer_block(seed)
+    p = _distorted(
+        b,
+        k1,
+        focal_mm=[30.0],
+        principal_point_mm=[[0.05, -0.05]],
+        calibration_prior_sigma=[[0.9, 0.3, 0.3, np.inf, np.inf, np.inf, np.inf, np.inf]],
+    )
+    p = dataclasses.replace(p, focal_mm=np.array([30.3]))  # start 1 % off, prior at 30.0
+    t0 = time.perf_counter()
+    r = adjust(p, AdjustmentOptions(blunder_detection=False, self_calibration=ALL))
+    elapsed = time.perf_counter() - t0
+    assert r.converged
+    assert r.iterations <= 25, r.iterations
+    assert 0.9 < r.sigma0 < 1.1
+    assert r.calibration is not None
+    assert r.calibration_sigma is not None
+    assert r.calibration_held is not None
+    assert r.calibration_estimated is not None
+    assert r.calibration_held[0].tolist() == [True] + [False] * 7
+    assert not r.calibration_estimated[0, 0]
+    assert r.calibration_estimated[0, 1:].all()
+    assert r.calibration[0, 0] == 30.0  # held at its prior
+    assert any("f is not determined" in w and "flying height" in w for w in r.warnings)
+    assert r.calibration_radius_mm is not None
+    r0 = float(r.calibration_radius_mm[0])
+    radii = np.linspace(0.0, 0.85 * r0, 8)
+    err = _radial_px(r.calibration[0], r0, radii) - k1 * radii**3 / PIXEL
+    assert np.abs(err).max() < 0.25, err
+    assert np.all(np.abs(r.calibration[0, 1:3]) < 3 * r.calibration_sigma[0, 1:3])
+    assert r.calibration_sigma[0, 0] == 0.0
+    # The priors on x0, y0 count as observations.
+    plain = adjust(
+        dataclasses.replace(p, calibration_prior_sigma=np.full((1, 8), np.inf)),
+        AdjustmentOptions(blunder_detection=False, self_calibration=ALL, hold_undetermined=False),
+    )
+    assert plain.iterations > r.iterations + 10
+    assert plain.calibration is not None
+    assert abs(plain.calibration[0, 0] / 30.0 - 1) > 0.003  # f drifted with the height
+    print(f"seed {seed}: {r.iterations} its {elapsed:.2f} s, max err {np.abs(err).max():.3f} px")
+
+
+def test_focal_length_is_estimated_where_relief_determines_it() -> None:
+    """The same camera over 140 m of relief at 300 m (and 3 deg tilts): f is determined and
+    estimated (not held) within 3 sigma of the truth."""
+    b, k1 = _consumer_block(3, relief=140.0)
+    p = _distorted(b, k1, calibration_prior_sigma=[[0.9, 0.3, 0.3] + [np.inf] * 5])
+    r = adjust(p, AdjustmentOptions(blunder_detection=False, self_calibration=ALL))
+    assert r.calibration_held is not None
+    assert not r.calibration_held.any(), r.warnings
+    assert r.calibration is not None
+    assert r.calibration_sigma is not None
+    assert abs(r.calibration[0, 0] - 30.0) < 3 * r.calibration_sigma[0, 0]
+
+
+def test_user_held_parameters_and_prior_validation() -> None:
+    b = simulate_block(rng_seed=4, strips=1, images_per_strip=3, control=6)
+    p = b.problem
+    sig = np.full((1, 8), np.inf)
+    sig[0, 0] = 0.0  # f held
+    q = dataclasses.replace(p, calibration_prior_sigma=sig)
+    r = adjust(q, AdjustmentOptions(blunder_detection=False, self_calibration=("focal", "radial")))
+    assert r.calibration_estimated is not None
+    assert (
+        r.calibration_estimated[0].tolist() == [False, False, False, True, True, True] + [False] * 2
+    )
+    assert r.calibration is not None
+    assert r.calibration[0, 0] == p.focal_mm[0]
+    fields = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+    with pytest.raises(ShapeMismatch, match="calibration_prior_sigma: must be >= 0"):
+        problem_from_arrays(**{**fields, "calibration_prior_sigma": -sig})
+    with pytest.raises(ShapeMismatch, match=r"calibration_prior: expected shape \(1, 8\)"):
+        problem_from_arrays(**{**fields, "calibration_prior": np.zeros((2, 3))})
+    bad = np.array(p.calibration_prior)
+    bad[0, 4] = np.nan
+    with pytest.raises(NonFiniteInput, match="calibration_prior: not finite at camera '#0', K2"):
+        problem_from_arrays(**{**fields, "calibration_prior": bad})
+
+
+def _residual_vector(
+    x: np.ndarray, p: BundleProblem, r0: float, prior_sigma: np.ndarray, est: np.ndarray
+) -> np.ndarray:
+    """Whitened residuals of all observations as a function of all unknowns, from the
+    model of ``_kernels._design``'s docstring (written independently of the solver)."""
+    k, n = p.n_images, p.n_points
+    C = x[: 3 * k].reshape(k, 3)
+    A = x[3 * k : 6 * k].reshape(k, 3)
+    X = x[6 * k : 6 * k + 3 * n].reshape(n, 3)
+    q = np.array(p.calibration_prior[0])
+    q[est] = x[6 * k + 3 * n :]
+    R = rotation_matrix(A[:, 0], A[:, 1], A[:, 2])
+    oi, op = p.obs_image, p.obs_point
+    xb = project(object_xyz=X[op], position=C[oi], rotation=R[oi], focal_mm=q[0], allow_behind=True)
+    u, v = xb[:, 0] / r0, xb[:, 1] / r0
+    p2 = u * u + v * v
+    rad = q[3] * p2 + q[4] * p2**2 + q[5] * p2**3
+    comp = np.column_stack(
+        [
+            q[1] + xb[:, 0] + r0 * (u * rad + q[6] * (p2 + 2 * u * u) + 2 * q[7] * u * v),
+            q[2] + xb[:, 1] + r0 * (v * rad + q[7] * (p2 + 2 * v * v) + 2 * q[6] * u * v),
+        ]
+    )
+    parts = [((p.obs_mm - comp) / p.obs_sigma_mm).ravel()]
+    ctrl = np.isfinite(p.control_sigma_m)
+    parts.append(((p.control_xyz - X) / np.where(ctrl, p.control_sigma_m, 1.0))[ctrl])
+    fin = np.isfinite(prior_sigma[0]) & est
+    parts.append(((p.calibration_prior[0] - q) / np.where(fin, prior_sigma[0], 1.0))[fin])
+    return np.concatenate(parts)
+
+
+def test_calibration_covariance_matches_a_finite_difference_reference() -> None:
+    """The calibration parameters' standard deviations, correlation matrix and correlations
+    with the exterior orientation against ``sigma0^2 (J'J)^-1`` with ``J`` by central
+    differences of the residual vector (the model coded independently above) at the
+    solution: 1e-4 relative on the standard deviations, 1e-3 absolute on correlations."""
+    b = simulate_block(
+        rng_seed=6,
+        strips=1,
+        images_per_strip=4,
+        tie_points_per_image=40,
+        control=6,
+        terrain_relief_m=300.0,
+        tilt_sigma_deg=3.0,
+    )
+    p = b.problem
+    sig = np.array([[0.5, 0.2, 0.2, np.inf, np.inf, np.inf, 0.01, 0.01]])
+    p = dataclasses.replace(p, calibration_prior_sigma=sig)
+    r = adjust(
+        p,
+        AdjustmentOptions(blunder_detection=False, self_calibration=ALL, hold_undetermined=False),
+    )
+    assert r.calibration is not None
+    assert r.calibration_radius_mm is not None
+    assert r.calibration_sigma is not None
+    assert r.calibration_correlation is not None
+    est = np.ones(8, dtype=bool)
+    r0 = float(r.calibration_radius_mm[0])
+    x = np.concatenate(
+        [r.position.ravel(), r.angles.ravel(), r.points.ravel(), r.calibration[0][est]]
+    )
+    # Tie points unobserved (none here) would make J'J singular.
+    J = np.empty((_residual_vector(x, p, r0, sig, est).size, x.size))
+    for a in range(x.size):
+        h = 1e-6 * max(1.0, abs(x[a])) if a < x.size - 8 else 1e-7
+        e = np.zeros_like(x)
+        e[a] = h
+        J[:, a] = -(
+            _residual_vector(x + e, p, r0, sig, est) - _residual_vector(x - e, p, r0, sig, est)
+        ) / (2 * h)
+    Q = np.linalg.inv(J.T @ J)
+    cq = r.sigma0**2 * Q[-8:, -8:]
+    sd = np.sqrt(np.diag(cq))
+    np.testing.assert_allclose(r.calibration_sigma[0], sd, rtol=1e-4)
+    np.testing.assert_allclose(r.calibration_correlation[0], cq / np.outer(sd, sd), atol=1e-3)
+    # Correlation of f with each image's Z0 and with the mean Z0 of the four images.
+    k = p.n_images
+    z0 = 2 + 3 * np.arange(k)
+    f_col = Q.shape[0] - 8
+    single = Q[f_col, z0] / np.sqrt(Q[f_col, f_col] * Q[z0, z0])
+    mean = Q[f_col, z0].mean() / np.sqrt(Q[f_col, f_col] * Q[np.ix_(z0, z0)].mean())
+    got = {
+        (c.element, c.image): c.correlation
+        for c in r.calibration_exterior_correlations
+        if c.parameter == "f"
+    }
+    common = [v for (e, img), v in got.items() if img is None]
+    assert ("Z0", None) in got, got
+    assert got[("Z0", None)] == pytest.approx(mean, abs=1e-3)
+    assert max(abs(v) for v in common) == pytest.approx(abs(mean), abs=1e-3)
+    one = next((e, img, v) for (e, img), v in got.items() if img is not None)
+    if one[0] == "Z0":
+        i = p.image_names.index(one[1])
+        assert one[2] == pytest.approx(single[i], abs=1e-3)
+    assert np.abs(single).max() <= abs(one[2]) + 1e-3
+
+
+def test_divergence_names_the_image_started_upside_down() -> None:
+    """One image of a 2 x 4 film block started with kappa 180 deg off: the adjustment stops
+    (BundleNoConvergence, a NoConvergence) within 20 iterations, and the largest updates of
+    its last step are that image's."""
+    b = simulate_block(rng_seed=1, strips=2, images_per_strip=4)
+    ang = np.array(b.problem.angles)
+    ang[5, 2] += np.pi
+    p = dataclasses.replace(b.problem, angles=ang)
+    t0 = time.perf_counter()
+    with pytest.raises(NoConvergence) as info:
+        adjust(p, AdjustmentOptions(blunder_detection=False))
+    elapsed = time.perf_counter() - t0
+    exc = info.value
+    assert isinstance(exc, BundleNoConvergence)
+    d = exc.diagnosis
+    assert d.iterations <= 20
+    name = p.image_names[5]
+    assert all(f"image '{name}'" in u.parameter for u in d.largest_updates[:3])
+    assert f"image '{name}'" in str(exc)
+    print(f"stopped after {d.iterations} iterations, {elapsed:.2f} s: {d.reason}")
+
+
+def test_crawl_along_an_undetermined_focal_length_is_named() -> None:
+    """The flat block with f free and the hold rule off, 30 iterations allowed: the run stops
+    as crawling well before the limit (iteration 12), names f as the calibration parameter
+    with the largest update, the flying heights (Z0) as the images' largest updates, and the
+    weakest direction of the reduced system is the common Z0 of the images with f."""
+    b, k1 = _consumer_block(1)
+    p = _distorted(b, k1, focal_mm=[30.3])
+    o = AdjustmentOptions(
+        blunder_detection=False, self_calibration=ALL, hold_undetermined=False, max_iterations=30
+    )
+    with pytest.raises(BundleNoConvergence) as info:
+        adjust(p, o)
+    d = info.value.diagnosis
+    assert d.iterations < 25
+    assert "crawling" in d.reason
+    cal = [u.parameter for u in d.largest_updates if u.parameter.startswith("camera")]
+    assert cal[0] == "camera '#0' f", d.largest_updates
+    assert d.largest_updates[0].parameter.endswith(" Z0"), d.largest_updates
+    assert d.condition is not None
+    assert d.condition > 1e6
+    weakest = d.weakest_directions[0]
+    assert "camera '#0' f" in weakest, weakest
+    assert "Z0 of" in weakest, weakest
