@@ -485,6 +485,47 @@ def _calibration_rows(calibration: Any) -> list[list[str]] | None:
     return rows
 
 
+def _calibration_table(table: Any) -> list[dict[str, Any]]:
+    """Per camera: rows (parameter, unit, initial, estimated, sigma, status) and its
+    correlations with the exterior orientation above 0.9 (named)."""
+    out = []
+    for cam in table or []:
+        rows = [
+            [
+                r["parameter"],
+                r["unit"],
+                _fmt(r["initial"], 6),
+                ""
+                if r.get("prior_sigma") is None
+                else f"{_fmt(r['prior'], 6)} ± {_fmt(r['prior_sigma'], 3)}",
+                _fmt(r["estimated"], 6),
+                _fmt(r["sigma"], 3) if r["status"] == "estimated" else "",
+                r["status"],
+            ]
+            for r in cam["parameters"]
+        ]
+        high = [
+            f"{c['parameter']} with "
+            + (
+                f"the mean {c['element']} of {c['images']} images"
+                if c["image"] is None
+                else f"{c['element']} of image {c['image']}"
+            )
+            + f": {c['correlation']:+.3f}"
+            for c in cam.get("exterior_correlations", [])
+            if c["element"] != "prior" and abs(c["correlation"]) > 0.9
+        ]
+        out.append(
+            {
+                "camera": cam["camera"],
+                "rows": rows,
+                "high": high,
+                "radius": _fmt(cam.get("radius_mm"), 4),
+            }
+        )
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Template
 
@@ -636,7 +677,17 @@ millimetres.</figcaption>
 <p>Interior orientation residuals: none.</p>
 {% endif %}
 <h3>Self-calibration</h3>
-{% if calibration_rows %}
+{% for cam in calibration_table %}
+<p>Camera {{ cam.camera }} (normalising radius r0 = {{ cam.radius }} mm)</p>
+<table>
+<tr><th>parameter</th><th>unit</th><th>initial</th><th>prior ± sigma</th><th>estimated</th>
+<th>sigma</th><th>status</th></tr>
+{% for r in cam.rows %}<tr>{% for v in r %}<td class="n">{{ v }}</td>{% endfor %}</tr>
+{% endfor %}</table>
+{% if cam.high %}<p class="warn">High correlations with the exterior orientation:
+{{ cam.high | join("; ") }}</p>{% endif %}
+{% endfor %}
+{% if calibration_table %}{% elif calibration_rows %}
 <table>
 <tr><th>camera</th>{% for c in calibration_columns %}<th>{{ c }} [mm]</th>{% endfor %}</tr>
 {% for r in calibration_rows %}<tr>{% for v in r %}<td class="n">{{ v }}</td>{% endfor %}</tr>
@@ -829,6 +880,7 @@ def render_report_html(
             for name, v in interior.items()
         ],
         calibration_rows=_calibration_rows(report.get("calibration")),
+        calibration_table=_calibration_table(report.get("calibration_table")),
         calibration_columns=_CALIBRATION_COLUMNS,
         multiplicity_rows=[(k, hist[k]) for k in sorted(hist)],
         multiplicity_plot=_multiplicity_plot(hist),

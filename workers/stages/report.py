@@ -122,6 +122,7 @@ def report(ctx: StageContext) -> None:
         },
         "calibration": adj["calibration"],
         "calibration_cameras": adj.get("calibration_cameras"),
+        "calibration_table": adj.get("calibration_table") or [],
         "image_sigma_estimated": adj.get("image_sigma_estimated", False),
         "variance_factors": adj.get("variance_factors"),
         "timings": timings,

@@ -134,9 +134,10 @@ class AdjustmentOptions:
         sigma (cofactor, before the sigma0 scaling) exceeds ``hold_information`` times the
         prior's sigma. The correlation rule applies only to parameters whose relative sigma
         (cofactor sigma over f for f, x0, y0; over r0 for the distortion) exceeds
-        ``hold_sigma_fraction`` (0.5 %: PITFALLS.md's drift of f is 1-2 %; a block with
-        relief determines f to 0.2 % or better while its correlation with the flying height
-        is still 0.999).
+        ``hold_sigma_fraction`` (0.2 %: PITFALLS.md's drift of f is 1-2 %; a flat 2 x 4 film
+        block with 1.5 deg tilts gives 0.27 % at a correlation of 0.99995 with the flying
+        height, and Levenberg-Marquardt creeps along it; 100 m of relief at 1500 m gives
+        0.1 %, 300 m 0.02 %).
     early_stop
         Stop as soon as non-convergence is clear (diverging or crawling, see
         :meth:`_Solver.run`) instead of at ``max_iterations``.
@@ -173,7 +174,7 @@ class AdjustmentOptions:
     hold_undetermined: bool = True
     hold_correlation: float = 0.95
     hold_information: float = 0.9
-    hold_sigma_fraction: float = 0.005
+    hold_sigma_fraction: float = 0.002
     early_stop: bool = True
 
 

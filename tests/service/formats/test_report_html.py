@@ -346,3 +346,49 @@ def test_large_block_and_geographic_crs() -> None:
     assert "EPSG:5773 (EGM96 height)" in html
     assert "14.400000000" in html  # 9 decimals of a degree: 0.1 mm
     assert len(_pngs(html)) == 3
+
+
+def test_calibration_table_with_held_parameter_and_correlations() -> None:
+    s = _sample()
+    row = {"unit": "mm", "initial": 30.4, "prior": 30.0, "prior_sigma": 0.9, "sigma": 0.0}
+    s["report"]["calibration"] = [[30.0, 0.01, 0.0, -0.02, 0.001, 0.0, 0.0, 0.0]]
+    s["report"]["calibration_table"] = [
+        {
+            "camera": "exif <cam>",
+            "radius_mm": 14.4,
+            "parameters": [
+                {**row, "parameter": "f", "estimated": 30.0, "status": "held (not determined)"},
+                {
+                    **row,
+                    "parameter": "K1",
+                    "estimated": -0.0215,
+                    "sigma": 0.0002,
+                    "prior_sigma": None,
+                    "status": "estimated",
+                },
+            ],
+            "exterior_correlations": [
+                {
+                    "parameter": "f",
+                    "element": "Z0",
+                    "image": None,
+                    "images": 24,
+                    "correlation": 0.99998,
+                },
+                {
+                    "parameter": "K1",
+                    "element": "Z0",
+                    "image": "IMG_1",
+                    "images": 1,
+                    "correlation": 0.3,
+                },
+            ],
+        }
+    ]
+    html = render_report_html(**s)
+    text = " ".join(_check_html(html).text)
+    assert "held (not determined)" in text
+    assert "30.000000 ± 0.900" in text
+    assert "f with the mean Z0 of 24 images: +1.000" in text
+    assert "K1 with Z0 of image IMG_1" not in text  # below 0.9
+    assert "exif &lt;cam&gt;" in html
