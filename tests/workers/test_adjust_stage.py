@@ -8,15 +8,26 @@ come out as the true ratio 1/3, and as 1 with the right sigma.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from service.crs import LocalFrame, ProjectCRS
+from service.formats.tables import PointRecord
 from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
-from service.photogrammetry.calibration import CameraCalibration
-from service.photogrammetry.simulate import simulate_block
+from service.photogrammetry.calibration import CameraCalibration, RadialCoefficients
+from service.photogrammetry.distortion import distortion_from_calibration
+from service.photogrammetry.interior import InteriorOrientation
+from service.photogrammetry.rotation import rotation_matrix
+from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from workers.block import BlockInputs
+from workers.options import PipelineOptions
+from workers.pipeline import StageContext
+from workers.stages.adjust import adjust as stage_adjust
 from workers.stages.adjust import calibration_setup, calibration_table, variance_factor
+from workers.store import StageStore
 
 
 @pytest.mark.parametrize("trim", [None, 4.0])
@@ -126,3 +137,171 @@ def test_calibration_table_names_held_parameters() -> None:
     assert any(
         c["parameter"] == "f" and c["element"] == "Z0" for c in table[0]["exterior_correlations"]
     )
+
+
+# -- the stage on hand-made inputs of earlier stages ------------------------------------------
+
+_W, _H, _P = 3000, 4000, 0.006  # px, px, mm: 18 x 24 mm, 12 MP
+
+
+def _stage_inputs(
+    tmp_path: Path, *, refined: bool, approximate: bool
+) -> tuple[StageContext, SyntheticBlock]:
+    """The outputs of the interior, sfm and absolute stages for a synthetic 2 x 6 block of a
+    12 MP, 30 mm camera whose lens has 60 px of barrel distortion at the corner (k1 =
+    -1.07e-4 / mm^2). The camera as given: f 30.5 mm (EXIF), no distortion. With
+    ``refined`` the SfM stage refined it (f 30.1 mm, k1 -0.9e-4: COLMAP's one-parameter
+    model, short of the truth), saved it in ``refined_cameras`` and corrected the tie
+    observations by it; else the tie observations are the distorted ones."""
+    b = simulate_block(
+        rng_seed=8,
+        strips=2,
+        images_per_strip=6,
+        focal_mm=30.0,
+        format_mm=(_W * _P, _H * _P),
+        pixel_mm=_P,
+        flying_height_m=300.0,
+        terrain_relief_m=30.0,
+        tilt_sigma_deg=2.0,
+        image_sigma_mm=0.0015,
+        control=8,
+        tie_points_per_image=150,
+    )
+    p = b.problem
+    k1 = -60 * _P / 15.0**3
+    u = np.asarray(p.obs_mm)
+    dist = u * (1 + k1 * (u**2).sum(axis=1))[:, None]
+    pix = np.column_stack([dist[:, 0] / _P + _W / 2, _H / 2 - dist[:, 1] / _P])
+    extra = {"approximate": ["focal_mm", "principal_point_mm", "radial_distortion"]}
+    cam = _camera(name="exif", focal_mm=30.5, sensor_px=[_W, _H], **(extra if approximate else {}))
+    ref_cam = dataclasses.replace(
+        cam, focal_mm=30.1, radial_distortion=RadialCoefficients(k1=-0.9e-4)
+    )
+    io = InteriorOrientation.digital(width=_W, height=_H, pixel_size_mm=_P)
+    io_ref = InteriorOrientation.digital(
+        width=_W,
+        height=_H,
+        pixel_size_mm=_P,
+        distortion=distortion_from_calibration(calibration=ref_cam, interpolation=None),
+    )
+    names = list(p.image_names)
+    inputs_crs = ("EPSG:25833", "ellipsoidal")
+    centre = [500000.0, 5500000.0, 300.0]
+    frame = LocalFrame.create(
+        crs=ProjectCRS.create(horizontal=inputs_crs[0], vertical=inputs_crs[1]), centre=centre
+    )
+    ctrl = np.flatnonzero(p.point_role == PointRole.CONTROL)
+    given = frame.from_local(enu=np.asarray(p.control_xyz)[ctrl])
+    points = tuple(
+        PointRecord(name=p.point_names[j], role="control", X=g[0], Y=g[1], Z=g[2])
+        for j, g in zip(ctrl, given, strict=True)
+    )
+    is_ctrl = np.isin(p.obs_point, ctrl)
+    control_obs = [
+        {
+            "image": names[p.obs_image[o]],
+            "point": p.point_names[p.obs_point[o]],
+            "col": float(pix[o, 0]),
+            "row": float(pix[o, 1]),
+            "sigma_px": 0.25,
+        }
+        for o in np.flatnonzero(is_ctrl)
+    ]
+    tie = ~is_ctrl
+    tie_pts = np.unique(p.obs_point[tie])
+    local_index = np.searchsorted(tie_pts, p.obs_point[tie])
+    tie_mm = (io_ref if refined else io).pixel_to_ideal_mm(pix[tie])
+    store = StageStore(tmp_path)
+    store.save(
+        "interior", {"images": {n: {"mm_per_px": _P, "interior": io.to_dict()} for n in names}}
+    )
+    sfm_meta: dict[str, object] = {"images": names}
+    if refined:
+        sfm_meta["refined_cameras"] = {"exif": ref_cam.to_dict()}
+    store.save(
+        "sfm",
+        sfm_meta,
+        {
+            "points": np.asarray(p.points)[tie_pts],
+            "obs_image": p.obs_image[tie],
+            "obs_point": local_index.astype(np.int64),
+            "obs_mm": tie_mm,
+        },
+    )
+    store.save(
+        "absolute",
+        {
+            "frame_centre": centre,
+            "excluded_control": [],
+            "control_observations": control_obs,
+            "points_initial": {p.point_names[j]: list(p.points[j]) for j in ctrl},
+        },
+        {
+            "C": np.asarray(p.position),
+            "R": rotation_matrix(*np.asarray(p.angles).T),
+            "points": np.asarray(p.points)[tie_pts],
+        },
+    )
+    inputs = BlockInputs(
+        root=tmp_path,
+        crs_horizontal=inputs_crs[0],
+        crs_vertical=inputs_crs[1],
+        angle_unit="deg",
+        allow_ballpark_vertical=False,
+        cameras={"exif": cam},
+        images=tuple(names),
+        points=points,
+        observations=(),
+    )
+    ctx = StageContext(
+        inputs=inputs,
+        workdir=tmp_path,
+        options=PipelineOptions(),
+        store=store,
+        stage="adjust",
+        report_progress=lambda f: None,
+        cancelled=lambda: False,
+    )
+    return ctx, b
+
+
+@pytest.mark.parametrize("refined", [True, False])
+def test_stage_self_calibrates_an_approximate_camera(tmp_path: Path, refined: bool) -> None:
+    """With an approximate camera the stage self-calibrates f, principal point, radial and
+    decentring without being asked: the image residuals come down to the noise (0.25 px per
+    coordinate; 0.16 px RMS residual, under 0.2), from the refined camera (f starts at 30.1)
+    or, without the SfM's refined camera, from the camera itself (30.5); f, which this block
+    does not determine, is held at its EXIF prior. The same block with the camera taken as
+    calibrated (no self-calibration) leaves the distortion in the residuals (0.41 px, over
+    0.3)."""
+    ctx, _ = _stage_inputs(tmp_path, refined=refined, approximate=True)
+    stage_adjust(ctx)
+    meta, _ = ctx.store.load("adjust")
+    assert meta["rms_image_residual_px"] < 0.2, meta["rms_image_residual_px"]  # 0.16
+    # f, 0.999 correlated with the flying height on this block, is held at its prior.
+    assert any("f is not determined" in w for w in meta["_warnings"])
+    table = meta["calibration_table"]
+    assert [t["camera"] for t in table] == ["exif"]
+    assert table[0]["refined_start"] is refined
+    rows = {r["parameter"]: r for r in table[0]["parameters"]}
+    assert rows["f"]["initial"] == (30.1 if refined else 30.5)
+    assert rows["f"]["prior"] == 30.5
+    assert rows["f"]["prior_sigma"] == pytest.approx(0.915)
+    assert rows["K1"]["status"] == "estimated"
+    assert all(r["status"] != "not estimated" for r in rows.values())
+    # The radial distortion (refined model + correction) within 0.3 px of the truth at 12 mm.
+    r0 = table[0]["radius_mm"]
+    rho = 12.0 / r0
+    corr = 12.0 * sum(rows[f"K{i}"]["estimated"] * rho ** (2 * i) for i in (1, 2, 3))
+    k_ref = -0.9e-4 if refined else 0.0
+    truth = -60 * _P / 15.0**3
+    assert abs((12.0**3 * (k_ref - truth) + corr) / _P) < 0.3
+
+
+def test_stage_keeps_a_calibrated_camera_fixed(tmp_path: Path) -> None:
+    ctx, _ = _stage_inputs(tmp_path, refined=False, approximate=False)
+    stage_adjust(ctx)
+    meta, _ = ctx.store.load("adjust")
+    assert meta["calibration"] is None
+    assert meta["calibration_table"] == []
+    assert meta["rms_image_residual_px"] > 0.3
