@@ -138,6 +138,9 @@ def calibration_table(result: Any, setup: CalibrationSetup, names: list[str]) ->
     sigma and its status (estimated, held: not determined, held: given, not estimated)."""
     if result.calibration is None:
         return []
+    initial = np.zeros((len(names), 8))  # the start: the refined camera, no correction
+    initial[:, 0] = setup.focal_mm
+    initial[:, 1:3] = setup.principal_point_mm
     out = []
     for a, name in enumerate(names):
         rows = []
@@ -156,7 +159,7 @@ def calibration_table(result: Any, setup: CalibrationSetup, names: list[str]) ->
                 {
                     "parameter": par,
                     "unit": CALIBRATION_UNITS[p],
-                    "initial": float(result.calibration_initial[a, p]),
+                    "initial": float(initial[a, p]),
                     "prior": float(setup.prior[a, p]),
                     "prior_sigma": ps if np.isfinite(ps) else None,
                     "estimated": float(result.calibration[a, p]),
@@ -332,6 +335,8 @@ def adjust(ctx: StageContext) -> None:
     )
     is_tie = np.concatenate(obs_p) < n_tie
 
+    warm: dict[str, Any] = {}  # the calibration of the last adjustment (a warm start)
+
     def build(position: Any, angles: Any, points: Any, obs_sig: np.ndarray) -> Any:
         return problem_from_arrays(
             image_camera=image_camera,
@@ -342,6 +347,7 @@ def adjust(ctx: StageContext) -> None:
             calibration_prior=cal.prior,
             calibration_prior_sigma=cal.prior_sigma,
             camera_names=cam_names,
+            calibration_start=warm.get("calibration"),
             points=points,
             point_role=role,
             obs_image=oi,
@@ -386,6 +392,7 @@ def adjust(ctx: StageContext) -> None:
             first.residuals_mm[sel], obs_sigma[sel], first.redundancy_numbers[sel], trim=crit
         )
         runs += 1
+        warm["calibration"] = first.calibration
         if tie_factor is not None:
             tie_sigma = tie_sigma * tie_factor
             obs_sigma = np.where(is_tie, obs_sigma * tie_factor, obs_sigma)
@@ -409,6 +416,7 @@ def adjust(ctx: StageContext) -> None:
         tie_factor *= f_
         tie_sigma = tie_sigma * f_
         obs_sigma = np.where(is_tie, obs_sigma * f_, obs_sigma)
+        warm["calibration"] = result.calibration
         problem = build(result.position, result.angles, result.points, obs_sigma)
         result = bundle_adjust(problem, settings)
         runs += 1

@@ -88,6 +88,12 @@ class BundleProblem:
     calibration_prior_sigma : (c, 8)
         Their standard deviations (same units): ``inf`` free (the default), 0 held at the
         prior value, finite a weighted prior observation.
+    calibration_start : (c, 8)
+        Start values of the self-calibration parameters (a warm start); default
+        ``focal_mm``, ``principal_point_mm`` and no distortion (which stay the default
+        prior).
+        (``dataclasses.replace`` of ``focal_mm`` does not move the start or the prior:
+        build a changed camera with :func:`problem_from_arrays`.)
     image_names, point_names, camera_names
         Names used in messages and results.
     """
@@ -117,9 +123,15 @@ class BundleProblem:
     calibration_prior: FloatArray = field(default_factory=lambda: np.zeros((0, 8)))
     calibration_prior_sigma: FloatArray = field(default_factory=lambda: np.zeros((0, 8)))
     camera_names: tuple[str, ...] = ()
+    calibration_start: FloatArray = field(default_factory=lambda: np.zeros((0, 8)))
 
     def __post_init__(self) -> None:
         c = int(self.focal_mm.shape[0])
+        if self.calibration_start.shape != (c, 8):
+            start = np.zeros((c, 8))
+            start[:, 0] = self.focal_mm
+            start[:, 1:3] = self.principal_point_mm
+            object.__setattr__(self, "calibration_start", readonly(start))
         if self.calibration_prior.shape != (c, 8):
             prior = np.zeros((c, 8))
             prior[:, 0] = self.focal_mm
@@ -218,6 +230,7 @@ def problem_from_arrays(
     calibration_prior: ArrayLike | None = None,
     calibration_prior_sigma: ArrayLike | None = None,
     camera_names: Sequence[str] | NDArray[Any] | None = None,
+    calibration_start: ArrayLike | None = None,
 ) -> BundleProblem:
     """Validate arrays into a :class:`BundleProblem`.
 
@@ -292,11 +305,16 @@ def problem_from_arrays(
     )
     if len(cnames) != c:
         raise ShapeMismatch(f"camera_names: expected {c} names, got {len(cnames)}")
-    start = np.zeros((c, 8))
-    start[:, 0] = f
-    start[:, 1:3] = pp
+    given = np.zeros((c, 8))
+    given[:, 0] = f
+    given[:, 1:3] = pp
+    start = given
+    if calibration_start is not None:
+        start = _cal_rows("calibration_start", calibration_start, c)
+        if not np.all(np.isfinite(start)) or np.any(start[:, 0] <= 0):
+            raise NonFiniteInput("calibration_start: must be finite, with f > 0")
     qprior = (
-        start if calibration_prior is None else _cal_rows("calibration_prior", calibration_prior, c)
+        given if calibration_prior is None else _cal_rows("calibration_prior", calibration_prior, c)
     )
     if not np.all(np.isfinite(qprior)):
         bad = np.argwhere(~np.isfinite(qprior))[0]
@@ -342,6 +360,7 @@ def problem_from_arrays(
         calibration_prior=readonly(qprior),
         calibration_prior_sigma=readonly(qsig),
         camera_names=cnames,
+        calibration_start=readonly(start),
     )
 
 

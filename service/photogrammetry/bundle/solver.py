@@ -476,6 +476,8 @@ class _Data:
     imu_sig: FloatArray
     cal_prior: FloatArray  # (c, 8) prior values of the self-calibration parameters
     cal_w: FloatArray  # (c, 8) 1 / prior sigma of estimated parameters with a prior, else 0
+    image_names: tuple[str, ...] = ()
+    point_names: tuple[str, ...] = ()
 
 
 def _wrap(a: FloatArray) -> FloatArray:
@@ -625,8 +627,13 @@ def _linearize(
     lres, W, Wq, (U, V, gc, gp, Uq, Uqq, gq), behind = _residuals(st, s, d, R, dR, wt, True, calib)
     _, rho = _robust_weights(lres, options)
     if behind >= 0:
+        i, j = int(s.oi[behind]), int(s.op[behind])
+        where = (
+            f" (point '{d.point_names[j]}' in image '{d.image_names[i]}')" if d.point_names else ""
+        )
         raise DegenerateConfiguration(
-            f"observation {int(s.order[behind])}: point lies behind its image during adjustment"
+            f"observation {int(s.order[behind])}{where}: point lies behind its image during "
+            "adjustment"
         )
     lc, lg, la = _prior_terms(st, d)
     wc = np.where(np.isfinite(d.ctrl_sig), 1.0 / d.ctrl_sig**2, 0.0)
@@ -1122,6 +1129,39 @@ def _check_geometry(problem: BundleProblem, used: IntArray) -> None:
 def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> BundleResult:
     """Adjust a bundle block.
 
+    Self-calibration priors
+        Each estimated calibration parameter with a finite prior sigma is an observation
+        ``prior = q`` with that sigma (its whitened residual enters the cost, a row of the
+        normal equations and the redundancy); sigma 0 holds it at the prior value.
+
+    Held calibration parameters
+        When ``hold_undetermined``, the rule is applied once on the way (at the first accepted
+        step whose relative cost decrease is below 1 %: the geometry is then that of the
+        solution, while at a start from zero distortion the block is domed and f looks
+        determined) and again at the solution, from the cofactor matrix ``Q`` of the bordered
+        reduced system (points eliminated). A parameter ``q`` of camera ``c`` is held at its
+        prior value and the block adjusted again without it when
+
+        - its correlation with the common part of an exterior orientation element of the
+          camera's images (their mean: the mean Z0 is the flying height) exceeds
+          ``hold_correlation`` (0.95) in absolute value, and its relative cofactor sigma
+          (``sqrt(Q_qq) / f`` for f, x0, y0; ``/ r0`` for K1-K3, P1-P2) exceeds
+          ``hold_sigma_fraction`` (0.2 %): the block cannot tell it from the exterior
+          orientation, and it would drift with it (PITFALLS.md: f drifts 1-2 % with the
+          flying height on a flat nadir block); or
+        - it has a finite prior sigma and ``sqrt(Q_qq)`` exceeds ``hold_information`` (0.9)
+          times it: the block adds less than a quarter of the prior's weight.
+
+        Each held parameter is named in the warnings with the number that held it, and
+        ``calibration_held`` marks it. Estimated parameters whose correlation with the
+        exterior orientation exceeds ``hold_correlation`` are named in the warnings too.
+
+    Non-convergence
+        A run that diverges or crawls stops early (:meth:`_Solver.run`) with a
+        :class:`BundleNoConvergence` naming the largest updates (image and element,
+        calibration parameter, point), the drift over the last steps and the weakest
+        directions of the reduced system in named parameters.
+
     Parameters
     ----------
     problem : BundleProblem
@@ -1139,7 +1179,8 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         The block falls into parts that share no points (named), control that does not fix
         the datum (e.g. all on a line), a point that is not determined.
     NoConvergence
-        The adjustment did not converge within ``max_iterations``.
+        The adjustment did not converge within ``max_iterations`` or stopped early
+        (:class:`BundleNoConvergence`, with its :class:`ConvergenceDiagnosis`).
     """
     o = options or AdjustmentOptions()
     t_start = time.perf_counter()
@@ -1161,9 +1202,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     fixed_arr = np.asarray(fixed, dtype=np.int64)
 
     n_cam = problem.focal_mm.shape[0]
-    cal0 = np.zeros((n_cam, 8))
-    cal0[:, 0] = problem.focal_mm
-    cal0[:, 1:3] = problem.principal_point_mm
+    cal0 = np.array(problem.calibration_start)
     cal_mask = np.zeros((n_cam, 8), dtype=bool)
     for group in o.self_calibration:
         if group not in _GROUP_COLUMNS:
@@ -1219,6 +1258,8 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
                 1.0 / np.where(cal_prior_sig > 0, cal_prior_sig, 1.0),
                 0.0,
             ),
+            image_names=problem.image_names,
+            point_names=problem.point_names,
         )
         has_datum = bool(ctrl_idx.size or d.gnss_idx.size)
         if has_datum:
@@ -1311,6 +1352,17 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
                 )
     if datum == "inner constraints":
         warnings.append("no control and no GNSS: free network adjusted with inner constraints")
+    if stats.cal is not None:
+        for x in stats.cal.correlations:
+            if x.image is None and abs(x.correlation) > o.hold_correlation:
+                ci = problem.camera_names.index(x.camera)
+                p_ = CALIBRATION_PARAMETERS.index(x.parameter)
+                warnings.append(
+                    f"camera '{x.camera}': self-calibration parameter {x.parameter} is "
+                    f"correlated {x.correlation:+.4f} with the mean {x.element} of its "
+                    f"{x.images} images; estimated with sigma {stats.cal.sd[ci, p_]:.3g} "
+                    f"{CALIBRATION_UNITS[p_]}"
+                )
     counts = np.bincount(problem.obs_image[used_mask], minlength=k)
     for i in np.flatnonzero(counts < 6):
         warnings.append(f"image '{problem.image_names[i]}' has only {counts[i]} observations")
