@@ -77,6 +77,9 @@ _GROUP_COLUMNS: dict[str, tuple[int, ...]] = {
 #: Above this many images the reduced camera system is solved by sparse LU, below it dense.
 DENSE_LIMIT_IMAGES = 50
 
+#: Unknowns of the reduced system up to which a failed run's weakest directions come from a
+#: dense eigen decomposition (above: shift-invert Lanczos on the sparse system).
+DENSE_EIGEN_LIMIT = 3000
 #: Early stop (see :meth:`_Solver.run`): trial steps rejected in a row that mean divergence.
 DIVERGE_REJECTIONS = 6
 #: Accepted steps before the rate of the cost decrease is judged.
@@ -240,8 +243,8 @@ class ConvergenceDiagnosis:
         The largest changes over the last (up to ten) accepted steps: the drift.
     condition
         Condition number of the undamped reduced system (bordered by the calibration
-        parameters) after Jacobi scaling; None for systems too large for a dense eigen
-        decomposition.
+        parameters) after Jacobi scaling; None where it could not be computed (a large free
+        network).
     weakest_directions
         Its eigenvectors of the smallest eigenvalues, each described by the named parameters
         that carry most of it (share of the squared vector).
@@ -2048,7 +2051,9 @@ def _no_convergence(
     calibration, the point blocks' for points). The weakest directions are the eigenvectors
     of the two smallest eigenvalues of the Jacobi-scaled bordered reduced system
     ``D^-1/2 M D^-1/2`` (its condition number: largest over smallest eigenvalue), with the
-    inner constraints added for a free network; computed densely up to 3000 unknowns.
+    inner constraints added for a free network; computed densely up to
+    ``DENSE_EIGEN_LIMIT`` unknowns, above it by shift-invert Lanczos on the sparse system
+    (not for a free network, whose dense datum constraints would fill it).
     """
     k, c = problem.n_images, problem.n_cameras
     names = _parameter_names(problem)
@@ -2103,10 +2108,14 @@ def _no_convergence(
     condition: float | None = None
     weakest: list[str] = []
     n_eo = 6 * k
-    if n_eo + 8 * c <= 3000:
-        M = scipy.sparse.csc_matrix(
-            (data, solver.s.csc_indices, solver.s.csc_indptr), shape=(n_eo, n_eo)
-        ).toarray()
+    S = scipy.sparse.csc_matrix(
+        (data, solver.s.csc_indices, solver.s.csc_indptr), shape=(n_eo, n_eo)
+    )
+    border = scipy.sparse.csc_matrix(Seq) if solver.calib else None
+    corner = scipy.sparse.csc_matrix(Sqq if solver.calib else np.eye(8 * c))
+    w = vecs = None
+    if n_eo + 8 * c <= DENSE_EIGEN_LIMIT:
+        M = S.toarray()
         if solver.inner:
             G = _nullspace(st)[0]
             M += G @ G.T
@@ -2119,6 +2128,26 @@ def _no_convergence(
         dd = np.sqrt(np.clip(np.diag(full), 1e-300, None))
         w, vecs = np.linalg.eigh(full / np.outer(dd, dd))
         condition = float(w[-1] / max(w[0], 1e-300 * w[-1]))
+    elif not solver.inner:
+        # Large blocks: the two smallest eigenpairs by shift-invert Lanczos (ARPACK through
+        # scipy's eigsh, sigma = 0: a sparse LU of the scaled system), the largest directly.
+        full_sp = scipy.sparse.bmat([[S, border], [None if border is None else border.T, corner]])
+        full_sp = scipy.sparse.csc_matrix(full_sp)
+        dd = np.sqrt(np.clip(full_sp.diagonal(), 1e-300, None))
+        Dm = scipy.sparse.diags(1.0 / dd)
+        scaled = scipy.sparse.csc_matrix(Dm @ full_sp @ Dm)
+        try:
+            w, vecs = scipy.sparse.linalg.eigsh(scaled, k=2, sigma=0.0, which="LM")
+            largest = np.asarray(
+                scipy.sparse.linalg.eigsh(scaled, k=1, which="LA", return_eigenvectors=False)
+            )
+            lam_max = float(largest.reshape(-1)[0])
+            order = np.argsort(w)
+            w, vecs = w[order], vecs[:, order]
+            condition = lam_max / max(float(w[0]), 1e-300 * lam_max)
+        except (RuntimeError, scipy.sparse.linalg.ArpackError):
+            w = vecs = None
+    if w is not None and vecs is not None:
         for a in range(min(2, len(w))):
             weakest.append(
                 f"eigenvalue {w[a]:.2e}: " + _describe_direction(vecs[:, a], problem, names)

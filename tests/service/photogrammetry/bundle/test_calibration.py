@@ -316,3 +316,26 @@ def test_a_point_behind_an_image_is_named() -> None:
     p = dataclasses.replace(b.problem, angles=ang)
     with pytest.raises(DegenerateConfiguration, match=rf"in image '{p.image_names[5]}'\)"):
         adjust(p, AdjustmentOptions(blunder_detection=False))
+
+
+def test_sparse_eigen_directions_agree_with_the_dense_ones(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The weakest directions of a large block's reduced system (shift-invert Lanczos on the
+    sparse system) equal the dense decomposition's (forced here on a small block)."""
+    import service.photogrammetry.bundle.solver as solver_module
+
+    b, k1 = _consumer_block(1)
+    p = _distorted(b, k1, focal_mm=[30.3])
+    o = AdjustmentOptions(
+        blunder_detection=False, self_calibration=ALL, hold_undetermined=False, max_iterations=30
+    )
+    with pytest.raises(BundleNoConvergence) as dense:
+        adjust(p, o)
+    monkeypatch.setattr(solver_module, "DENSE_EIGEN_LIMIT", 0)
+    with pytest.raises(BundleNoConvergence) as sparse:
+        adjust(p, o)
+    a, s = dense.value.diagnosis, sparse.value.diagnosis
+    assert a.condition is not None
+    assert s.condition == pytest.approx(a.condition, rel=1e-6)
+    assert s.weakest_directions == a.weakest_directions
