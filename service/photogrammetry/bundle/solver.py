@@ -204,7 +204,9 @@ class CalibrationCorrelation:
     ``image`` None: with the common part of ``element`` over the camera's ``images`` images
     (their mean: the mean Z0 is the flying height of the focal length / flying height trap,
     the mean omega, phi, X0, Y0 those of the principal point / attitude trap); else with that
-    one image's element.
+    one image's element. For a parameter held because the block adds little to its prior,
+    ``element`` is ``"prior"``, ``images`` 0 and ``correlation`` the ratio of its
+    a-posteriori to its prior sigma.
     """
 
     camera: str

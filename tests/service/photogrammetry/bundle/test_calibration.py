@@ -339,3 +339,23 @@ def test_sparse_eigen_directions_agree_with_the_dense_ones(
     assert a.condition is not None
     assert s.condition == pytest.approx(a.condition, rel=1e-6)
     assert s.weakest_directions == a.weakest_directions
+
+
+def test_a_parameter_the_block_adds_little_to_is_held_at_its_prior() -> None:
+    """f with a 1 um prior on a block that determines it to about 30 um (300 m relief, 3 deg
+    tilts): the posterior sigma is over 0.9 of the prior's, so f is held and named; K1 with
+    a wide prior stays estimated."""
+    b = simulate_block(
+        rng_seed=21, strips=3, images_per_strip=5, terrain_relief_m=300, tilt_sigma_deg=3.0
+    )
+    sig = np.array([[0.001, np.inf, np.inf, 1.0, np.inf, np.inf, np.inf, np.inf]])
+    p = dataclasses.replace(b.problem, calibration_prior_sigma=sig)
+    r = adjust(p, AdjustmentOptions(blunder_detection=False, self_calibration=("focal", "radial")))
+    assert r.calibration_held is not None
+    assert r.calibration_held[0].tolist() == [True] + [False] * 7
+    assert any("f is not determined" in w and "adds little" in w for w in r.warnings)
+    assert r.calibration_estimated is not None
+    assert r.calibration_estimated[0, 3:6].all()
+    held = [c for c in r.calibration_exterior_correlations if c.element == "prior"]
+    assert len(held) == 1
+    assert held[0].correlation > 0.9  # the ratio of the sigmas
