@@ -61,10 +61,12 @@ def test_mislabelled_measurement_is_named(base: tuple[Path, Path], tmp_path: Pat
     warnings = result.report["warnings"]
     named = [w for w in warnings if bad["listed_as"] in w and bad["image"] in w and "dropped" in w]
     assert named, warnings
+    assert not [w for w in warnings if w.startswith("weak datum")]  # good control: no word
     absm = json.loads((work / "stages" / "absolute.json").read_text())
     assert [(d["image"], d["point"]) for d in absm["dropped_observations"]] == [
         (bad["image"], bad["listed_as"])
     ]
+    assert absm["excluded_control"] == []
     rays = absm["ray_tests"][bad["listed_as"]]
     assert len(rays["images"]) >= 3
     assert bad["image"] not in rays["used"]
