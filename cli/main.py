@@ -64,7 +64,11 @@ def synth(
     out: Annotated[Path, typer.Argument(help="Block folder to create (it must not hold files).")],
     strips: int = typer.Option(2, help="Number of strips."),
     images_per_strip: int = typer.Option(4, help="Images per strip."),
-    camera: str = typer.Option("film", help="film (LMK 15 scans) or digital (35 mm frame)."),
+    camera: str = typer.Option(
+        "film",
+        help="film (LMK 15 scans), digital (35 mm frame), consumer (12 MP, no protocol, strong"
+        " distortion) or narrow (100 mm lens, base/height 0.19).",
+    ),
     scan_px: int = typer.Option(
         1500, help="Image size in pixels: the film scan's side, the digital sensor's long side."
     ),

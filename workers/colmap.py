@@ -20,10 +20,12 @@ Stages
     them (``match_image_pairs``).
 :func:`reconstruct`
     Incremental mapping with every camera fixed (``ba_refine_*`` and the mapper's
-    ``abs_pose_refine_*`` off, all cameras in ``constant_cameras``) and the structure-less
-    registration fallback off (PITFALLS.md); the largest model is kept, every registered image
-    is checked for enough 3D points, and every image that is not in the result is named with a
-    reason.
+    ``abs_pose_refine_*`` off, all cameras in ``constant_cameras``) but those named in
+    ``MapperOptions.refine_cameras`` (refined in every bundle adjustment), and the
+    structure-less registration fallback off (PITFALLS.md); the largest model is kept, images
+    left out of it with a verified pair to it are registered by a second mapping continuing
+    from it with lower thresholds (``join_weak_parts``), every registered image is checked for
+    enough 3D points, and every image that is not in the result is named with a reason.
 
 Conventions
 -----------
@@ -91,6 +93,8 @@ __all__ = [
     "NoModelError",
     "Reconstruction",
     "RegisteredImage",
+    "camera_cam_from_img",
+    "camera_img_from_cam",
     "colmap_versions",
     "extract_features",
     "match",
@@ -176,7 +180,8 @@ class ColmapCamera:
 
     Usually :func:`service.photogrammetry.distortion.approximate_colmap_camera`'s result
     (:meth:`from_approximation`); it is a stand-in for matching and the first orientation
-    only and is held fixed in the mapping.
+    only and is held fixed in the mapping, unless its id is in
+    :attr:`MapperOptions.refine_cameras` (a camera without a protocol).
     """
 
     model: str
@@ -337,6 +342,24 @@ class MapperOptions:
         Seed of pycolmap's RANSAC (>= 0: reproducible up to thread scheduling).
     num_threads : int
         -1: all cores.
+    refine_cameras : tuple of int
+        COLMAP camera ids whose intrinsics the mapping refines (cameras without a protocol:
+        focal length and the model's distortion in every bundle adjustment, the principal
+        point with ``refine_principal_point``); every other camera is held fixed
+        (``constant_cameras``). The mapper's absolute-pose refinement of the intrinsics
+        stays off: it would move a fixed camera at its first registration.
+    refine_focal_length, refine_principal_point : bool
+        ``ba_refine_focal_length`` and ``ba_refine_principal_point`` for ``refine_cameras``
+        (COLMAP's defaults: on, off); the distortion (``ba_refine_extra_params``) is always
+        refined for them.
+    join_weak_parts : bool
+        After the first mapping, images left out of the kept model (in a separate small model,
+        or unregistered) that have verified pairs with its images are registered into it by a
+        second incremental mapping that continues from the kept model with the lowered
+        thresholds below (:attr:`Reconstruction.joined` names them).
+    join_abs_pose_min_num_inliers, join_abs_pose_min_inlier_ratio, join_min_num_matches :
+        The thresholds of that second mapping (first pass: 30, 0.25, 15). The 3D-point check
+        (``min_points_per_image``) applies to the joined images as to all others.
     """
 
     min_points_per_image: int = 30
@@ -349,6 +372,13 @@ class MapperOptions:
     min_num_matches: int = 15
     random_seed: int = 0
     num_threads: int = -1
+    refine_cameras: tuple[int, ...] = ()
+    refine_focal_length: bool = True
+    refine_principal_point: bool = False
+    join_weak_parts: bool = True
+    join_abs_pose_min_num_inliers: int = 12
+    join_abs_pose_min_inlier_ratio: float = 0.1
+    join_min_num_matches: int = 10
 
 
 # ----------------------------------------------------------------------------- results
@@ -509,6 +539,11 @@ class Reconstruction:
     mean_reprojection_error : float
         px.
     seconds : float
+    warnings : tuple of str
+    joined : mapping name -> str
+        Images that the first mapping left out of the kept model (in another model, or
+        unregistered) and the joining pass registered into it (``MapperOptions.
+        join_weak_parts``), with where they were before.
     """
 
     image_names: tuple[str, ...]
@@ -527,6 +562,7 @@ class Reconstruction:
     mean_reprojection_error: float
     seconds: float = 0.0
     warnings: tuple[str, ...] = field(default=())
+    joined: Mapping[str, str] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -554,6 +590,20 @@ def write_mask(*, path: Path, mask: NDArray[np.uint8]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if not pycolmap.Bitmap.from_array(np.ascontiguousarray(arr)).write(path):
         raise ColmapInputError(f"mask {path}: cannot be written")
+
+
+def camera_img_from_cam(camera: ColmapCamera, uv: NDArray[np.float64]) -> FloatArray:
+    """pycolmap's ``Camera.img_from_cam``: normalised ideal ``(X/Z, Y/Z)`` (n, 2) -> pixels
+    (n, 2) through the camera's model (the reference for our conversions)."""
+    q = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    xyz = np.column_stack([q, np.ones(q.shape[0])])
+    return np.asarray(_to_pycolmap_camera(camera).img_from_cam(xyz), dtype=np.float64)
+
+
+def camera_cam_from_img(camera: ColmapCamera, pixels: NDArray[np.float64]) -> FloatArray:
+    """pycolmap's ``Camera.cam_from_img``: pixels (n, 2) -> normalised ideal (n, 2)."""
+    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    return np.asarray(_to_pycolmap_camera(camera).cam_from_img(px), dtype=np.float64)
 
 
 def _to_pycolmap_camera(cam: ColmapCamera) -> pycolmap.Camera:
@@ -1239,14 +1289,16 @@ def _pipeline_options(
     opts: MapperOptions, camera_ids: Sequence[int]
 ) -> pycolmap.IncrementalPipelineOptions:
     o = pycolmap.IncrementalPipelineOptions()
-    # The camera stays as given (PITFALLS.md: prior_focal_length alone does not freeze it).
-    o.ba_refine_focal_length = False
-    o.ba_refine_principal_point = False
-    o.ba_refine_extra_params = False
+    # The cameras stay as given (PITFALLS.md: prior_focal_length alone does not freeze it),
+    # except those to refine: the BA flags are global, constant_cameras holds the rest.
+    refine = {int(c) for c in opts.refine_cameras} & {int(c) for c in camera_ids}
+    o.ba_refine_focal_length = bool(refine) and bool(opts.refine_focal_length)
+    o.ba_refine_principal_point = bool(refine) and bool(opts.refine_principal_point)
+    o.ba_refine_extra_params = bool(refine)
     o.ba_refine_sensor_from_rig = False
     o.mapper.abs_pose_refine_focal_length = False
     o.mapper.abs_pose_refine_extra_params = False
-    o.constant_cameras = {int(c) for c in camera_ids}
+    o.constant_cameras = {int(c) for c in camera_ids} - refine
     # An image registered without 3D points can be far off (PITFALLS.md).
     o.structure_less_registration_fallback = False
     o.structure_less_registration_only = False
@@ -1295,6 +1347,16 @@ def _drop_single_image_points(rec: pycolmap.Reconstruction) -> int:
     return len(bad)
 
 
+def _links(name: str, state: _DbState, registered: set[str]) -> str:
+    """The verified pairs of an image with images of the model, for a reason."""
+    partners = state.partners.get(name, [])
+    inside = sorted(((p, n) for p, n in partners if p in registered), key=lambda pn: -pn[1])
+    if not inside:
+        return f"no verified pair with an oriented image ({len(partners)} with others)"
+    shown = ", ".join(f"{p} ({n} inliers)" for p, n in inside[:4])
+    return f"{len(inside)} verified pairs with oriented images: {shown}"
+
+
 def _unregistered_reason(
     name: str, state: _DbState, registered: set[str], others: Sequence[tuple[str, ...]]
 ) -> str:
@@ -1302,7 +1364,8 @@ def _unregistered_reason(
         if name in model:
             return (
                 f"in a separate model ({len(model)} images: {_names(model, 8)}) not joined to "
-                f"the kept one (other model {k + 1} of {len(others)})"
+                f"the kept one (other model {k + 1} of {len(others)}); "
+                f"{_links(name, state, registered)}"
             )
     if state.keypoints.get(name, 0) == 0:
         return "no keypoints"
@@ -1357,6 +1420,9 @@ def reconstruct(
         abs_pose_max_error=opts.abs_pose_max_error,
         filter_max_reproj_error=opts.filter_max_reproj_error,
         min_num_matches=opts.min_num_matches,
+        join_abs_pose_min_num_inliers=opts.join_abs_pose_min_num_inliers,
+        join_abs_pose_min_inlier_ratio=opts.join_abs_pose_min_inlier_ratio,
+        join_min_num_matches=opts.join_min_num_matches,
     )
     _check_threads(opts.num_threads)
     if opts.min_model_size < 2:
@@ -1410,6 +1476,28 @@ def reconstruct(
     n_single = _drop_single_image_points(rec)
     watch.check()
     registered = set(_model_names(rec))
+    joined: dict[str, str] = {}
+    if opts.join_weak_parts:
+        rec, joined, more_dropped, more_single = _join_weak_parts(
+            rec=rec,
+            database_path=database_path,
+            image_dir=image_dir,
+            output_dir=output_dir,
+            opts=opts,
+            camera_ids=sorted(state.cameras),
+            all_names=all_names,
+            others=others,
+            cancel=cancel,
+        )
+        for name, count in more_dropped.items():
+            deregistered.setdefault(name, count)
+        n_single += more_single
+        registered = set(_model_names(rec))
+        others = tuple(
+            kept for kept in (tuple(n for n in m if n not in registered) for m in others) if kept
+        )
+        for name in registered:
+            deregistered.pop(name, None)
     unregistered: dict[str, str] = {}
     for name, count in deregistered.items():
         unregistered[name] = (
@@ -1427,11 +1515,108 @@ def reconstruct(
         rec.write_binary(model_dir)
     except (RuntimeError, ValueError, OSError) as exc:
         raise MappingError(f"cannot write the model to {model_dir}: {exc}") from exc
-    result = _convert(database_path, rec, state, others, unregistered, deregistered, model_dir, t0)
+    result = _convert(
+        database_path,
+        rec,
+        state,
+        others,
+        unregistered,
+        deregistered,
+        model_dir,
+        t0,
+        refined={int(c) for c in opts.refine_cameras},
+    )
     warnings = list(result.warnings)
     if n_single:
         warnings.append(f"{n_single} points left with one image after deregistration deleted")
-    return dataclasses.replace(result, warnings=tuple(warnings), seconds=time.perf_counter() - t0)
+    return dataclasses.replace(
+        result, warnings=tuple(warnings), seconds=time.perf_counter() - t0, joined=joined
+    )
+
+
+def _join_weak_parts(
+    *,
+    rec: pycolmap.Reconstruction,
+    database_path: Path,
+    image_dir: Path,
+    output_dir: Path,
+    opts: MapperOptions,
+    camera_ids: Sequence[int],
+    all_names: Sequence[str],
+    others: Sequence[tuple[str, ...]],
+    cancel: CancelCheck | None,
+) -> tuple[pycolmap.Reconstruction, dict[str, str], dict[str, int], int]:
+    """Register the images left out of ``rec`` that have a verified pair with one of its
+    images, by a second incremental mapping continuing from ``rec`` (``input_path``) with the
+    lowered ``join_*`` thresholds and one model only; the structure-less fallback stays off
+    and the 3D-point check is applied again. The result replaces ``rec`` only if it holds
+    every image of ``rec`` and more.
+
+    Returns the model, the joined images (name -> where they were), the images the check
+    deregistered and the number of single-image points deleted.
+    """
+    registered = set(_model_names(rec))
+    state = _read_db_state(database_path, int(opts.join_min_num_matches))
+    candidates = [
+        n
+        for n in all_names
+        if n not in registered and any(p in registered for p, _ in state.partners.get(n, []))
+    ]
+    if not candidates:
+        return rec, {}, {}, 0
+    seed_dir, join_dir = output_dir / "join_input", output_dir / "join"
+    for d in (seed_dir, join_dir):
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+    try:
+        rec.write_binary(seed_dir)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise MappingError(f"cannot write the model to {seed_dir}: {exc}") from exc
+    o = _pipeline_options(
+        dataclasses.replace(
+            opts,
+            multiple_models=False,
+            abs_pose_min_num_inliers=int(opts.join_abs_pose_min_num_inliers),
+            min_num_matches=int(opts.join_min_num_matches),
+        ),
+        camera_ids,
+    )
+    o.mapper.abs_pose_min_inlier_ratio = float(opts.join_abs_pose_min_inlier_ratio)
+    watch = _Watch(cancel, "mapping (joining weak parts)")
+
+    def next_image() -> None:
+        if watch.poll():
+            watch.token.cancel()
+
+    with watch, _pycolmap_call(watch, MappingError, "incremental mapping (joining weak parts)"):
+        models = pycolmap.incremental_mapping(
+            database_path,
+            image_dir,
+            join_dir,
+            options=o,
+            input_path=seed_dir,
+            next_image_callback=next_image,
+            cancellation_token=watch.token,
+        )
+    shutil.rmtree(seed_dir, ignore_errors=True)
+    best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+    if best is None:
+        return rec, {}, {}, 0
+    dropped = _drop_weak_images(best, int(opts.min_points_per_image))
+    n_single = _drop_single_image_points(best)
+    new = set(_model_names(best))
+    if not registered <= new or len(new) <= len(registered):
+        return rec, {}, {}, 0
+    where: dict[str, str] = {}
+    for name in sorted(new - registered):
+        model = next((m for m in others if name in m), None)
+        where[name] = (
+            f"from a separate model of {len(model)} images ({_names(model, 8)})"
+            if model is not None
+            else "unregistered by the first mapping"
+        )
+    return best, where, dropped, n_single
 
 
 def _convert(
@@ -1443,6 +1628,7 @@ def _convert(
     deregistered: Mapping[str, int],
     model_dir: Path,
     t0: float,
+    refined: set[int] | None = None,
 ) -> Reconstruction:
     reg_ids = sorted(rec.reg_image_ids(), key=lambda i: str(rec.image(i).name))
     names = tuple(str(rec.image(i).name) for i in reg_ids)
@@ -1507,7 +1693,8 @@ def _convert(
     changed = [
         n
         for n, iid in zip(names, reg_ids, strict=True)
-        if images[n].camera != state.cameras.get(int(rec.image(iid).camera_id))
+        if int(rec.image(iid).camera_id) not in (refined or set())
+        and images[n].camera != state.cameras.get(int(rec.image(iid).camera_id))
     ]
     if changed:  # should not happen: the cameras are constant in the mapping
         warnings.append(f"camera parameters changed in the mapping for {_names(changed)}")

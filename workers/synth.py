@@ -79,7 +79,7 @@ __all__ = [
     "write_block",
 ]
 
-CameraChoice = Literal["film", "digital"]
+CameraChoice = Literal["film", "digital", "consumer", "narrow"]
 
 #: Default block centres (E, N; the height is the terrain mean) for the built-in CRSs.
 DEFAULT_CENTRES: dict[str, tuple[float, float]] = {
@@ -149,6 +149,70 @@ def _digital_calibration(pixel_mm: float) -> CameraCalibration:
     )
 
 
+# Consumer camera (camera="consumer"): a 12 MP 4:3 compact/drone camera, 1/2.3"-class sensor
+# of 6.4 x 4.8 mm (long side along the flight), true f 5.56 mm (about 30 mm equivalent: crop
+# factor 43.27 / 8.0 = 5.4), EXIF f 5.5 mm; barrel distortion dr = k1 r^3 + k2 r^5 of -71 um
+# at the corner (r = 4 mm: 44 px at the full 4000 px), decentring of a few um.
+_CONSUMER_SENSOR_MM = (6.4, 4.8)
+_CONSUMER_FULL_PX = 4000
+_CONSUMER_FOCAL_MM = 5.56
+_CONSUMER_EXIF_FOCAL_MM = 5.5
+# Narrow-angle digital camera (camera="narrow"): 100 mm on a 48 x 36 mm sensor (long side along
+# the flight): base/height 0.4 * 48 / 100 = 0.19 at 60 % forward overlap.
+_NARROW_SENSOR_MM = (48.0, 36.0)
+_NARROW_FOCAL_MM = 100.0
+
+
+def _consumer_calibration(pixel_mm: float, *, nominal: bool) -> CameraCalibration:
+    """The consumer camera: the truth, or (``nominal``) what a protocol-less camera is known
+    by: EXIF focal length and pixel size, principal point at the centre, no distortion, those
+    fields marked approximate (CameraCalibration.approximate)."""
+    w = round(_CONSUMER_SENSOR_MM[0] / pixel_mm)
+    h = round(_CONSUMER_SENSOR_MM[1] / pixel_mm)
+    if nominal:
+        return CameraCalibration(
+            name="Synthetic consumer camera (EXIF)",
+            kind="digital",
+            focal_mm=_CONSUMER_EXIF_FOCAL_MM,
+            principal_point_mm=(0.0, 0.0),
+            pixel_size_um=pixel_mm * 1000.0,
+            sensor_px=(w, h),
+            approximate=(
+                "focal_mm",
+                "principal_point_mm",
+                "pixel_size_um",
+                "radial_distortion",
+                "decentring",
+            ),
+        )
+    return CameraCalibration(
+        name="Synthetic consumer camera (truth)",
+        kind="digital",
+        focal_mm=_CONSUMER_FOCAL_MM,
+        principal_point_mm=(0.021, -0.016),
+        pixel_size_um=pixel_mm * 1000.0,
+        sensor_px=(w, h),
+        radial_distortion=RadialCoefficients(k1=-1.3e-3, k2=1.2e-5),
+        decentring=Decentring(p1=8.0e-5, p2=-6.0e-5),
+    )
+
+
+def _narrow_calibration(pixel_mm: float) -> CameraCalibration:
+    w = round(_NARROW_SENSOR_MM[0] / pixel_mm)
+    h = round(_NARROW_SENSOR_MM[1] / pixel_mm)
+    return CameraCalibration(
+        name=f"Synthetic narrow-angle camera {_NARROW_FOCAL_MM:g} mm",
+        kind="digital",
+        focal_mm=_NARROW_FOCAL_MM,
+        principal_point_mm=(-0.012, 0.018),
+        pixel_size_um=pixel_mm * 1000.0,
+        sensor_px=(w, h),
+        # -10 um at the corner (30 mm)
+        radial_distortion=RadialCoefficients(k1=-4.0e-7, k2=1.0e-10),
+        decentring=Decentring(p1=5.0e-7, p2=-4.0e-7),
+    )
+
+
 @dataclass(frozen=True, kw_only=True)
 class SynthOptions:
     """Options of a synthetic block (the keyword arguments of :func:`write_block`).
@@ -163,6 +227,13 @@ class SynthOptions:
         Film: the seed's LMK 15 protocol, 230 mm format scanned at ``scan_px`` x ``scan_px``
         (pixel ``240 mm / scan_px``). Digital: 35 mm lens, 36 x 24 mm sensor (the long side
         along the flight) of ``scan_px`` pixels on the long side, small Brown distortion.
+        Consumer: a 12 MP 4:3 camera without a protocol (6.4 x 4.8 mm, f 5.56 mm, about
+        30 mm equivalent) scaled to ``scan_px`` on the long side, strong barrel distortion
+        (44 px at the corner at 4000 px) and small decentring; camera.json holds only what
+        EXIF would give (f 5.5 mm, the pixel size, principal point at the centre, no
+        distortion, marked ``approximate``); the truth is in truth/block.json
+        (``true_camera``). Default flying height 400 m. Narrow: a calibrated 100 mm lens on
+        a 48 x 36 mm sensor (base/height 0.19 at 60 % overlap), default height 2000 m.
     scan_px : int
         Image size (see ``camera``), 200..20000.
     noise_px : float
@@ -194,6 +265,13 @@ class SynthOptions:
         pixel size and image size); the first camera is ``A``. The folder then has
         ``cameras/A.json``, ``cameras/B.json`` and ``image_cameras.csv`` instead of
         ``camera.json``.
+    strip_end_images, strip_end_overlap : int, float
+        A strip end joined to the rest by one pair (0: none): strip 0 alone flies its first
+        ``strip_end_images`` images and the next (the other strips leave those positions out),
+        and the first ones are moved away by a gap
+        in the flight that lowers the forward overlap between them and the rest of strip 0 to
+        ``strip_end_overlap`` (:func:`simulate_block`). Needs a number of control points
+        (``control=8``), not a perimeter layout.
     """
 
     seed: int = 0
@@ -220,10 +298,15 @@ class SynthOptions:
     targets: bool = True
     image_format: Literal["tif", "jpg"] | None = None
     second_camera_px: int | None = None
+    # a weak strip end (module and class text)
+    strip_end_images: int = 0
+    strip_end_overlap: float = 0.45
 
     def __post_init__(self) -> None:
-        if self.camera not in ("film", "digital"):
-            raise ShapeMismatch(f"camera: expected 'film' or 'digital', got {self.camera!r}")
+        if self.camera not in ("film", "digital", "consumer", "narrow"):
+            raise ShapeMismatch(
+                f"camera: expected 'film', 'digital', 'consumer' or 'narrow', got {self.camera!r}"
+            )
         if not 200 <= int(self.scan_px) <= 20000:
             raise ShapeMismatch(f"scan_px: expected 200..20000 pixels, got {self.scan_px}")
         if not float(self.noise_px) >= 0:
@@ -262,7 +345,7 @@ class BlockPlan:
     ----------
     options : SynthOptions
     calibration : CameraCalibration
-        The camera's protocol (camera.txt / camera.json).
+        The camera's protocol (camera.txt / camera.json), the TRUE camera of the rendering.
     block : SyntheticBlock
         The simulate block: truth in the simulate frame.
     interiors : tuple of InteriorOrientation
@@ -306,6 +389,9 @@ class BlockPlan:
     cameras: dict[str, CameraCalibration] = field(default_factory=dict)
     image_camera: tuple[str, ...] = ()
     image_sizes: tuple[tuple[int, int], ...] = ()
+    #: A protocol-less camera (``camera="consumer"``): the nominal camera written to
+    #: camera.json instead of ``calibration`` (the truth).
+    given_calibration: CameraCalibration | None = None
 
     def size_of(self, i: int) -> tuple[int, int]:
         """Image ``i``'s (width, height)."""
@@ -354,6 +440,7 @@ def plan_block(options: SynthOptions) -> BlockPlan:
     )
     n_px = int(o.scan_px)
     calibration: CameraCalibration
+    given_cal: CameraCalibration | None = None
     if o.camera == "film":
         calibration = lmk15_calibration()
         pixel_mm = _SCAN_EXTENT_MM / n_px
@@ -364,15 +451,26 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         size = (n_px, n_px)
         H = 1500.0 if o.flying_height_m is None else float(o.flying_height_m)
     else:
-        pixel_mm = max(_SENSOR_MM) / n_px
-        calibration = _digital_calibration(pixel_mm)
+        if o.camera == "consumer":
+            pixel_mm = max(_CONSUMER_SENSOR_MM) / n_px
+            calibration = _consumer_calibration(pixel_mm, nominal=False)
+            given_cal = _consumer_calibration(pixel_mm, nominal=True)
+            default_h = 400.0
+        elif o.camera == "narrow":
+            pixel_mm = max(_NARROW_SENSOR_MM) / n_px
+            calibration = _narrow_calibration(pixel_mm)
+            default_h = 2000.0
+        else:
+            pixel_mm = max(_SENSOR_MM) / n_px
+            calibration = _digital_calibration(pixel_mm)
+            default_h = 1000.0
         assert calibration.sensor_px is not None
         size = calibration.sensor_px
         format_mm = (size[0] * pixel_mm, size[1] * pixel_mm)
         distortion = distortion_from_calibration(
             calibration=calibration, interpolation=None, tol_mm=1e-6
         )
-        H = 1000.0 if o.flying_height_m is None else float(o.flying_height_m)
+        H = default_h if o.flying_height_m is None else float(o.flying_height_m)
     tilt = o.tilt_sigma_deg
     if tilt is None:
         tilt = 1.5 if o.camera == "film" else 0.5
@@ -397,6 +495,8 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         control_sigma_m=_CONTROL_SIGMA_M,
         control_blunders=int(o.wrong_control),
         control_blunder_m=float(o.wrong_control_m),
+        strip_end_images=int(o.strip_end_images),
+        strip_end_overlap=float(o.strip_end_overlap) if o.strip_end_images else None,
     )
     k = int(block.true_position.shape[0])
     scan_rng = np.random.default_rng(np.random.SeedSequence([int(o.seed), 5, 1]))
@@ -507,6 +607,7 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         cameras=cameras,
         image_camera=image_camera,
         image_sizes=sizes,
+        given_calibration=given_cal,
     )
 
 
@@ -731,7 +832,8 @@ def _write(
         text = write_protocol_text(calibration=plan.calibration)
         (out / "camera.txt").write_text(text, "utf-8")
     else:
-        body = json.dumps(plan.calibration.to_dict(), indent=2) + "\n"
+        written = plan.given_calibration or plan.calibration
+        body = json.dumps(written.to_dict(), indent=2) + "\n"
         (out / "camera.json").write_text(body, "utf-8")
     project = {"crs": {"horizontal": opts.crs, "vertical": opts.vertical}, "angle_unit": "deg"}
     (out / "project.json").write_text(json.dumps(project, indent=2) + "\n", "utf-8")
@@ -802,4 +904,6 @@ def _write(
         "wrong_control": wrong,
         "texture": {"cell_m": texture.cell_m, "targets": bool(opts.targets)},
     }
+    if plan.given_calibration is not None:  # a protocol-less camera: its truth
+        info["true_camera"] = plan.calibration.to_dict()
     (out / "truth" / "block.json").write_text(json.dumps(info, indent=2) + "\n", "utf-8")

@@ -251,6 +251,8 @@ def _layout(
     position_jitter_m: float,
     alternate_headings: bool,
     rng: np.random.Generator,
+    strip_end_images: int = 0,
+    strip_end_overlap: float | None = None,
 ) -> _Layout:
     scale = flying_height_m / focal_mm  # m per mm at the mean terrain
     footprint = format_mm * scale
@@ -260,13 +262,17 @@ def _layout(
     west = alternate_headings & (s_idx % 2 == 1)
     pos_j = np.where(west, images_per_strip - 1 - j_idx, j_idx)  # position along X
     keep = np.arange(strips * images_per_strip) < n_images
+    # A strip end joined by one pair: strip 0 alone flies the first positions, after a gap.
+    keep &= (s_idx == 0) | (pos_j > strip_end_images if strip_end_images else True)
     s_idx, pos_j, west = s_idx[keep], pos_j[keep], west[keep]
     k = int(keep.sum())
     grid = np.full((strips, images_per_strip), -1, dtype=np.int64)
     grid[s_idx, pos_j] = np.arange(k)
-    C = np.column_stack(
-        [pos_j * base, s_idx * spacing, np.full(k, terrain_mean_m + flying_height_m)]
-    )
+    gap = 0.0
+    if strip_end_images and strip_end_overlap is not None:
+        gap = (forward_overlap - strip_end_overlap) * float(footprint[0])
+    x = pos_j * base - np.where(pos_j < strip_end_images, gap, 0.0)
+    C = np.column_stack([x, s_idx * spacing, np.full(k, terrain_mean_m + flying_height_m)])
     C = C + rng.normal(0.0, 1.0, (k, 3)) * position_jitter_m
     tilt = np.deg2rad(tilt_sigma_deg)
     ang = np.column_stack(
@@ -280,10 +286,11 @@ def _layout(
     # centre, plus the shifts from relief (30 % covers relief up to H/2), tilt and jitter.
     tilt_shift = flying_height_m * np.tan(np.deg2rad(min(4.0 * tilt_sigma_deg, 30.0)))
     bound = 0.65 * footprint + tilt_shift + 4.0 * position_jitter_m
+    bound[0] += abs(gap)
     reach = (int(np.ceil(bound[1] / spacing)), int(np.ceil(bound[0] / base)))
     extent = np.array(
         [
-            -0.5 * footprint[0],
+            -0.5 * footprint[0] - max(gap, 0.0),
             (images_per_strip - 1) * base + 0.5 * footprint[0],
             -0.5 * footprint[1],
             (strips - 1) * spacing + 0.5 * footprint[1],
@@ -509,6 +516,8 @@ def simulate_block(
     image_blunder_sigmas: float = 20.0,
     control_blunders: int = 0,
     control_blunder_m: float = 1.0,
+    strip_end_images: int = 0,
+    strip_end_overlap: float | None = None,
 ) -> SyntheticBlock:
     """A seeded synthetic aerial block with known truth (see the module docstring).
 
@@ -571,6 +580,14 @@ def simulate_block(
     control_blunders, control_blunder_m : int, float
         Number of control points whose given coordinates get an error of this length (in a
         random direction within their given components).
+    strip_end_images, strip_end_overlap : int, float
+        A strip end joined to the block by one pair: only strip 0 flies the first
+        ``strip_end_images`` positions and the next one (along X; the other strips leave them
+        out, so that the end overlaps no other strip), and with
+        ``strip_end_overlap`` they are moved away from the rest by a gap in the flight, so that
+        the forward overlap between the last of them and the next image of strip 0 is
+        ``strip_end_overlap`` instead of ``forward_overlap`` (below ``forward_overlap``; below
+        half of it no point is seen from both sides of the gap and a third image).
 
     Returns
     -------
@@ -609,10 +626,30 @@ def simulate_block(
     if int(tie_points_per_image) < 6:
         raise ShapeMismatch("tie_points_per_image: must be >= 6")
 
+    n_end = int(strip_end_images)
+    if not 0 <= n_end < int(images_per_strip):
+        raise ShapeMismatch(
+            f"strip_end_images: must be in 0..{int(images_per_strip) - 1}, got {strip_end_images}"
+        )
+    if strip_end_overlap is not None and not 0.0 < float(strip_end_overlap) <= float(
+        forward_overlap
+    ):
+        raise ShapeMismatch(
+            f"strip_end_overlap: must be in (0, forward_overlap], got {strip_end_overlap}"
+        )
+    if n_end and k < k_full:
+        raise ShapeMismatch("strip_end_images: not with n_images")
+    if n_end and not isinstance(control, int | np.integer) and control != "none":
+        raise ShapeMismatch(
+            "strip_end_images: the perimeter control layouts need full strips; give a number "
+            "of control points"
+        )
     lay = _layout(
         strips=int(strips),
         images_per_strip=int(images_per_strip),
         n_images=k,
+        strip_end_images=n_end,
+        strip_end_overlap=None if strip_end_overlap is None else float(strip_end_overlap),
         forward_overlap=float(forward_overlap),
         side_overlap=float(side_overlap),
         focal_mm=f,
@@ -625,6 +662,7 @@ def simulate_block(
         alternate_headings=bool(alternate_headings),
         rng=streams[_S_ATTITUDE],
     )
+    k = int(lay.position.shape[0])  # fewer than k_full with a strip end
     terrain = _make_terrain(streams[_S_TERRAIN], lay.extent, relief, float(terrain_mean_m))
     R_true = rotation_matrix(lay.angles[:, 0], lay.angles[:, 1], lay.angles[:, 2])
 
@@ -680,7 +718,7 @@ def simulate_block(
             raise ShapeMismatch(
                 f"control: expected 'none', 'corners', 'corners+edges' or a count, got {control!r}"
             )
-        if k < k_full and control != "none":
+        if n_images is not None and k < k_full and control != "none":
             raise ShapeMismatch("control: a perimeter layout needs full strips (n_images unset)")
         XY = _control_sites(lay, control, float(control_spacing_bases))
         X_ctl = np.column_stack([XY, terrain.height(x=XY[:, 0], y=XY[:, 1])])

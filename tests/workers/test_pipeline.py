@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from service.photogrammetry.calibration import CameraCalibration
+from service.photogrammetry.distortion import distortion_from_calibration
 from workers.block import read_block
 from workers.errors import InputError
 from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
@@ -32,6 +34,8 @@ from workers.synth import write_block
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[2]
+#: The forward overlap across the gap of the weak strip end (60 % elsewhere).
+WEAK_OVERLAP = 0.42
 OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=4000))
 
 
@@ -389,3 +393,168 @@ def test_block_of_two_cameras_end_to_end(tmp_path: Path) -> None:
     assert not np.allclose(cal[0, 3:6], cal[1, 3:6], rtol=0, atol=1e-9)
     assert_allclose(cal[:, 0], [inputs.cameras[c].focal_mm for c in "AB"])
     _assert_accurate(_accuracy(block, work))
+
+
+# ----------------------------------------------------------------------------- issue 10: SfM
+
+
+def _sfm(work: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    meta = json.loads((work / "stages" / "sfm.json").read_text())
+    with np.load(work / "stages" / "sfm.npz") as data:
+        return meta, {k: data[k] for k in data.files}
+
+
+def _centres_after_similarity(block: Path, work: Path) -> float:
+    """RMS (GSD) of the SfM's projection centres against the truth after a 7-parameter
+    similarity: how much the free model is bent (a doming block cannot be fitted)."""
+    from service.photogrammetry.similarity3d import fit_similarity3d
+
+    meta, arr = _sfm(work)
+    C = np.einsum("kji,kj->ki", arr["R_cw"], -arr["t"])
+    t = {r["image"]: r for r in _rows(block / "truth" / "exterior.csv")}
+    T = np.array([[float(t[n][c]) for c in "XYZ"] for n in meta["images"]])
+    fit = fit_similarity3d(source=C, target=T - T.mean(axis=0))
+    gsd = float(json.loads((block / "truth" / "block.json").read_text())["gsd_m"])
+    return float(np.sqrt(np.mean(np.sum(np.asarray(fit.residuals) ** 2, axis=1)))) / gsd
+
+
+def _camera_errors_px(true: CameraCalibration, est: CameraCalibration) -> dict[str, float]:
+    """f and principal point differences, and the distortion (measured minus ideal, each
+    about its own principal point) compared over a 21 x 21 grid over the frame, in pixels."""
+    assert true.pixel_size_um is not None
+    assert true.sensor_px is not None
+    p = true.pixel_size_um / 1000
+    w, h = true.sensor_px
+    g = np.meshgrid(np.linspace(-w / 2, w / 2, 21) * p, np.linspace(-h / 2, h / 2, 21) * p)
+    grid = np.column_stack([g[0].ravel(), g[1].ravel()])
+    shift = []
+    for cam in (true, est):
+        d = distortion_from_calibration(calibration=cam, interpolation=None)
+        rel = grid - np.asarray(cam.principal_point_mm)
+        shift.append((rel - np.asarray(d.to_ideal(rel))) / p)
+    diff = np.hypot(*(shift[0] - shift[1]).T)
+    return {
+        "f": (est.focal_mm - true.focal_mm) / p,
+        "pp": float(np.hypot(*np.subtract(est.principal_point_mm, true.principal_point_mm))) / p,
+        "distortion_max": float(diff.max()),
+        "distortion_rms": float(np.sqrt(np.mean(diff**2))),
+        "true_corner": float(np.hypot(*shift[0][0])),
+    }
+
+
+def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
+    """A camera without a protocol (EXIF f 1 % off, principal point unknown, barrel distortion
+    of 10 px at the corner of a 900 px frame, decentring): COLMAP refines one shared OPENCV
+    camera; the sfm stage gives it back in our convention (meta refined_cameras) with the tie
+    observations in its ideal mm. The same block held to the EXIF pinhole (what the pipeline
+    did before) bends: its free model fits the true centres 2-3 times worse."""
+    block = tmp_path / "block"
+    write_block(
+        block,
+        seed=11,
+        strips=2,
+        images_per_strip=4,
+        camera="consumer",
+        scan_px=900,
+        terrain_relief_m=40.0,
+        check_points=4,
+    )
+    truth = CameraCalibration.from_dict(
+        json.loads((block / "truth" / "block.json").read_text())["true_camera"]
+    )
+    given = CameraCalibration.from_dict(json.loads((block / "camera.json").read_text()))
+    assert given.is_approximate
+    assert given.radial_distortion is None
+    work = tmp_path / "work"
+    run_pipeline(read_block(block), work, OPTIONS, stop_after="sfm")
+    meta, arr = _sfm(work)
+    assert len(meta["images"]) == 8
+    refined = CameraCalibration.from_dict(meta["refined_cameras"]["camera"])
+    assert refined.approximate == given.approximate
+    err = _camera_errors_px(truth, refined)
+    # f and the principal point are held at the EXIF values (REFINE_FOCAL_LENGTH: f is not
+    # determined by a nadir block); the distortion is found to a fraction of a pixel.
+    assert refined.focal_mm == pytest.approx(given.focal_mm, rel=1e-12)
+    assert 8.0 < err["true_corner"] < 14.0, err
+    assert err["distortion_max"] < 1.5, err
+    assert err["distortion_rms"] < 0.5, err
+    # The observations are the keypoints through the refined camera: their residuals in the
+    # model are at SIFT's noise level.
+    assert meta["mean_reprojection_error_px"] < 0.2, meta
+    assert arr["obs_mm"].shape[0] > 8000
+    # The same block with the EXIF camera held fixed as a pinhole.
+    pin_block = tmp_path / "pinhole"
+    shutil.copytree(block, pin_block)
+    cam = json.loads((pin_block / "camera.json").read_text())
+    del cam["approximate"]
+    (pin_block / "camera.json").write_text(json.dumps(cam))
+    pin_work = tmp_path / "pin_work"
+    run_pipeline(read_block(pin_block), pin_work, OPTIONS, stop_after="sfm")
+    pin_meta, _ = _sfm(pin_work)
+    assert "refined_cameras" not in pin_meta or not pin_meta["refined_cameras"]
+    bend = _centres_after_similarity(block, work)
+    pin_bend = _centres_after_similarity(pin_block, pin_work)
+    print(
+        f"consumer: {err}, reprojection {meta['mean_reprojection_error_px']:.3f} px "
+        f"(pinhole {pin_meta['mean_reprojection_error_px']:.3f}), centres after a "
+        f"similarity {bend:.2f} GSD (pinhole {pin_bend:.2f})"
+    )
+    assert meta["mean_reprojection_error_px"] < pin_meta["mean_reprojection_error_px"]
+    assert bend < 0.6 * pin_bend
+    # The whole chain: the adjustment with self-calibration of f (control fixes it).
+    options = dataclasses.replace(
+        OPTIONS, adjustment=AdjustmentSettings(self_calibration=("focal",))
+    )
+    run_pipeline(read_block(block), work, options)
+    acc = _accuracy(block, work)
+    print(f"consumer adjusted: {acc}")
+    assert acc["oriented"] == acc["images"] == 8
+    assert acc["check_xy"] <= 1.5, acc
+    assert acc["check_z"] <= 3.0, acc
+
+
+def test_weak_strip_end_is_joined(tmp_path: Path) -> None:
+    """Three images at a strip end joined to the block by one pair (a gap in the flight: 42 %
+    forward overlap instead of 60 %, no other strip there): plain pycolmap (default options,
+    the same database) leaves them out of the main model; the sfm stage joins them by a second
+    mapping continuing from the main model with lower thresholds, each joined image still with
+    enough 3D points."""
+    import pycolmap
+
+    block = tmp_path / "block"
+    write_block(
+        block,
+        seed=1,
+        strips=2,
+        images_per_strip=6,
+        camera="digital",
+        scan_px=800,
+        strip_end_images=3,
+        strip_end_overlap=WEAK_OVERLAP,
+        control=8,
+    )
+    names = sorted(p.name for p in (block / "images").iterdir())
+    assert len(names) == 8
+    work = tmp_path / "work"
+    run_pipeline(read_block(block), work, OPTIONS, stop_after="sfm")
+    meta, arr = _sfm(work)
+    plain_dir = tmp_path / "plain"
+    plain_dir.mkdir()
+    shutil.copy(work / "colmap" / "database.db", plain_dir / "database.db")
+    models = pycolmap.incremental_mapping(plain_dir / "database.db", block / "images", plain_dir)
+    plain = max((r.num_reg_images() for r in models.values()), default=0)
+    print(
+        f"weak strip end: {len(meta['images'])} of {len(names)} oriented, plain pycolmap "
+        f"{plain} (models {sorted(r.num_reg_images() for r in models.values())}); joined "
+        f"{meta['joined']}"
+    )
+    assert plain < len(names)
+    oriented = set(meta["images"])
+    assert len(oriented) > plain
+    assert set(meta["joined"]) <= oriented
+    # every image oriented, or named with the reason
+    warnings = " ".join(meta.get("_warnings", []))
+    for n in set(names) - oriented:
+        assert f"image '{n}' not oriented" in warnings
+    counts = np.bincount(arr["obs_image"], minlength=len(meta["images"]))
+    assert counts.min() >= OPTIONS.min_points_per_image

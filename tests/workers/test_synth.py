@@ -378,3 +378,50 @@ def test_cli_synth(tmp_path: Path) -> None:
     again = runner.invoke(app, [*args, "--scan-px", "300"])
     assert again.exit_code == 1
     assert "not an empty folder" in again.stderr
+
+
+def test_consumer_narrow_and_weak_strip_end_options(tmp_path: Path) -> None:
+    """camera="consumer" writes what EXIF gives (approximate, no distortion) and keeps the
+    truth in block.json; "narrow" has base/height 0.19; a strip end is joined by one pair."""
+    out = tmp_path / "consumer"
+    write_block(out, seed=2, strips=1, images_per_strip=2, camera="consumer", scan_px=400)
+    given = CameraCalibration.from_dict(json.loads((out / "camera.json").read_text()))
+    true = CameraCalibration.from_dict(
+        json.loads((out / "truth" / "block.json").read_text())["true_camera"]
+    )
+    assert given.is_approximate
+    assert not true.is_approximate
+    assert given.radial_distortion is None
+    assert given.principal_point_mm == (0.0, 0.0)
+    assert given.sensor_px == true.sensor_px == (400, 300)
+    assert given.focal_mm / true.focal_mm == pytest.approx(5.5 / 5.56)
+    # 44 px of barrel distortion at the corner of the full 4000 px frame (4.4 at 400 px)
+    dist = distortion_from_calibration(calibration=true, interpolation=None)
+    corner = np.array([3.2, 2.4])
+    shift = np.hypot(
+        *(corner - dist.to_ideal(corner - true.principal_point_mm) - true.principal_point_mm)
+    ) / (true.pixel_size_um / 1000)
+    assert 4.0 < shift < 5.0
+    narrow = plan_block(SynthOptions(camera="narrow", scan_px=600, strips=2, images_per_strip=3))
+    assert narrow.block.base_m / narrow.block.flying_height_m == pytest.approx(0.192, abs=0.005)
+    weak = plan_block(
+        SynthOptions(
+            camera="digital",
+            scan_px=600,
+            strips=2,
+            images_per_strip=6,
+            strip_end_images=3,
+            strip_end_overlap=0.42,
+            control=8,
+        )
+    )
+    x = np.asarray(weak.block.true_position)[:, 0]
+    strip = np.asarray(weak.block.strip)
+    assert len(x) == 8
+    assert list(np.bincount(strip)) == [6, 2]
+    footprint = weak.block.base_m / 0.4
+    assert (x[3] - x[2]) / footprint == pytest.approx(1 - 0.42, abs=0.02)
+    # no other strip next to the strip end: strip 1 starts one base after its joining image
+    assert x[strip == 1].min() > x[3] + 0.5 * weak.block.base_m
+    with pytest.raises(ShapeMismatch, match="strip_end_images"):
+        plan_block(SynthOptions(camera="digital", strip_end_images=2))

@@ -10,20 +10,73 @@ pixel), so a block of several cameras needs nothing more. COLMAP's geometric ver
 mapping and its poses are then exact in our image frame (CONVENTIONS.md:
 ``R = R_cw^T diag(1, -1, -1)``), whatever the scan's rotation, shrinkage or the lens
 distortion; only the approximation-free conversion back to mm remains.
+
+A camera without a protocol (``CameraCalibration.approximate``, e.g. from EXIF) is the
+exception: its distortion is unknown, so its keypoints stay as measured and its images share
+ONE COLMAP camera (:data:`APPROXIMATE_MODEL`, started from the approximate f and principal
+point with zero distortion) that COLMAP's mapping refines in every bundle adjustment (a
+consumer lens held to a pinhole bends the block, PITFALLS.md). After the mapping that camera
+is converted into ours (:func:`service.photogrammetry.colmap_camera.calibration_from_colmap`:
+f in mm at the given pixel size, principal point, Brown K1, K2 and, for OPENCV, P1, P2), saved
+as ``meta["refined_cameras"][camera name]`` (``CameraCalibration.to_dict()``, still marked
+approximate), and the tie observations of its images are given in ideal mm of that refined
+camera (its distortion removed), so that the adjustment can start there.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 
 from service.crs import LocalFrame
+from service.photogrammetry.calibration import CameraCalibration
+from service.photogrammetry.colmap_camera import (
+    calibration_from_colmap,
+    colmap_params_from_calibration,
+)
+from service.photogrammetry.distortion import ColmapModel, distortion_from_calibration
+from service.photogrammetry.interior import InteriorOrientation
 
 from .. import colmap
 from ..errors import StageFailed
 from ..pipeline import StageContext
 from .interior import interior_orientations
+
+#: The COLMAP model refined for a camera without a protocol. On synthetic consumer blocks
+#: (barrel distortion of 44 px at the corner of a 4000 px frame, decentring of a few um,
+#: bench/pipeline.py --consumer) OPENCV (radial k1, k2 and tangential p1, p2) ...
+APPROXIMATE_MODEL: ColmapModel = "OPENCV"
+#: Whether COLMAP refines the focal length and the principal point of such a camera too (the
+#: distortion it always refines). On a nadir block f is not determined by the images: with
+#: every camera looking down, f (1 + e) and a model stretched by (1 + e) in height give the same
+#: pixels whatever the relief, only the small tilts tell them apart. COLMAP then moved f by
+#: +3.5 % (30 m relief) and +13 % (100 m) from an EXIF value 1 % off (synthetic consumer
+#: blocks, 2 x 4 images), stretching the model with it; held at the EXIF value, f is left to
+#: the adjustment, where control heights and the priors determine it. The principal point is
+#: nearly inseparable from the attitudes (COLMAP's own default: not refined).
+REFINE_FOCAL_LENGTH = False
+REFINE_PRINCIPAL_POINT = False
+
+
+def _approximate_camera(ctx: StageContext, name: str) -> CameraCalibration | None:
+    """The image's camera if it has no protocol (digital, fields marked approximate)."""
+    cam = ctx.inputs.camera_of(name)
+    return cam if cam.is_approximate and cam.kind == "digital" else None
+
+
+def _with_size(cam: CameraCalibration, width: int, height: int) -> CameraCalibration:
+    if cam.sensor_px is None:
+        return dataclasses.replace(cam, sensor_px=(int(width), int(height)))
+    if tuple(cam.sensor_px) != (int(width), int(height)):
+        raise StageFailed(
+            f"camera {cam.name!r}: sensor_px {cam.sensor_px[0]} x {cam.sensor_px[1]} but its "
+            f"images are {width} x {height} px",
+            stage="features",
+            code="bad_input",
+        )
+    return cam
 
 
 def _virtual(ctx: StageContext) -> dict[str, dict[str, float]]:
@@ -70,6 +123,29 @@ def features(ctx: StageContext) -> None:
         for name in inputs.images
     ]
     cameras = {name: _colmap_camera(virt[name]) for name in inputs.images}
+    # Cameras without a protocol: one COLMAP camera per camera, refined in the mapping.
+    approximate: dict[str, str] = {}  # image -> camera name
+    for k, name in enumerate(inputs.images):
+        cam = _approximate_camera(ctx, name)
+        if cam is None:
+            continue
+        cam_name = inputs.image_camera[name]
+        key = f"camera:{cam_name}"
+        approximate[name] = cam_name
+        images[k] = dataclasses.replace(images[k], camera_key=key)
+        cameras.pop(name)
+        if key not in cameras:
+            v = virt[name]
+            sized = _with_size(cam, int(v["w"]), int(v["h"]))
+            cameras[key] = colmap.ColmapCamera(
+                model=APPROXIMATE_MODEL,
+                width=int(v["w"]),
+                height=int(v["h"]),
+                params=colmap_params_from_calibration(
+                    calibration=dataclasses.replace(sized, radial_distortion=None, decentring=None),
+                    model=APPROXIMATE_MODEL,
+                ),
+            )
     m = ctx.options.matching
     report = colmap.extract_features(
         database_path=db,
@@ -93,9 +169,18 @@ def features(ctx: StageContext) -> None:
         return fn
 
     colmap.transform_keypoints(
-        database_path=db, transforms={name: to_virtual(name) for name in inputs.images}
+        database_path=db,
+        transforms={name: to_virtual(name) for name in inputs.images if name not in approximate},
     )
-    ctx.save({"keypoints": dict(report.keypoints), "virtual": virt})
+    refine = sorted({int(report.camera_ids[f"camera:{c}"]) for c in approximate.values()})
+    ctx.save(
+        {
+            "keypoints": dict(report.keypoints),
+            "virtual": virt,
+            "approximate_images": approximate,
+            "refine_camera_ids": refine,
+        }
+    )
 
 
 def spatial_positions(ctx: StageContext) -> dict[str, list[float]] | None:
@@ -160,13 +245,25 @@ def matching(ctx: StageContext) -> None:
 def sfm(ctx: StageContext) -> None:
     db = ctx.workdir / "colmap" / "database.db"
     out_dir = ctx.workdir / "colmap" / "sparse"
+    fmeta = ctx.load("features")[0]
+    approximate: dict[str, str] = dict(fmeta.get("approximate_images", {}))
     rec = colmap.reconstruct(
         database_path=db,
         image_dir=ctx.inputs.image_dir,
         output_dir=out_dir,
-        options=colmap.MapperOptions(min_points_per_image=ctx.options.min_points_per_image),
+        options=colmap.MapperOptions(
+            min_points_per_image=ctx.options.min_points_per_image,
+            refine_cameras=tuple(int(c) for c in fmeta.get("refine_camera_ids", [])),
+            refine_focal_length=REFINE_FOCAL_LENGTH,
+            refine_principal_point=REFINE_PRINCIPAL_POINT,
+        ),
         cancel=ctx.cancelled,
     )
+    for name, where in rec.joined.items():
+        ctx.warnings.append(
+            f"image '{name}' joined to the block by a second mapping with lower thresholds "
+            f"({where})"
+        )
     for name, reason in rec.unregistered.items():
         ctx.warnings.append(f"image '{name}' not oriented: {reason}")
     for other in rec.other_models:
@@ -204,8 +301,21 @@ def sfm(ctx: StageContext) -> None:
         sel = ti == k
         xy[sel] = rec.images[name].keypoints[tk[sel]]
     obs_mm = np.column_stack([(xy[:, 0] - w[ti] / 2) * p[ti], (h[ti] / 2 - xy[:, 1]) * p[ti]])
+    refined = _refined_cameras(ctx, rec, names, approximate)
+    for k, name in enumerate(names):
+        if name in approximate:
+            sel = ti == k
+            obs_mm[sel] = refined[approximate[name]][1].pixel_to_ideal_mm(xy[sel])
+    for cam_name, (_cal, _io, note) in refined.items():
+        ctx.warnings.append(f"camera '{cam_name}' (no protocol) refined by COLMAP: {note}")
     ctx.save(
-        {"images": names},
+        {
+            "images": names,
+            "refined_cameras": {c: v[0].to_dict() for c, v in refined.items()},
+            "refined_camera_model": APPROXIMATE_MODEL if refined else None,
+            "joined": dict(rec.joined),
+            "mean_reprojection_error_px": rec.mean_reprojection_error,
+        },
         {
             "R_cw": np.asarray([rec.images[n].R_cw for n in names]),
             "t": np.asarray([rec.images[n].t for n in names]),
@@ -215,3 +325,47 @@ def sfm(ctx: StageContext) -> None:
             "obs_mm": obs_mm,
         },
     )
+
+
+def _refined_cameras(
+    ctx: StageContext,
+    rec: colmap.Reconstruction,
+    names: list[str],
+    approximate: dict[str, str],
+) -> dict[str, tuple[CameraCalibration, InteriorOrientation, str]]:
+    """Each refined COLMAP camera in our convention, with the interior orientation of its
+    images (pixel -> ideal mm) and a line for the warnings."""
+    out: dict[str, tuple[CameraCalibration, InteriorOrientation, str]] = {}
+    for name in names:
+        cam_name = approximate.get(name)
+        if cam_name is None or cam_name in out:
+            continue
+        cc = rec.images[name].camera
+        given = _with_size(ctx.inputs.cameras[cam_name], cc.width, cc.height)
+        conv = calibration_from_colmap(
+            model=cc.model, params=cc.params, width=cc.width, height=cc.height, base=given
+        )
+        cal = conv.calibration
+        assert cal.pixel_size_um is not None
+        pix = cal.pixel_size_um / 1000.0
+        dist = distortion_from_calibration(calibration=cal, interpolation=None)
+        io = InteriorOrientation.digital(
+            width=cc.width,
+            height=cc.height,
+            pixel_size_mm=pix,
+            principal_point_mm=cal.principal_point_mm,
+            distortion=dist,
+        )
+        corner = np.array([[cc.width / 2 * pix, cc.height / 2 * pix]])
+        ideal = np.asarray(dist.to_ideal(corner - np.asarray(cal.principal_point_mm)))
+        shift_px = float(np.hypot(*(corner - np.asarray(cal.principal_point_mm) - ideal)[0]) / pix)
+        note = (
+            f"f {given.focal_mm:.4f} -> {cal.focal_mm:.4f} mm "
+            f"({100 * (cal.focal_mm / given.focal_mm - 1):+.2f} %), principal point "
+            f"({cal.principal_point_mm[0]:+.4f}, {cal.principal_point_mm[1]:+.4f}) mm, "
+            f"distortion {shift_px:.1f} px at the corner ({APPROXIMATE_MODEL})"
+        )
+        if conv.max_error_px > 0.01:
+            note += f"; fy/fx {conv.aspect:.6f} left out ({conv.max_error_px:.3f} px)"
+        out[cam_name] = (cal, io, note)
+    return out
