@@ -64,7 +64,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, NoReturn, Protocol, TypeVar
+from typing import Any, Literal, NoReturn, Protocol, TypeVar
 
 import numpy as np
 import pycolmap
@@ -360,6 +360,10 @@ class MapperOptions:
     join_abs_pose_min_num_inliers, join_abs_pose_min_inlier_ratio, join_min_num_matches :
         The thresholds of that second mapping (first pass: 30, 0.25, 15). The 3D-point check
         (``min_points_per_image``) applies to the joined images as to all others.
+    join_min_common_points, join_sim3_max_error :
+        A separate model is first carried into the kept one by a similarity fitted to their
+        common tie points: at least this many inliers, within this fraction of the median
+        camera-to-point distance (``_join_weak_parts``).
     """
 
     min_points_per_image: int = 30
@@ -379,6 +383,8 @@ class MapperOptions:
     join_abs_pose_min_num_inliers: int = 12
     join_abs_pose_min_inlier_ratio: float = 0.1
     join_min_num_matches: int = 10
+    join_min_common_points: int = 6
+    join_sim3_max_error: float = 0.005
 
 
 # ----------------------------------------------------------------------------- results
@@ -1423,6 +1429,8 @@ def reconstruct(
         join_abs_pose_min_num_inliers=opts.join_abs_pose_min_num_inliers,
         join_abs_pose_min_inlier_ratio=opts.join_abs_pose_min_inlier_ratio,
         join_min_num_matches=opts.join_min_num_matches,
+        join_min_common_points=opts.join_min_common_points,
+        join_sim3_max_error=opts.join_sim3_max_error,
     )
     _check_threads(opts.num_threads)
     if opts.min_model_size < 2:
@@ -1487,6 +1495,7 @@ def reconstruct(
             camera_ids=sorted(state.cameras),
             all_names=all_names,
             others=others,
+            other_recs=recs[1:],
             cancel=cancel,
         )
         for name, count in more_dropped.items():
@@ -1544,13 +1553,25 @@ def _join_weak_parts(
     camera_ids: Sequence[int],
     all_names: Sequence[str],
     others: Sequence[tuple[str, ...]],
+    other_recs: Sequence[pycolmap.Reconstruction],
     cancel: CancelCheck | None,
 ) -> tuple[pycolmap.Reconstruction, dict[str, str], dict[str, int], int]:
-    """Register the images left out of ``rec`` that have a verified pair with one of its
-    images, by a second incremental mapping continuing from ``rec`` (``input_path``) with the
-    lowered ``join_*`` thresholds and one model only; the structure-less fallback stays off
-    and the 3D-point check is applied again. The result replaces ``rec`` only if it holds
-    every image of ``rec`` and more.
+    """Join the images left out of ``rec``.
+
+    1. Every other model that shares tie points with ``rec`` (the same keypoint of an image in
+       both, or the two ends of an inlier match of a verified pair between an image of each)
+       is carried into ``rec``'s frame by a 7-parameter similarity fitted to those common
+       points (pycolmap ``estimate_sim3d_robust``, LO-RANSAC, inlier threshold
+       ``join_sim3_max_error`` times the median camera-to-point distance of ``rec``; at least
+       ``join_min_common_points`` inliers), and its images are added to ``rec`` with the
+       transformed poses.
+    2. A second incremental mapping continues from that model (``input_path``): it
+       retriangulates every track between the registered images (so the added images get
+       their own 3D points), runs a global bundle adjustment, and registers any other image
+       with a verified pair to the model with the lowered ``join_*`` thresholds; the
+       structure-less fallback stays off, and the 3D-point check is applied again.
+
+    The result replaces ``rec`` only if it holds every image of ``rec`` and more.
 
     Returns the model, the joined images (name -> where they were), the images the check
     deregistered and the number of single-image points deleted.
@@ -1564,6 +1585,9 @@ def _join_weak_parts(
     ]
     if not candidates:
         return rec, {}, {}, 0
+    merged: dict[str, str] = {}
+    for other in other_recs:
+        merged.update(_merge_by_similarity(rec, other, database_path, opts))
     seed_dir, join_dir = output_dir / "join_input", output_dir / "join"
     for d in (seed_dir, join_dir):
         if d.exists():
@@ -1616,7 +1640,90 @@ def _join_weak_parts(
             if model is not None
             else "unregistered by the first mapping"
         )
+        if name in merged:
+            where[name] += f", {merged[name]}"
     return best, where, dropped, n_single
+
+
+def _keypoint_points(rec: pycolmap.Reconstruction) -> dict[int, dict[int, int]]:
+    """image id -> {keypoint index -> 3D point id} of the registered images."""
+    out: dict[int, dict[int, int]] = {}
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        out[int(iid)] = {k: int(p.point3D_id) for k, p in enumerate(im.points2D) if p.has_point3D()}
+    return out
+
+
+def _merge_by_similarity(
+    rec: pycolmap.Reconstruction,
+    other: pycolmap.Reconstruction,
+    database_path: Path,
+    opts: MapperOptions,
+) -> dict[str, str]:
+    """Step 1 of :func:`_join_weak_parts` for one other model; returns the added images."""
+    main_ids = {int(i) for i in rec.reg_image_ids()}
+    new_ids = [int(i) for i in other.reg_image_ids() if int(i) not in main_ids]
+    if not new_ids:
+        return {}
+    ka, kb = _keypoint_points(rec), _keypoint_points(other)
+    pairs: set[tuple[int, int]] = set()
+    for iid in set(ka) & set(kb):  # an image in both models
+        pairs.update((pa, kb[iid][k]) for k, pa in ka[iid].items() if k in kb[iid])
+    with _database(database_path) as db:
+        tvg_ids, tvgs = db.read_two_view_geometries()
+    for pid, g in zip(tvg_ids, tvgs, strict=True):
+        if int(g.config) not in _USABLE_CONFIGS:
+            continue
+        i, j = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pid)))
+        m = np.asarray(g.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        for a_img, b_img, cols in ((i, j, (0, 1)), (j, i, (1, 0))):
+            if a_img in ka and b_img in kb:
+                for a_kp, b_kp in m[:, cols]:
+                    pa, pb = ka[a_img].get(int(a_kp)), kb[b_img].get(int(b_kp))
+                    if pa is not None and pb is not None:
+                        pairs.add((pa, pb))
+    if len(pairs) < int(opts.join_min_common_points):
+        return {}
+    ordered = sorted(pairs)
+    tgt = np.array([rec.point3D(a).xyz for a, _ in ordered], dtype=np.float64)
+    src = np.array([other.point3D(b).xyz for _, b in ordered], dtype=np.float64)
+    centres = np.array([rec.image(i).projection_center() for i in main_ids])
+    depth = float(np.median(np.linalg.norm(tgt[:, None, :] - centres[None, :, :], axis=2).min(1)))
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = float(opts.join_sim3_max_error) * depth
+    # pycolmap 4.2.1 returns a dict (tgt_from_src, num_inliers, inlier_mask); its stub says Sim3d
+    found: Any = pycolmap.estimate_sim3d_robust(src, tgt, ransac)
+    if found is None or int(found["num_inliers"]) < int(opts.join_min_common_points):
+        return {}
+    sim = found["tgt_from_src"]
+    scale = float(sim.scale)
+    R_s = np.asarray(sim.rotation.matrix(), dtype=np.float64)
+    t_s = np.asarray(sim.translation, dtype=np.float64).reshape(3)
+    added: dict[str, str] = {}
+    for iid in new_ids:
+        im = other.image(iid)
+        if int(im.frame_id) != iid:  # the trivial frames of extract_features
+            continue
+        pose = im.cam_from_world()
+        # x_cam ~ R_b X_b + t_b with X_b = R_s^T (X_a - t_s) / s, scaled by s:
+        R = np.asarray(pose.rotation.matrix(), dtype=np.float64) @ R_s.T
+        t = scale * np.asarray(pose.translation, dtype=np.float64).reshape(3) - R @ t_s
+        rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+        cam_id = int(im.camera_id)
+        if not rec.exists_camera(cam_id):
+            rec.add_camera_with_trivial_rig(other.camera(cam_id))
+        if rec.exists_image(iid):
+            rec.frame(iid).rig_from_world = rigid
+            rec.register_frame(iid)
+        else:
+            kp = np.array([p.xy for p in im.points2D], dtype=np.float64).reshape(-1, 2)
+            fresh = pycolmap.Image(name=str(im.name), keypoints=kp, camera_id=cam_id, image_id=iid)
+            rec.add_image_with_trivial_frame(fresh, rigid)
+        added[str(im.name)] = (
+            f"carried over by a similarity fitted to {int(found['num_inliers'])} of "
+            f"{len(ordered)} common tie points"
+        )
+    return added
 
 
 def _convert(

@@ -406,7 +406,7 @@ def _sfm(work: Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 def _centres_after_similarity(block: Path, work: Path) -> float:
     """RMS (GSD) of the SfM's projection centres against the truth after a 7-parameter
-    similarity: how much the free model is bent (a doming block cannot be fitted)."""
+    similarity: how much the free model is bent (a dome cannot be fitted away)."""
     from service.photogrammetry.similarity3d import fit_similarity3d
 
     meta, arr = _sfm(work)
@@ -500,7 +500,7 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
         f"similarity {bend:.2f} GSD (pinhole {pin_bend:.2f})"
     )
     assert meta["mean_reprojection_error_px"] < pin_meta["mean_reprojection_error_px"]
-    assert bend < 0.6 * pin_bend
+    assert bend < 0.5 * pin_bend
     # The whole chain: the adjustment with self-calibration of f (control fixes it).
     options = dataclasses.replace(
         OPTIONS, adjustment=AdjustmentSettings(self_calibration=("focal",))
