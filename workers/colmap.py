@@ -1485,8 +1485,9 @@ def reconstruct(
     watch.check()
     registered = set(_model_names(rec))
     joined: dict[str, str] = {}
+    join_notes: dict[str, str] = {}
     if opts.join_weak_parts:
-        rec, joined, more_dropped, more_single = _join_weak_parts(
+        rec, joined, more_dropped, more_single, join_notes = _join_weak_parts(
             rec=rec,
             database_path=database_path,
             image_dir=image_dir,
@@ -1515,6 +1516,8 @@ def reconstruct(
     for name in all_names:
         if name not in registered and name not in unregistered:
             unregistered[name] = _unregistered_reason(name, state, registered, others)
+            if name in join_notes:
+                unregistered[name] += f"; not joined: {join_notes[name]}"
     if len(registered) < 2:
         raise NoModelError(
             f"{len(registered)} image(s) left in the model; "
@@ -1555,7 +1558,7 @@ def _join_weak_parts(
     others: Sequence[tuple[str, ...]],
     other_recs: Sequence[pycolmap.Reconstruction],
     cancel: CancelCheck | None,
-) -> tuple[pycolmap.Reconstruction, dict[str, str], dict[str, int], int]:
+) -> tuple[pycolmap.Reconstruction, dict[str, str], dict[str, int], int, dict[str, str]]:
     """Join the images left out of ``rec``.
 
     1. Every other model that shares tie points with ``rec`` (the same keypoint of an image in
@@ -1574,7 +1577,8 @@ def _join_weak_parts(
     The result replaces ``rec`` only if it holds every image of ``rec`` and more.
 
     Returns the model, the joined images (name -> where they were), the images the check
-    deregistered and the number of single-image points deleted.
+    deregistered, the number of single-image points deleted, and why the images of other
+    models that could not be carried over were not.
     """
     registered = set(_model_names(rec))
     state = _read_db_state(database_path, int(opts.join_min_num_matches))
@@ -1584,10 +1588,14 @@ def _join_weak_parts(
         if n not in registered and any(p in registered for p, _ in state.partners.get(n, []))
     ]
     if not candidates:
-        return rec, {}, {}, 0
+        return rec, {}, {}, 0, {}
     merged: dict[str, str] = {}
+    failed: dict[str, str] = {}
     for other in other_recs:
-        merged.update(_merge_by_similarity(rec, other, database_path, opts))
+        added, why = _merge_by_similarity(rec, other, database_path, opts)
+        merged.update(added)
+        if why:
+            failed.update({str(other.image(i).name): why for i in other.reg_image_ids()})
     seed_dir, join_dir = output_dir / "join_input", output_dir / "join"
     for d in (seed_dir, join_dir):
         if d.exists():
@@ -1626,12 +1634,12 @@ def _join_weak_parts(
     shutil.rmtree(seed_dir, ignore_errors=True)
     best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
     if best is None:
-        return rec, {}, {}, 0
+        return rec, {}, {}, 0, failed
     dropped = _drop_weak_images(best, int(opts.min_points_per_image))
     n_single = _drop_single_image_points(best)
     new = set(_model_names(best))
     if not registered <= new or len(new) <= len(registered):
-        return rec, {}, {}, 0
+        return rec, {}, {}, 0, failed
     where: dict[str, str] = {}
     for name in sorted(new - registered):
         model = next((m for m in others if name in m), None)
@@ -1642,7 +1650,7 @@ def _join_weak_parts(
         )
         if name in merged:
             where[name] += f", {merged[name]}"
-    return best, where, dropped, n_single
+    return best, where, dropped, n_single, failed
 
 
 def _keypoint_points(rec: pycolmap.Reconstruction) -> dict[int, dict[int, int]]:
@@ -1659,12 +1667,13 @@ def _merge_by_similarity(
     other: pycolmap.Reconstruction,
     database_path: Path,
     opts: MapperOptions,
-) -> dict[str, str]:
-    """Step 1 of :func:`_join_weak_parts` for one other model; returns the added images."""
+) -> tuple[dict[str, str], str]:
+    """Step 1 of :func:`_join_weak_parts` for one other model; returns the added images, or
+    why none was added."""
     main_ids = {int(i) for i in rec.reg_image_ids()}
     new_ids = [int(i) for i in other.reg_image_ids() if int(i) not in main_ids]
     if not new_ids:
-        return {}
+        return {}, ""
     ka, kb = _keypoint_points(rec), _keypoint_points(other)
     pairs: set[tuple[int, int]] = set()
     for iid in set(ka) & set(kb):  # an image in both models
@@ -1682,8 +1691,12 @@ def _merge_by_similarity(
                     pa, pb = ka[a_img].get(int(a_kp)), kb[b_img].get(int(b_kp))
                     if pa is not None and pb is not None:
                         pairs.add((pa, pb))
-    if len(pairs) < int(opts.join_min_common_points):
-        return {}
+    need = int(opts.join_min_common_points)
+    if len(pairs) < need:
+        return {}, (
+            f"its model shares {len(pairs)} tie points with the kept one (>= {need} needed "
+            "for a similarity: the scale across the link is not determined by the images)"
+        )
     ordered = sorted(pairs)
     tgt = np.array([rec.point3D(a).xyz for a, _ in ordered], dtype=np.float64)
     src = np.array([other.point3D(b).xyz for _, b in ordered], dtype=np.float64)
@@ -1693,8 +1706,12 @@ def _merge_by_similarity(
     ransac.max_error = float(opts.join_sim3_max_error) * depth
     # pycolmap 4.2.1 returns a dict (tgt_from_src, num_inliers, inlier_mask); its stub says Sim3d
     found: Any = pycolmap.estimate_sim3d_robust(src, tgt, ransac)
-    if found is None or int(found["num_inliers"]) < int(opts.join_min_common_points):
-        return {}
+    if found is None or int(found["num_inliers"]) < need:
+        n_in = 0 if found is None else int(found["num_inliers"])
+        return {}, (
+            f"no similarity to the kept model: {n_in} of its {len(ordered)} common tie points "
+            f"agree (>= {need} needed)"
+        )
     sim = found["tgt_from_src"]
     scale = float(sim.scale)
     R_s = np.asarray(sim.rotation.matrix(), dtype=np.float64)
@@ -1723,7 +1740,7 @@ def _merge_by_similarity(
             f"carried over by a similarity fitted to {int(found['num_inliers'])} of "
             f"{len(ordered)} common tie points"
         )
-    return added
+    return added, ""
 
 
 def _convert(
