@@ -404,9 +404,9 @@ def _sfm(work: Path) -> tuple[dict, dict[str, np.ndarray]]:
         return meta, {k: data[k] for k in data.files}
 
 
-def _centres_after_similarity(block: Path, work: Path) -> float:
-    """RMS (GSD) of the SfM's projection centres against the truth after a 7-parameter
-    similarity: how much the free model is bent (a dome cannot be fitted away)."""
+def _centre_residuals(block: Path, work: Path) -> dict[str, float]:
+    """Each SfM projection centre's distance (GSD) from the truth after a 7-parameter
+    similarity of all: how much the free model is bent (a dome cannot be fitted away)."""
     from service.photogrammetry.similarity3d import fit_similarity3d
 
     meta, arr = _sfm(work)
@@ -415,7 +415,13 @@ def _centres_after_similarity(block: Path, work: Path) -> float:
     T = np.array([[float(t[n][c]) for c in "XYZ"] for n in meta["images"]])
     fit = fit_similarity3d(source=C, target=T - T.mean(axis=0))
     gsd = float(json.loads((block / "truth" / "block.json").read_text())["gsd_m"])
-    return float(np.sqrt(np.mean(np.sum(np.asarray(fit.residuals) ** 2, axis=1)))) / gsd
+    d = np.linalg.norm(np.asarray(fit.residuals), axis=1) / gsd
+    return dict(zip(meta["images"], d.tolist(), strict=True))
+
+
+def _centres_after_similarity(block: Path, work: Path) -> float:
+    """RMS of :func:`_centre_residuals` (GSD)."""
+    return float(np.sqrt(np.mean(np.square(list(_centre_residuals(block, work).values())))))
 
 
 def _camera_errors_px(true: CameraCalibration, est: CameraCalibration) -> dict[str, float]:
@@ -455,7 +461,7 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
         strips=2,
         images_per_strip=4,
         camera="consumer",
-        scan_px=900,
+        scan_px=800,
         terrain_relief_m=40.0,
         check_points=4,
     )
@@ -472,9 +478,10 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     refined = CameraCalibration.from_dict(meta["refined_cameras"]["camera"])
     assert refined.approximate == given.approximate
     err = _camera_errors_px(truth, refined)
-    # f and the principal point are held at the EXIF values (REFINE_FOCAL_LENGTH: f is not
-    # determined by a nadir block); the distortion is found to a fraction of a pixel.
+    # f is held at the EXIF value (REFINE_FOCAL_LENGTH: a nadir block does not determine
+    # it); the principal point (5 px off at the start) and the distortion are found.
     assert refined.focal_mm == pytest.approx(given.focal_mm, rel=1e-12)
+    assert err["pp"] < 1.0, err
     assert 8.0 < err["true_corner"] < 14.0, err
     assert err["distortion_max"] < 1.5, err
     assert err["distortion_rms"] < 0.5, err
@@ -501,9 +508,10 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     )
     assert meta["mean_reprojection_error_px"] < pin_meta["mean_reprojection_error_px"]
     assert bend < 0.5 * pin_bend
-    # The whole chain: the adjustment with self-calibration of f (control fixes it).
+    # The whole chain: the adjustment (on the given camera: f and principal point
+    # self-calibrated from there, the distortion already removed from the observations).
     options = dataclasses.replace(
-        OPTIONS, adjustment=AdjustmentSettings(self_calibration=("focal",))
+        OPTIONS, adjustment=AdjustmentSettings(self_calibration=("focal", "principal_point"))
     )
     run_pipeline(read_block(block), work, options)
     acc = _accuracy(block, work)
@@ -558,3 +566,7 @@ def test_weak_strip_end_is_joined(tmp_path: Path) -> None:
         assert f"image '{n}' not oriented" in warnings
     counts = np.bincount(arr["obs_image"], minlength=len(meta["images"]))
     assert counts.min() >= OPTIONS.min_points_per_image
+    # the joined images are where they belong (measured: 0.24-0.52 GSD for all images)
+    residual = _centre_residuals(block, work)
+    print(f"centres after a similarity (GSD): {residual}")
+    assert max(residual.values()) < 1.5, residual

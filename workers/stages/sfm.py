@@ -44,20 +44,25 @@ from ..errors import StageFailed
 from ..pipeline import StageContext
 from .interior import interior_orientations
 
-#: The COLMAP model refined for a camera without a protocol. On synthetic consumer blocks
-#: (barrel distortion of 44 px at the corner of a 4000 px frame, decentring of a few um,
-#: bench/pipeline.py --consumer) OPENCV (radial k1, k2 and tangential p1, p2) ...
+#: The COLMAP model refined for a camera without a protocol: OPENCV (k1, k2 and the
+#: decentring p1, p2; one f per axis, whose ratio our model leaves out and the conversion
+#: reports). Synthetic consumer blocks (2 x 4 images of 1000 x 750 px, barrel distortion of
+#: 12 px at the corner, decentring of 0.5 px, EXIF f 1 % off, principal point 4 px off): the
+#: distortion found to 0.15-0.6 px (max over the frame), the reprojection error 0.11-0.14 px
+#: as with the true camera held fixed, where the EXIF pinhole gave 0.12-0.16 px and a bent
+#: model (projection centres 6.4 GSD off the truth after a similarity, against 0.09 GSD with
+#: the true camera and 0.27-0.43 GSD with this one).
 APPROXIMATE_MODEL: ColmapModel = "OPENCV"
 #: Whether COLMAP refines the focal length and the principal point of such a camera too (the
 #: distortion it always refines). On a nadir block f is not determined by the images: with
-#: every camera looking down, f (1 + e) and a model stretched by (1 + e) in height give the same
-#: pixels whatever the relief, only the small tilts tell them apart. COLMAP then moved f by
-#: +3.5 % (30 m relief) and +13 % (100 m) from an EXIF value 1 % off (synthetic consumer
-#: blocks, 2 x 4 images), stretching the model with it; held at the EXIF value, f is left to
-#: the adjustment, where control heights and the priors determine it. The principal point is
-#: nearly inseparable from the attitudes (COLMAP's own default: not refined).
+#: every camera looking down, f (1 + e) and a model stretched by (1 + e) in depth give the same
+#: pixels, and only the small tilts tell them apart. Refined, f moved by +3.5 % (30 m relief)
+#: and +13 % (100 m) from an EXIF value 1 % off (synthetic consumer blocks, 2 x 4 images);
+#: held at the EXIF value it is left to the adjustment, where control heights and its prior
+#: determine it. The principal point is found (0.26-0.36 px off on the same blocks, from 4 px
+#: off at the start) and leaving it at the sensor centre cost 2.4-3.6 GSD at the centres.
 REFINE_FOCAL_LENGTH = False
-REFINE_PRINCIPAL_POINT = False
+REFINE_PRINCIPAL_POINT = True
 
 
 def _approximate_camera(ctx: StageContext, name: str) -> CameraCalibration | None:
