@@ -51,7 +51,10 @@ from .interior import interior_orientations
 #: distortion found to 0.15-0.6 px (max over the frame), the reprojection error 0.11-0.14 px
 #: as with the true camera held fixed, where the EXIF pinhole gave 0.12-0.16 px and a bent
 #: model (projection centres 6.4 GSD off the truth after a similarity, against 0.09 GSD with
-#: the true camera and 0.27-0.43 GSD with this one).
+#: the true camera and 0.27-0.43 GSD with this one). Without the decentring terms the
+#: principal point takes their place: RADIAL 3.2 px off, distortion 5.9 px off at worst,
+#: centres 4.5 GSD; SIMPLE_RADIAL 3.4 px, 6.5 px, 4.8 GSD (OPENCV: 0.26 px, 0.15 px, 0.27 GSD;
+#: all with the principal point refined, the same block).
 APPROXIMATE_MODEL: ColmapModel = "OPENCV"
 #: Whether COLMAP refines the focal length and the principal point of such a camera too (the
 #: distortion it always refines). On a nadir block f is not determined by the images: with
