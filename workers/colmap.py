@@ -20,10 +20,12 @@ Stages
     them (``match_image_pairs``).
 :func:`reconstruct`
     Incremental mapping with every camera fixed (``ba_refine_*`` and the mapper's
-    ``abs_pose_refine_*`` off, all cameras in ``constant_cameras``) and the structure-less
-    registration fallback off (PITFALLS.md); the largest model is kept, every registered image
-    is checked for enough 3D points, and every image that is not in the result is named with a
-    reason.
+    ``abs_pose_refine_*`` off, all cameras in ``constant_cameras``) but those named in
+    ``MapperOptions.refine_cameras`` (refined in every bundle adjustment), and the
+    structure-less registration fallback off (PITFALLS.md); the largest model is kept, images
+    left out of it with a verified pair to it are registered by a second mapping continuing
+    from it with lower thresholds (``join_weak_parts``), every registered image is checked for
+    enough 3D points, and every image that is not in the result is named with a reason.
 
 Conventions
 -----------
@@ -62,7 +64,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, NoReturn, Protocol, TypeVar
+from typing import Any, Literal, NoReturn, Protocol, TypeVar
 
 import numpy as np
 import pycolmap
@@ -91,6 +93,8 @@ __all__ = [
     "NoModelError",
     "Reconstruction",
     "RegisteredImage",
+    "camera_cam_from_img",
+    "camera_img_from_cam",
     "colmap_versions",
     "extract_features",
     "match",
@@ -176,7 +180,8 @@ class ColmapCamera:
 
     Usually :func:`service.photogrammetry.distortion.approximate_colmap_camera`'s result
     (:meth:`from_approximation`); it is a stand-in for matching and the first orientation
-    only and is held fixed in the mapping.
+    only and is held fixed in the mapping, unless its id is in
+    :attr:`MapperOptions.refine_cameras` (a camera without a protocol).
     """
 
     model: str
@@ -337,6 +342,28 @@ class MapperOptions:
         Seed of pycolmap's RANSAC (>= 0: reproducible up to thread scheduling).
     num_threads : int
         -1: all cores.
+    refine_cameras : tuple of int
+        COLMAP camera ids whose intrinsics the mapping refines (cameras without a protocol:
+        focal length and the model's distortion in every bundle adjustment, the principal
+        point with ``refine_principal_point``); every other camera is held fixed
+        (``constant_cameras``). The mapper's absolute-pose refinement of the intrinsics
+        stays off: it would move a fixed camera at its first registration.
+    refine_focal_length, refine_principal_point : bool
+        ``ba_refine_focal_length`` and ``ba_refine_principal_point`` for ``refine_cameras``
+        (COLMAP's defaults: on, off); the distortion (``ba_refine_extra_params``) is always
+        refined for them.
+    join_weak_parts : bool
+        After the first mapping, images left out of the kept model (in a separate small model,
+        or unregistered) that have verified pairs with its images are registered into it by a
+        second incremental mapping that continues from the kept model with the lowered
+        thresholds below (:attr:`Reconstruction.joined` names them).
+    join_abs_pose_min_num_inliers, join_abs_pose_min_inlier_ratio, join_min_num_matches :
+        The thresholds of that second mapping (first pass: 30, 0.25, 15). The 3D-point check
+        (``min_points_per_image``) applies to the joined images as to all others.
+    join_min_common_points, join_sim3_max_error :
+        A separate model is first carried into the kept one by a similarity fitted to their
+        common tie points: at least this many inliers, within this fraction of the median
+        camera-to-point distance (``_join_weak_parts``).
     """
 
     min_points_per_image: int = 30
@@ -349,6 +376,15 @@ class MapperOptions:
     min_num_matches: int = 15
     random_seed: int = 0
     num_threads: int = -1
+    refine_cameras: tuple[int, ...] = ()
+    refine_focal_length: bool = True
+    refine_principal_point: bool = False
+    join_weak_parts: bool = True
+    join_abs_pose_min_num_inliers: int = 12
+    join_abs_pose_min_inlier_ratio: float = 0.1
+    join_min_num_matches: int = 10
+    join_min_common_points: int = 6
+    join_sim3_max_error: float = 0.005
 
 
 # ----------------------------------------------------------------------------- results
@@ -509,6 +545,11 @@ class Reconstruction:
     mean_reprojection_error : float
         px.
     seconds : float
+    warnings : tuple of str
+    joined : mapping name -> str
+        Images that the first mapping left out of the kept model (in another model, or
+        unregistered) and the joining pass registered into it (``MapperOptions.
+        join_weak_parts``), with where they were before.
     """
 
     image_names: tuple[str, ...]
@@ -527,6 +568,7 @@ class Reconstruction:
     mean_reprojection_error: float
     seconds: float = 0.0
     warnings: tuple[str, ...] = field(default=())
+    joined: Mapping[str, str] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -554,6 +596,20 @@ def write_mask(*, path: Path, mask: NDArray[np.uint8]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if not pycolmap.Bitmap.from_array(np.ascontiguousarray(arr)).write(path):
         raise ColmapInputError(f"mask {path}: cannot be written")
+
+
+def camera_img_from_cam(camera: ColmapCamera, uv: NDArray[np.float64]) -> FloatArray:
+    """pycolmap's ``Camera.img_from_cam``: normalised ideal ``(X/Z, Y/Z)`` (n, 2) -> pixels
+    (n, 2) through the camera's model (the reference for our conversions)."""
+    q = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    xyz = np.column_stack([q, np.ones(q.shape[0])])
+    return np.asarray(_to_pycolmap_camera(camera).img_from_cam(xyz), dtype=np.float64)
+
+
+def camera_cam_from_img(camera: ColmapCamera, pixels: NDArray[np.float64]) -> FloatArray:
+    """pycolmap's ``Camera.cam_from_img``: pixels (n, 2) -> normalised ideal (n, 2)."""
+    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    return np.asarray(_to_pycolmap_camera(camera).cam_from_img(px), dtype=np.float64)
 
 
 def _to_pycolmap_camera(cam: ColmapCamera) -> pycolmap.Camera:
@@ -1239,14 +1295,16 @@ def _pipeline_options(
     opts: MapperOptions, camera_ids: Sequence[int]
 ) -> pycolmap.IncrementalPipelineOptions:
     o = pycolmap.IncrementalPipelineOptions()
-    # The camera stays as given (PITFALLS.md: prior_focal_length alone does not freeze it).
-    o.ba_refine_focal_length = False
-    o.ba_refine_principal_point = False
-    o.ba_refine_extra_params = False
+    # The cameras stay as given (PITFALLS.md: prior_focal_length alone does not freeze it),
+    # except those to refine: the BA flags are global, constant_cameras holds the rest.
+    refine = {int(c) for c in opts.refine_cameras} & {int(c) for c in camera_ids}
+    o.ba_refine_focal_length = bool(refine) and bool(opts.refine_focal_length)
+    o.ba_refine_principal_point = bool(refine) and bool(opts.refine_principal_point)
+    o.ba_refine_extra_params = bool(refine)
     o.ba_refine_sensor_from_rig = False
     o.mapper.abs_pose_refine_focal_length = False
     o.mapper.abs_pose_refine_extra_params = False
-    o.constant_cameras = {int(c) for c in camera_ids}
+    o.constant_cameras = {int(c) for c in camera_ids} - refine
     # An image registered without 3D points can be far off (PITFALLS.md).
     o.structure_less_registration_fallback = False
     o.structure_less_registration_only = False
@@ -1295,6 +1353,16 @@ def _drop_single_image_points(rec: pycolmap.Reconstruction) -> int:
     return len(bad)
 
 
+def _links(name: str, state: _DbState, registered: set[str]) -> str:
+    """The verified pairs of an image with images of the model, for a reason."""
+    partners = state.partners.get(name, [])
+    inside = sorted(((p, n) for p, n in partners if p in registered), key=lambda pn: -pn[1])
+    if not inside:
+        return f"no verified pair with an oriented image ({len(partners)} with others)"
+    shown = ", ".join(f"{p} ({n} inliers)" for p, n in inside[:4])
+    return f"{len(inside)} verified pairs with oriented images: {shown}"
+
+
 def _unregistered_reason(
     name: str, state: _DbState, registered: set[str], others: Sequence[tuple[str, ...]]
 ) -> str:
@@ -1302,7 +1370,8 @@ def _unregistered_reason(
         if name in model:
             return (
                 f"in a separate model ({len(model)} images: {_names(model, 8)}) not joined to "
-                f"the kept one (other model {k + 1} of {len(others)})"
+                f"the kept one (other model {k + 1} of {len(others)}); "
+                f"{_links(name, state, registered)}"
             )
     if state.keypoints.get(name, 0) == 0:
         return "no keypoints"
@@ -1357,6 +1426,11 @@ def reconstruct(
         abs_pose_max_error=opts.abs_pose_max_error,
         filter_max_reproj_error=opts.filter_max_reproj_error,
         min_num_matches=opts.min_num_matches,
+        join_abs_pose_min_num_inliers=opts.join_abs_pose_min_num_inliers,
+        join_abs_pose_min_inlier_ratio=opts.join_abs_pose_min_inlier_ratio,
+        join_min_num_matches=opts.join_min_num_matches,
+        join_min_common_points=opts.join_min_common_points,
+        join_sim3_max_error=opts.join_sim3_max_error,
     )
     _check_threads(opts.num_threads)
     if opts.min_model_size < 2:
@@ -1410,6 +1484,30 @@ def reconstruct(
     n_single = _drop_single_image_points(rec)
     watch.check()
     registered = set(_model_names(rec))
+    joined: dict[str, str] = {}
+    join_notes: dict[str, str] = {}
+    if opts.join_weak_parts:
+        rec, joined, more_dropped, more_single, join_notes = _join_weak_parts(
+            rec=rec,
+            database_path=database_path,
+            image_dir=image_dir,
+            output_dir=output_dir,
+            opts=opts,
+            camera_ids=sorted(state.cameras),
+            all_names=all_names,
+            others=others,
+            other_recs=recs[1:],
+            cancel=cancel,
+        )
+        for name, count in more_dropped.items():
+            deregistered.setdefault(name, count)
+        n_single += more_single
+        registered = set(_model_names(rec))
+        others = tuple(
+            kept for kept in (tuple(n for n in m if n not in registered) for m in others) if kept
+        )
+        for name in registered:
+            deregistered.pop(name, None)
     unregistered: dict[str, str] = {}
     for name, count in deregistered.items():
         unregistered[name] = (
@@ -1418,6 +1516,8 @@ def reconstruct(
     for name in all_names:
         if name not in registered and name not in unregistered:
             unregistered[name] = _unregistered_reason(name, state, registered, others)
+            if name in join_notes:
+                unregistered[name] += f"; not joined: {join_notes[name]}"
     if len(registered) < 2:
         raise NoModelError(
             f"{len(registered)} image(s) left in the model; "
@@ -1427,11 +1527,220 @@ def reconstruct(
         rec.write_binary(model_dir)
     except (RuntimeError, ValueError, OSError) as exc:
         raise MappingError(f"cannot write the model to {model_dir}: {exc}") from exc
-    result = _convert(database_path, rec, state, others, unregistered, deregistered, model_dir, t0)
+    result = _convert(
+        database_path,
+        rec,
+        state,
+        others,
+        unregistered,
+        deregistered,
+        model_dir,
+        t0,
+        refined={int(c) for c in opts.refine_cameras},
+    )
     warnings = list(result.warnings)
     if n_single:
         warnings.append(f"{n_single} points left with one image after deregistration deleted")
-    return dataclasses.replace(result, warnings=tuple(warnings), seconds=time.perf_counter() - t0)
+    return dataclasses.replace(
+        result, warnings=tuple(warnings), seconds=time.perf_counter() - t0, joined=joined
+    )
+
+
+def _join_weak_parts(
+    *,
+    rec: pycolmap.Reconstruction,
+    database_path: Path,
+    image_dir: Path,
+    output_dir: Path,
+    opts: MapperOptions,
+    camera_ids: Sequence[int],
+    all_names: Sequence[str],
+    others: Sequence[tuple[str, ...]],
+    other_recs: Sequence[pycolmap.Reconstruction],
+    cancel: CancelCheck | None,
+) -> tuple[pycolmap.Reconstruction, dict[str, str], dict[str, int], int, dict[str, str]]:
+    """Join the images left out of ``rec``.
+
+    1. Every other model that shares tie points with ``rec`` (the same keypoint of an image in
+       both, or the two ends of an inlier match of a verified pair between an image of each)
+       is carried into ``rec``'s frame by a 7-parameter similarity fitted to those common
+       points (pycolmap ``estimate_sim3d_robust``, LO-RANSAC, inlier threshold
+       ``join_sim3_max_error`` times the median camera-to-point distance of ``rec``; at least
+       ``join_min_common_points`` inliers), and its images are added to ``rec`` with the
+       transformed poses.
+    2. A second incremental mapping continues from that model (``input_path``): it
+       retriangulates every track between the registered images (so the added images get
+       their own 3D points), runs a global bundle adjustment, and registers any other image
+       with a verified pair to the model with the lowered ``join_*`` thresholds; the
+       structure-less fallback stays off, and the 3D-point check is applied again.
+
+    The result replaces ``rec`` only if it holds every image of ``rec`` and more.
+
+    Returns the model, the joined images (name -> where they were), the images the check
+    deregistered, the number of single-image points deleted, and why the images of other
+    models that could not be carried over were not.
+    """
+    registered = set(_model_names(rec))
+    state = _read_db_state(database_path, int(opts.join_min_num_matches))
+    candidates = [
+        n
+        for n in all_names
+        if n not in registered and any(p in registered for p, _ in state.partners.get(n, []))
+    ]
+    if not candidates:
+        return rec, {}, {}, 0, {}
+    merged: dict[str, str] = {}
+    failed: dict[str, str] = {}
+    for other in other_recs:
+        added, why = _merge_by_similarity(rec, other, database_path, opts)
+        merged.update(added)
+        if why:
+            failed.update({str(other.image(i).name): why for i in other.reg_image_ids()})
+    seed_dir, join_dir = output_dir / "join_input", output_dir / "join"
+    for d in (seed_dir, join_dir):
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+    try:
+        rec.write_binary(seed_dir)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise MappingError(f"cannot write the model to {seed_dir}: {exc}") from exc
+    o = _pipeline_options(
+        dataclasses.replace(
+            opts,
+            multiple_models=False,
+            abs_pose_min_num_inliers=int(opts.join_abs_pose_min_num_inliers),
+            min_num_matches=int(opts.join_min_num_matches),
+        ),
+        camera_ids,
+    )
+    o.mapper.abs_pose_min_inlier_ratio = float(opts.join_abs_pose_min_inlier_ratio)
+    watch = _Watch(cancel, "mapping (joining weak parts)")
+
+    def next_image() -> None:
+        if watch.poll():
+            watch.token.cancel()
+
+    with watch, _pycolmap_call(watch, MappingError, "incremental mapping (joining weak parts)"):
+        models = pycolmap.incremental_mapping(
+            database_path,
+            image_dir,
+            join_dir,
+            options=o,
+            input_path=seed_dir,
+            next_image_callback=next_image,
+            cancellation_token=watch.token,
+        )
+    shutil.rmtree(seed_dir, ignore_errors=True)
+    best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+    if best is None:
+        return rec, {}, {}, 0, failed
+    dropped = _drop_weak_images(best, int(opts.min_points_per_image))
+    n_single = _drop_single_image_points(best)
+    new = set(_model_names(best))
+    if not registered <= new or len(new) <= len(registered):
+        return rec, {}, {}, 0, failed
+    where: dict[str, str] = {}
+    for name in sorted(new - registered):
+        model = next((m for m in others if name in m), None)
+        where[name] = (
+            f"from a separate model of {len(model)} images ({_names(model, 8)})"
+            if model is not None
+            else "unregistered by the first mapping"
+        )
+        if name in merged:
+            where[name] += f", {merged[name]}"
+    return best, where, dropped, n_single, failed
+
+
+def _keypoint_points(rec: pycolmap.Reconstruction) -> dict[int, dict[int, int]]:
+    """image id -> {keypoint index -> 3D point id} of the registered images."""
+    out: dict[int, dict[int, int]] = {}
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        out[int(iid)] = {k: int(p.point3D_id) for k, p in enumerate(im.points2D) if p.has_point3D()}
+    return out
+
+
+def _merge_by_similarity(
+    rec: pycolmap.Reconstruction,
+    other: pycolmap.Reconstruction,
+    database_path: Path,
+    opts: MapperOptions,
+) -> tuple[dict[str, str], str]:
+    """Step 1 of :func:`_join_weak_parts` for one other model; returns the added images, or
+    why none was added."""
+    main_ids = {int(i) for i in rec.reg_image_ids()}
+    new_ids = [int(i) for i in other.reg_image_ids() if int(i) not in main_ids]
+    if not new_ids:
+        return {}, ""
+    ka, kb = _keypoint_points(rec), _keypoint_points(other)
+    pairs: set[tuple[int, int]] = set()
+    for iid in set(ka) & set(kb):  # an image in both models
+        pairs.update((pa, kb[iid][k]) for k, pa in ka[iid].items() if k in kb[iid])
+    with _database(database_path) as db:
+        tvg_ids, tvgs = db.read_two_view_geometries()
+    for pid, g in zip(tvg_ids, tvgs, strict=True):
+        if int(g.config) not in _USABLE_CONFIGS:
+            continue
+        i, j = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pid)))
+        m = np.asarray(g.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        for a_img, b_img, cols in ((i, j, (0, 1)), (j, i, (1, 0))):
+            if a_img in ka and b_img in kb:
+                for a_kp, b_kp in m[:, cols]:
+                    pa, pb = ka[a_img].get(int(a_kp)), kb[b_img].get(int(b_kp))
+                    if pa is not None and pb is not None:
+                        pairs.add((pa, pb))
+    need = int(opts.join_min_common_points)
+    if len(pairs) < need:
+        return {}, (
+            f"its model shares {len(pairs)} tie points with the kept one (>= {need} needed "
+            "for a similarity: the scale across the link is not determined by the images)"
+        )
+    ordered = sorted(pairs)
+    tgt = np.array([rec.point3D(a).xyz for a, _ in ordered], dtype=np.float64)
+    src = np.array([other.point3D(b).xyz for _, b in ordered], dtype=np.float64)
+    centres = np.array([rec.image(i).projection_center() for i in main_ids])
+    depth = float(np.median(np.linalg.norm(tgt[:, None, :] - centres[None, :, :], axis=2).min(1)))
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = float(opts.join_sim3_max_error) * depth
+    # pycolmap 4.2.1 returns a dict (tgt_from_src, num_inliers, inlier_mask); its stub says Sim3d
+    found: Any = pycolmap.estimate_sim3d_robust(src, tgt, ransac)
+    if found is None or int(found["num_inliers"]) < need:
+        n_in = 0 if found is None else int(found["num_inliers"])
+        return {}, (
+            f"no similarity to the kept model: {n_in} of its {len(ordered)} common tie points "
+            f"agree (>= {need} needed)"
+        )
+    sim = found["tgt_from_src"]
+    scale = float(sim.scale)
+    R_s = np.asarray(sim.rotation.matrix(), dtype=np.float64)
+    t_s = np.asarray(sim.translation, dtype=np.float64).reshape(3)
+    added: dict[str, str] = {}
+    for iid in new_ids:
+        im = other.image(iid)
+        if int(im.frame_id) != iid:  # the trivial frames of extract_features
+            continue
+        pose = im.cam_from_world()
+        # x_cam ~ R_b X_b + t_b with X_b = R_s^T (X_a - t_s) / s, scaled by s:
+        R = np.asarray(pose.rotation.matrix(), dtype=np.float64) @ R_s.T
+        t = scale * np.asarray(pose.translation, dtype=np.float64).reshape(3) - R @ t_s
+        rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+        cam_id = int(im.camera_id)
+        if not rec.exists_camera(cam_id):
+            rec.add_camera_with_trivial_rig(other.camera(cam_id))
+        if rec.exists_image(iid):
+            rec.frame(iid).rig_from_world = rigid
+            rec.register_frame(iid)
+        else:
+            kp = np.array([p.xy for p in im.points2D], dtype=np.float64).reshape(-1, 2)
+            fresh = pycolmap.Image(name=str(im.name), keypoints=kp, camera_id=cam_id, image_id=iid)
+            rec.add_image_with_trivial_frame(fresh, rigid)
+        added[str(im.name)] = (
+            f"carried over by a similarity fitted to {int(found['num_inliers'])} of "
+            f"{len(ordered)} common tie points"
+        )
+    return added, ""
 
 
 def _convert(
@@ -1443,6 +1752,7 @@ def _convert(
     deregistered: Mapping[str, int],
     model_dir: Path,
     t0: float,
+    refined: set[int] | None = None,
 ) -> Reconstruction:
     reg_ids = sorted(rec.reg_image_ids(), key=lambda i: str(rec.image(i).name))
     names = tuple(str(rec.image(i).name) for i in reg_ids)
@@ -1507,7 +1817,8 @@ def _convert(
     changed = [
         n
         for n, iid in zip(names, reg_ids, strict=True)
-        if images[n].camera != state.cameras.get(int(rec.image(iid).camera_id))
+        if int(rec.image(iid).camera_id) not in (refined or set())
+        and images[n].camera != state.cameras.get(int(rec.image(iid).camera_id))
     ]
     if changed:  # should not happen: the cameras are constant in the mapping
         warnings.append(f"camera parameters changed in the mapping for {_names(changed)}")

@@ -253,3 +253,20 @@ def test_synth_command_no_protocol(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "f"), "--no-protocol"])
     assert r.exit_code == 1
     assert "protocol" in r.output
+
+
+def test_consumer_block_without_protocol_reads_its_nominal_exif(tmp_path: Path) -> None:
+    """A consumer camera's JPEGs carry what the camera knows of itself (the nominal 5.5 mm,
+    not the true 5.56 mm); the block's camera comes from that EXIF, approximate."""
+    out = tmp_path / "consumer"
+    write_block(out, camera="consumer", scan_px=400, strips=1, images_per_strip=2, protocol=False)
+    assert not (out / "camera.json").exists()
+    truth = CameraCalibration.from_dict(json.loads((out / "truth/camera.json").read_text()))
+    block = read_block(out)
+    (cam,) = block.cameras.values()
+    assert cam.is_approximate
+    assert cam.focal_mm == pytest.approx(5.5)
+    assert truth.focal_mm == pytest.approx(5.56)
+    assert cam.sensor_px == truth.sensor_px == (400, 300)
+    assert truth.pixel_size_um is not None
+    assert cam.pixel_size_um == pytest.approx(truth.pixel_size_um, rel=1e-6)
