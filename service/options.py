@@ -76,6 +76,21 @@ class AdjustmentJobOptions(_Options):
         default_factory=list, description="Camera parameter groups to estimate (per camera)."
     )
     max_iterations: int = Field(100, ge=1, le=1000)
+    fixed_sigma_groups: list[
+        Literal[
+            "tie_measurements",
+            "control_measurements",
+            "control_coordinates",
+            "gnss_positions",
+            "imu_attitudes",
+        ]
+    ] = Field(
+        default_factory=list,
+        description="Observation groups whose stated sigmas are kept. Every other group's "
+        "sigma is estimated from the block (a variance component) and applied when the group "
+        "has enough redundancy; the report lists each group's a priori and estimated sigma. "
+        "image_sigma_um given fixes tie_measurements.",
+    )
 
 
 class JobOptions(_Options):

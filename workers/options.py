@@ -45,6 +45,19 @@ class AdjustmentSettings:
     blunder_detection: bool = True
     self_calibration: tuple[Literal["focal", "principal_point", "radial", "decentring"], ...] = ()
     max_iterations: int = 100
+    #: Observation groups whose sigmas are kept as given (the others' are estimated as
+    #: variance components and applied; service.photogrammetry.bundle.variance). With
+    #: ``image_sigma_um`` the tie measurements are fixed too.
+    fixed_sigma_groups: tuple[
+        Literal[
+            "tie_measurements",
+            "control_measurements",
+            "control_coordinates",
+            "gnss_positions",
+            "imu_attitudes",
+        ],
+        ...,
+    ] = ()
 
 
 @dataclass(frozen=True)

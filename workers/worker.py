@@ -58,6 +58,7 @@ def pipeline_options(options: dict[str, Any]) -> PipelineOptions:
     o = JobOptions.model_validate(options)
     adj = o.adjustment.model_dump()
     adj["self_calibration"] = tuple(adj["self_calibration"])
+    adj["fixed_sigma_groups"] = tuple(adj["fixed_sigma_groups"])
     return PipelineOptions(
         interior=InteriorOptions(**o.interior.model_dump()),
         matching=MatchingOptions(**o.matching.model_dump()),

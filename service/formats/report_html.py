@@ -472,6 +472,54 @@ def _rejected_rows(rejected: Sequence[Mapping[str, Any]]) -> list[dict[str, str]
     ]
 
 
+def _variance_rows(components: Sequence[Mapping[str, Any]]) -> list[dict[str, str]]:
+    rows = []
+    for c in components:
+        unit = str(c.get("unit") or "")
+        dec = 3 if unit in ("px", "m") else 5
+
+        def sig(v: Any, unit: str = unit, dec: int = dec) -> str:
+            return NONE if v is None else f"{_fmt(v, dec)} {unit}"
+
+        share = c.get("redundancy_share")
+        rows.append(
+            {
+                "group": str(c.get("group", "")).replace("_", " "),
+                "count": _int(c.get("observations")),
+                "apriori": sig(c.get("apriori_sigma")),
+                "sigma": sig(c.get("sigma")),
+                "factor": _fmt(c.get("factor"), 3),
+                "share": NONE if share is None else f"{_fmt(100 * float(share), 1)} %",
+                "applied": "yes" if c.get("applied") else "no",
+                "note": str(c.get("note") or ""),
+            }
+        )
+    return rows
+
+
+def _control_test_rows(tests: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    def vec(v: Any) -> str:
+        v = v or {}
+        return ", ".join(f"{k} {_fmt(v[k], 3)}" for k in ("X", "Y", "Z") if v.get(k) is not None)
+
+    return [
+        {
+            "point": str(t.get("point", "")),
+            "difference": vec(t.get("difference_m")),
+            "sigma": vec(t.get("sigma_difference_m")),
+            "statistic": _fmt(t.get("statistic"), 1),
+            "critical": _fmt(t.get("critical_value"), 1),
+            "failed": bool(t.get("failed")),
+            "result": (
+                "not testable"
+                if not t.get("testable", True)
+                else ("fails: used as a tie point" if t.get("failed") else "passes")
+            ),
+        }
+        for t in tests
+    ]
+
+
 _CALIBRATION_COLUMNS = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
 
 
@@ -527,7 +575,8 @@ nav a { margin-right: 0.8em; }
 {% for key, value in crs_other %}<tr><th>CRS {{ key }}</th><td>{{ value }}</td></tr>
 {% endfor %}<tr><th>Angle unit</th><td>{{ angle_unit }}</td></tr>
 </table>
-<nav><a href="#summary">Summary</a><a href="#accuracy">Accuracy</a><a href="#points">Points</a>
+<nav><a href="#summary">Summary</a><a href="#variance">Variance components</a>
+<a href="#accuracy">Accuracy</a><a href="#points">Points</a>
 <a href="#exterior">Exterior orientation</a><a href="#interior">Interior orientation</a>
 <a href="#tiepoints">Tie points</a><a href="#rejected">Rejected</a><a href="#timings">Timings</a>
 </nav>
@@ -549,6 +598,38 @@ nav a { margin-right: 0.8em; }
 <table class="kv">
 {% for label, value in summary_rows %}<tr><th>{{ label }}</th><td class="n">{{ value }}</td></tr>
 {% endfor %}</table>
+</section>
+
+<section id="variance">
+<h2>Variance components</h2>
+{% if variance_rows %}
+<table>
+<tr><th>observation group</th><th>observations</th><th>a priori σ</th><th>estimated σ</th>
+<th>factor</th><th>redundancy share</th><th>applied</th><th>note</th></tr>
+{% for r in variance_rows %}<tr><td>{{ r.group }}</td><td class="n">{{ r.count }}</td>
+<td class="n">{{ r.apriori }}</td><td class="n">{{ r.sigma }}</td><td class="n">{{ r.factor }}</td>
+<td class="n">{{ r.share }}</td><td>{{ r.applied }}</td><td>{{ r.note }}</td></tr>
+{% endfor %}</table>
+<p class="note">Each group's sigma estimated from its residuals and redundancy numbers
+(Förstner 1979; Koch 1999, sec. 3.7); factor = estimated / a priori σ. A group applied was
+adjusted with the estimated σ; the others kept their a priori σ.</p>
+{% else %}
+<p>Variance components: none.</p>
+{% endif %}
+{% if control_test_rows %}
+<h3>Control points tested against the block</h3>
+<table>
+<tr><th>point</th><th>given − intersected [m]</th><th>predicted σ [m]</th>
+<th>χ²</th><th>critical</th><th>result</th></tr>
+{% for r in control_test_rows %}<tr><td>{{ r.point }}</td><td class="n">{{ r.difference }}</td>
+<td class="n">{{ r.sigma }}</td><td class="n">{{ r.statistic }}</td>
+<td class="n">{{ r.critical }}</td>
+<td{% if r.failed %} class="flag"{% endif %}>{{ r.result }}</td></tr>
+{% endfor %}</table>
+<p class="note">Given coordinates against the point's intersection from the block adjusted
+without them (east, north, up of the adjustment frame), with the predicted covariance of the
+difference; a failing point is used as a tie point.</p>
+{% endif %}
 </section>
 
 <section id="accuracy">
@@ -735,7 +816,10 @@ def render_report_html(
         image_sigma_um, redundancy, observations, unknowns, iterations, datum,
         rms_image_residual_um/_px, tie_points, multiplicity_histogram, rejected_observations,
         oriented_images, images, summary, interior_orientation, calibration, timings,
-        warnings.
+        warnings; optionally variance_components (one row per observation group: group,
+        unit, apriori_sigma, sigma, factor, observations, redundancy_share, applied, note)
+        and control_point_tests (point, testable, difference_m, sigma_difference_m,
+        statistic, critical_value, failed).
     exterior : list of dict
         One per oriented image: image, X, Y, Z, omega, phi, kappa and sigma of each.
     points : list of dict
@@ -833,6 +917,8 @@ def render_report_html(
         multiplicity_rows=[(k, hist[k]) for k in sorted(hist)],
         multiplicity_plot=_multiplicity_plot(hist),
         rejected_rows=_rejected_rows(rejected),
+        variance_rows=_variance_rows(report.get("variance_components") or []),
+        control_test_rows=_control_test_rows(report.get("control_point_tests") or []),
         rejected_count=len(rejected),
         timing_rows=[(str(k), _fmt(v, 2)) for k, v in timings.items()],
         timing_total=_fmt(sum(float(v) for v in timings.values() if _finite(v)), 2),

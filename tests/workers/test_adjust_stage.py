@@ -1,4 +1,5 @@
-"""The adjust stage's variance component of the tie points (workers.stages.adjust).
+"""The tie points' variance component (service.photogrammetry.bundle.variance, called by the
+adjust stage; formerly workers.stages.adjust.variance_factor).
 
 Reference: a simulated block (service.photogrammetry.simulate) whose image noise is known;
 adjusted with an a priori sigma three times too large, the tie group's variance factor must
@@ -15,7 +16,7 @@ import pytest
 from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
 from service.photogrammetry.simulate import simulate_block
-from workers.stages.adjust import variance_factor
+from service.photogrammetry.bundle.variance import variance_factor
 
 
 @pytest.mark.parametrize("trim", [None, 4.0])
@@ -26,9 +27,9 @@ def test_tie_variance_factor_recovers_the_true_noise(trim: float | None, apriori
     res = adjust(prob, AdjustmentOptions(blunder_detection=True, max_rejections=0))
     tie = res.used & (np.asarray(prob.point_role)[prob.obs_point] == PointRole.TIE)
     f = variance_factor(
-        res.residuals_mm[tie],
-        prob.obs_sigma_mm[tie, 0],
-        res.redundancy_numbers[tie],
+        residuals_mm=res.residuals_mm[tie],
+        sigma_mm=prob.obs_sigma_mm[tie, 0],
+        redundancy=res.redundancy_numbers[tie],
         trim=trim,
     )
     assert f is not None
@@ -47,9 +48,13 @@ def test_trimmed_factor_ignores_blunders() -> None:
     prob = block.problem
     res = adjust(prob, AdjustmentOptions(blunder_detection=True, max_rejections=0))
     tie = res.used & (np.asarray(prob.point_role)[prob.obs_point] == PointRole.TIE)
-    args = (res.residuals_mm[tie], prob.obs_sigma_mm[tie, 0], res.redundancy_numbers[tie])
-    plain = variance_factor(*args)
-    trimmed = variance_factor(*args, trim=4.5)
+    args = dict(
+        residuals_mm=res.residuals_mm[tie],
+        sigma_mm=prob.obs_sigma_mm[tie, 0],
+        redundancy=res.redundancy_numbers[tie],
+    )
+    plain = variance_factor(**args)
+    trimmed = variance_factor(**args, trim=4.5)
     assert plain is not None
     assert plain > 1.5  # 2.16
     assert trimmed is not None
@@ -58,5 +63,11 @@ def test_trimmed_factor_ignores_blunders() -> None:
 
 def test_variance_factor_needs_redundancy() -> None:
     v = np.ones((4, 2))  # 8 components: fewer than 10
-    assert variance_factor(v, np.ones(4), np.full((4, 2), 0.5)) is None
-    assert variance_factor(v, np.ones(4), np.zeros((4, 2)), trim=4.0) is None
+    assert (
+        variance_factor(residuals_mm=v, sigma_mm=np.ones(4), redundancy=np.full((4, 2), 0.5))
+        is None
+    )
+    assert (
+        variance_factor(residuals_mm=v, sigma_mm=np.ones(4), redundancy=np.zeros((4, 2)), trim=4.0)
+        is None
+    )

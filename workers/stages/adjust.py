@@ -4,22 +4,16 @@ results back in the project CRS with omega-phi-kappa relative to grid east/north
 Tie points (from the SfM, in ideal mm) and the control/check measurements (tested in stage 6)
 enter with their sigmas (``image_sigma_um``; the user's ``sigma_px`` for measured points).
 
-With ``image_sigma_um`` None (the default) the tie points' sigma is *estimated*: a first
-adjustment with half a pixel, then the tie group's variance factor ``s`` from its residuals
-and redundancy numbers (variance component estimation, Foerstner 1979; Koch, "Parameter
-estimation and hypothesis testing in linear models", sec. 3.7; here trimmed at the data
-snooping's critical value, :func:`variance_factor`), and the final adjustment with ``s`` times
-half a pixel, warm-started from the first, repeated while the factor of the tie observations
-that data snooping kept is more than 5 % off 1 (``adjustment_runs`` in the output).
-
-Without it the tie points, which dominate the redundancy, set the a posteriori sigma0
-alone: SIFT on sharp imagery is good to 0.1-0.2 px, so sigma0 came out near 0.3 and scaled
-the covariance of the whole block by 0.1, although the datum rests on the control
-measurements whose sigma (``sigma_px``) was right: the exterior orientation sigmas were 2-6
-times too small (measured on synthetic blocks against the truth; the same with error-free
-tie points carrying 0.14 px noise, so it is not a SIFT bias). The variance factor of the
-control/check measurements is reported, not applied:
-``sigma_px`` is the user's statement, and sigma0 tests it.
+Variance components (service.photogrammetry.bundle.variance, Förstner 1979; Koch 1999,
+sec. 3.7): the sigmas of the tie measurements (half a pixel to start), the control
+measurements (the user's ``sigma_px``), the control coordinates, GNSS positions and IMU
+attitudes are estimated from the block and applied, unless the job fixes a group
+(``fixed_sigma_groups``; ``image_sigma_um`` given fixes the tie measurements) or the group has
+too little redundancy (said so). A fixed half pixel made sigma0 about 0.3 and every reported
+sigma 2-6 times too small; control measurements stated at 0.5 px while good to 0.2 px made
+them 1.7-2.9 times too large. Each control point is tested as a whole against its
+intersection from the block without it before data snooping; a failing one is named and
+becomes a tie point (its measurements stay).
 
 Control points excluded by stage 6 stay in the block as tie points. Output orientation:
 ``R_out = M R_local`` with ``M`` the station rotation of service.crs.LocalFrame (CONVENTIONS.md,
@@ -29,16 +23,18 @@ the last Rotation bullet); the angles' covariance is propagated through that map
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
-from scipy.special import ndtri
 
 from service.crs import LocalFrame
 from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
 from service.photogrammetry.bundle.solver import AdjustmentOptions
-from service.photogrammetry.bundle.solver import adjust as bundle_adjust
+from service.photogrammetry.bundle.variance import (
+    BlockAdjustment,
+    ControlPointTest,
+    adjust_with_variance_components,
+)
 from service.photogrammetry.rotation import (
     angles_from_matrix,
     from_radians,
@@ -55,38 +51,71 @@ def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
     return np.stack(angles_from_matrix(M @ R), axis=-1)
 
 
-def variance_factor(
-    residuals_mm: np.ndarray,
-    sigma_mm: np.ndarray,
-    redundancy: np.ndarray,
-    trim: float | None = None,
-) -> float | None:
-    """The variance factor ``s`` of one group of image observations (module docstring).
+def _components(
+    block: BlockAdjustment, obs_mm_per_px: np.ndarray, unit: str
+) -> list[dict[str, Any]]:
+    """The report's rows of the variance components: a priori and estimated sigma (median
+    over the group; image groups in px and um, coordinates in m, IMU in the project's angle
+    unit), factor, redundancy share, applied."""
+    p0 = block.initial_problem
+    cm = block.control_measurement
+    image = {
+        "tie_measurements": ~cm,
+        "control_measurements": cm,
+    }
+    rows = []
+    for c in block.variance.components:
+        if c.group in image:
+            sel = image[c.group]
+            a = p0.obs_sigma_mm[sel, 0]
+            per_px = obs_mm_per_px[sel]
+            apriori = float(np.median(a / per_px)) if a.size else None
+            extra = {"apriori_sigma_um": float(np.median(a)) * 1000 if a.size else None}
+            u = "px"
+        elif c.group == "control_coordinates":
+            sig = p0.control_sigma_m[p0.point_role == PointRole.CONTROL]
+            fin = sig[np.isfinite(sig)]
+            apriori, extra, u = (float(np.median(fin)) if fin.size else None), {}, "m"
+        elif c.group == "gnss_positions":
+            sig = p0.gnss_sigma_m
+            apriori, extra, u = (float(np.median(sig)) if sig.size else None), {}, "m"
+        else:
+            sig = p0.imu_sigma_rad
+            apriori = float(from_radians(np.median(sig), unit)) if sig.size else None  # type: ignore[arg-type]
+            extra, u = {}, unit
+        rows.append(
+            {
+                "group": c.group,
+                "unit": u,
+                "apriori_sigma": apriori,
+                **extra,
+                "sigma": None if apriori is None or c.factor is None else apriori * c.factor,
+                "factor": c.factor,
+                "posterior_factor": c.posterior_factor,
+                "observations": c.count,
+                "redundancy": c.redundancy,
+                "redundancy_share": c.redundancy_share,
+                "applied": c.applied,
+                "note": c.note,
+            }
+        )
+    return rows
 
-    The whitened residuals ``x = (v / sigma) / sqrt(r)`` ((m, 2) components) have the
-    standard deviation ``s``: ``s = sqrt(sum (v/sigma)^2 / sum r)``. With ``trim`` (the data
-    snooping's critical value) the sums run over ``|x| <= trim s`` only, by fixed-point
-    iteration from the robust start ``1.4826 median |x|`` (the normal distribution's MAD
-    factor): what data snooping would leave, estimated before it. None when fewer than 10
-    components have a redundancy number above 0.05.
-    """
-    u = np.asarray(residuals_mm, dtype=np.float64) / np.asarray(sigma_mm, dtype=np.float64)[:, None]
-    r = np.asarray(redundancy, dtype=np.float64)
-    ok = r > 0.05
-    if int(ok.sum()) < 10:
-        return None
-    u, r = u[ok], r[ok]
-    if trim is None:
-        return float(np.sqrt(np.sum(u**2) / np.sum(r)))
-    x = np.abs(u) / np.sqrt(r)
-    s = float(1.4826 * np.median(x))
-    for _ in range(50):
-        keep = x <= trim * s
-        new = float(np.sqrt(np.sum(u[keep] ** 2) / np.sum(r[keep])))
-        if abs(new - s) <= 1e-6 * s:
-            break
-        s = new
-    return s
+
+def _control_test(t: ControlPointTest) -> dict[str, Any]:
+    def vec(v: np.ndarray) -> dict[str, float | None]:
+        return {c: (float(v[a]) if np.isfinite(v[a]) else None) for a, c in enumerate("XYZ")}
+
+    return {
+        "point": t.name,
+        "testable": t.testable,
+        "difference_m": vec(t.difference),
+        "sigma_difference_m": vec(t.sigma_difference),
+        "statistic": t.statistic,
+        "critical_value": t.critical_value,
+        "components": t.dof,
+        "failed": t.failed,
+    }
 
 
 def adjust(ctx: StageContext) -> None:
@@ -202,63 +231,19 @@ def adjust(ctx: StageContext) -> None:
         max_iterations=opts.max_iterations,
     )
     angles0 = np.stack(angles_from_matrix(ab["R"]), axis=-1)
-    tie_factor: float | None = None
-    runs = 0  # bundle adjustments run
-    if opts.image_sigma_um is None and n_tie:
-        # The tie sigma estimated (module docstring): a first adjustment for the residuals
-        # and redundancy numbers (no rejections, no covariance), then the final one.
-        first = bundle_adjust(
-            build(ab["C"], angles0, initial, obs_sigma),
-            dataclasses.replace(
-                settings, blunder_detection=True, max_rejections=0, compute_covariance=False
-            ),
-        )
-        sel = first.used & is_tie
-        n_tests = 2 * int(first.used.sum()) + int(np.isfinite(sigma).sum())
-        crit = settings.critical_value or max(3.29, float(-ndtri(settings.alpha / (2 * n_tests))))
-        tie_factor = variance_factor(
-            first.residuals_mm[sel], obs_sigma[sel], first.redundancy_numbers[sel], trim=crit
-        )
-        runs += 1
-        if tie_factor is not None:
-            tie_sigma = tie_sigma * tie_factor
-            obs_sigma = np.where(is_tie, obs_sigma * tie_factor, obs_sigma)
-            problem = build(first.position, first.angles, first.points, obs_sigma)
-        else:
-            problem = build(ab["C"], angles0, initial, obs_sigma)
-    else:
-        problem = build(ab["C"], angles0, initial, obs_sigma)
-    result = bundle_adjust(problem, settings)
-    runs += 1
-    # Then the non-robust factor over the tie observations kept by data snooping, until it
-    # is within 5 % of 1 (one or two more adjustments, each warm-started).
-    for _ in range(3 if tie_factor is not None else 0):
-        sel = result.used & is_tie
-        f_ = variance_factor(
-            result.residuals_mm[sel], obs_sigma[sel], result.redundancy_numbers[sel]
-        )
-        if f_ is None or abs(f_ - 1.0) < 0.05:
-            break
-        assert tie_factor is not None
-        tie_factor *= f_
-        tie_sigma = tie_sigma * f_
-        obs_sigma = np.where(is_tie, obs_sigma * f_, obs_sigma)
-        problem = build(result.position, result.angles, result.points, obs_sigma)
-        result = bundle_adjust(problem, settings)
-        runs += 1
-    # The a posteriori sigma0 of each group (relative to its a priori sigma): about 1 for
-    # both when the stochastic model fits (the tie group's by construction when estimated).
-    factors: dict[str, float | None] = {"tie": None, "control_measurements": None}
-    if result.redundancy_numbers.any():
-        for key, group in (("tie", is_tie), ("control_measurements", ~is_tie)):
-            sel = result.used & group
-            f_ = variance_factor(
-                result.residuals_mm[sel],
-                obs_sigma[sel],
-                result.redundancy_numbers[sel],
-            )
-            factors[key] = f_
-    ctx.warnings.extend(result.warnings)
+    fixed = set(opts.fixed_sigma_groups) | ({"tie_measurements"} if opts.image_sigma_um else set())
+    block = adjust_with_variance_components(
+        build(ab["C"], angles0, initial, obs_sigma),
+        settings,
+        control_measurement=~is_tie,
+        fixed_groups=fixed,
+    )
+    result, problem = block.result, block.problem
+    tie_factor = block.variance.factors["tie_measurements"]
+    tie_sigma = tie_sigma * tie_factor
+    components = _components(block, mm_px[oi], unit)
+    factors = {c["group"]: c["posterior_factor"] for c in components}
+    ctx.warnings.extend(block.warnings)
     # Back to the project CRS.
     C_out = frame.from_local(enu=result.position)
     M = frame.station_rotation(xyz=C_out)
@@ -304,6 +289,7 @@ def adjust(ctx: StageContext) -> None:
     ]
     pts_out = frame.from_local(enu=result.points[n_tie:]) if measured else np.zeros((0, 3))
     points: list[dict[str, Any]] = []
+    rejected_control = {r.point for r in result.rejections if r.kind == "control"}
     for a, p in enumerate(measured):
         j = n_tie + a
         ok = role[j] != PointRole.CHECK or bool(result.check_intersected[j])
@@ -312,7 +298,9 @@ def adjust(ctx: StageContext) -> None:
             {
                 "name": p.name,
                 "role": p.role,
-                "used_as_control": bool(role[j] == PointRole.CONTROL),
+                "used_as_control": bool(
+                    problem.point_role[j] == PointRole.CONTROL and p.name not in rejected_control
+                ),
                 "given": {"X": p.X, "Y": p.Y, "Z": p.Z},
                 "adjusted": {"X": float(adj[0]), "Y": float(adj[1]), "Z": float(adj[2])}
                 if ok
@@ -360,10 +348,13 @@ def adjust(ctx: StageContext) -> None:
             "multiplicity_histogram": {str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
             "rejected_observations": rejections,
             "image_sigma_um": float(np.median(np.atleast_1d(tie_sigma)) * 1000),
-            "image_sigma_estimated": tie_factor is not None,
+            "image_sigma_estimated": "tie_measurements" not in fixed and tie_factor != 1.0,
             "tie_sigma_factor": tie_factor,
-            "adjustment_runs": runs,
+            "adjustment_runs": block.runs,
             "variance_factors": factors,
+            "variance_components": components,
+            "control_point_tests": [_control_test(t) for t in block.control_tests],
+            "control_turned_into_tie_points": list(block.demoted),
             "adjustment_timings": result.timings,
             "calibration": None if result.calibration is None else result.calibration.tolist(),
             "calibration_cameras": cam_names,

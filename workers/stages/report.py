@@ -124,6 +124,8 @@ def report(ctx: StageContext) -> None:
         "calibration_cameras": adj.get("calibration_cameras"),
         "image_sigma_estimated": adj.get("image_sigma_estimated", False),
         "variance_factors": adj.get("variance_factors"),
+        "variance_components": adj.get("variance_components", []),
+        "control_point_tests": adj.get("control_point_tests", []),
         "timings": timings,
         "warnings": warnings,
     }

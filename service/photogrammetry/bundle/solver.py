@@ -44,7 +44,7 @@ from ..rotation import rotation_derivatives, rotation_matrix
 from . import _kernels, _kernels_stats
 from .problem import BundleProblem, PointRole
 
-__all__ = ["AdjustmentOptions", "BundleResult", "Rejection", "adjust"]
+__all__ = ["AdjustmentOptions", "BundleResult", "Rejection", "adjust", "snooping_critical_value"]
 
 IntArray = NDArray[np.int64]
 _T = TypeVar("_T")
@@ -1360,6 +1360,33 @@ def _statistics(
     return out
 
 
+def snooping_critical_value(
+    *, n_tests: int, alpha: float = 0.001, critical_value: float | None = None
+) -> float:
+    """The critical value of data snooping's normalised residuals.
+
+    ``critical_value`` when given; otherwise the two-sided standard normal quantile of
+    ``alpha`` divided among the ``n_tests`` one-dimensional tests (Bonferroni), and never below
+    3.29 (Baarda 1968's ``alpha_0 = 0.001``): ``max(3.29, -Phi^-1(alpha / (2 n_tests)))``.
+    One function for the solver's rounds and for the trimmed variance components
+    (:mod:`.variance`).
+
+    Parameters
+    ----------
+    n_tests : int
+        Number of normalised residuals tested (observation components).
+    alpha : float
+        Family-wise significance level, in (0, 1).
+    critical_value : float, optional
+        A fixed critical value that overrides the computed one.
+    """
+    if critical_value is not None:
+        return float(critical_value)
+    if not 0.0 < alpha < 1.0:
+        raise ShapeMismatch(f"alpha: must be in (0, 1), got {alpha}")
+    return max(3.29, float(-ndtri(alpha / (2 * max(int(n_tests), 1)))))
+
+
 def _snoop(
     problem: BundleProblem,
     s: _Structure,
@@ -1372,10 +1399,11 @@ def _snoop(
     and others above it and above half the largest that share no point with one already
     taken."""
     w, wc, v_mm = stats.w, stats.w_ctrl, stats.v_mm
-    n_tests = w.size + int(np.isfinite(d.ctrl_sig).sum())
-    crit = o.critical_value
-    if crit is None:
-        crit = max(3.29, float(-ndtri(o.alpha / (2 * max(n_tests, 1)))))
+    crit = snooping_critical_value(
+        n_tests=w.size + int(np.isfinite(d.ctrl_sig).sum()),
+        alpha=o.alpha,
+        critical_value=o.critical_value,
+    )
     wi = np.abs(w).max(axis=1) if w.size else np.zeros(0)
     wcm = np.abs(wc).max(axis=1) if wc.size else np.zeros(0)
     best_img = float(wi.max(initial=0.0))
