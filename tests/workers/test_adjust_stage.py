@@ -15,8 +15,8 @@ import pytest
 
 from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
-from service.photogrammetry.simulate import simulate_block
 from service.photogrammetry.bundle.variance import variance_factor
+from service.photogrammetry.simulate import simulate_block
 
 
 @pytest.mark.parametrize("trim", [None, 4.0])

@@ -464,6 +464,22 @@ class ControlPointTest:
     failed: bool
 
 
+def _inv3(A: FloatArray) -> FloatArray:
+    """Inverses of ``(n, 3, 3)`` matrices by cofactors (inf/NaN where singular)."""
+    # Columns of the adjugate: cross products of the rows (A adj(A) = det(A) I).
+    c = np.stack(
+        [
+            np.cross(A[:, 1], A[:, 2]),
+            np.cross(A[:, 2], A[:, 0]),
+            np.cross(A[:, 0], A[:, 1]),
+        ],
+        axis=2,
+    )
+    det = np.einsum("ni,ni->n", A[:, 0], c[:, :, 0])
+    out: FloatArray = c / det[:, None, None]
+    return out
+
+
 def control_point_tests(
     *,
     given_xyz: ArrayLike,
@@ -515,37 +531,39 @@ def control_point_tests(
     idx = np.arange(q) if points is None else np.asarray(points, dtype=np.int64).reshape(q)
     if len(nm) != q:
         raise ShapeMismatch(f"names: expected {q}, got {len(nm)}")
-    parts = []
-    for j in range(q):
-        given = np.isfinite(s[j])
-        P = np.diag(np.where(given, 1.0 / np.where(given, s[j], 1.0) ** 2, 0.0))
-        ok = bool(given.any()) and bool(np.all(np.isfinite(Q[j])))
-        Qj = np.full((3, 3), np.nan)
-        Xj = np.full(3, np.nan)
-        if ok and not included:
-            Qj, Xj = Q[j].copy(), X[j].copy()
-        elif ok:
-            try:
-                Qi = np.linalg.inv(Q[j])
-                Qj = np.linalg.inv(Qi - P)
-                Xj = Qj @ (Qi @ X[j] - P @ np.where(given, g[j], 0.0))
-            except np.linalg.LinAlgError:
-                ok = False
-            # The rays alone must determine the point: Q_(j) positive definite.
-            ok = ok and bool(np.all(np.linalg.eigvalsh(0.5 * (Qj + Qj.T)) > 0))
-        parts.append((given, Qj, Xj, ok))
-    n_test = sum(1 for _, _, _, ok in parts if ok) if n_tests is None else int(n_tests)
+    given = np.isfinite(s)
+    P = np.zeros((q, 3, 3))
+    P[:, [0, 1, 2], [0, 1, 2]] = np.where(given, 1.0 / np.where(given, s, 1.0) ** 2, 0.0)
+    ok: NDArray[np.bool_] = np.asarray(given.any(axis=1) & np.isfinite(Q).all(axis=(1, 2)))
+    Qj = np.where(ok[:, None, None], Q, np.eye(3))
+    Xj = np.where(ok[:, None], X, 0.0)
+    if included:
+        # Q_(j) = (Q_X^-1 - P)^-1, X_(j) = Q_(j) (Q_X^-1 X - P l), per point.
+        with np.errstate(all="ignore"):
+            Qi = _inv3(Qj)
+            Qj = _inv3(Qi - P)
+            rhs = np.einsum("nij,nj->ni", Qi, Xj) - np.einsum(
+                "nij,nj->ni", P, np.where(given, g, 0.0)
+            )
+            Xj = np.einsum("nij,nj->ni", Qj, rhs)
+    # The rays alone must determine the point: Q_(j) finite and positive definite.
+    ok = ok & np.isfinite(Qj).all(axis=(1, 2)) & np.isfinite(Xj).all(axis=1)
+    sym = np.where(ok[:, None, None], 0.5 * (Qj + Qj.transpose(0, 2, 1)), np.eye(3))
+    ok = ok & (np.linalg.eigvalsh(sym).min(axis=1) > 0)
+    Qj = np.where(ok[:, None, None], Qj, np.nan)
+    Xj = np.where(ok[:, None], Xj, np.nan)
+    n_test = int(ok.sum()) if n_tests is None else int(n_tests)
     out = []
-    for j, (given, Qj, Xj, ok) in enumerate(parts):
-        dof = int(given.sum())
+    for j in range(q):
+        dof = int(given[j].sum())
         d = np.full(3, np.nan)
         sd = np.full(3, np.nan)
         stat = 0.0
         crit = float(chi2.ppf(1.0 - alpha / max(n_test, 1), max(dof, 1)))
-        if ok:
-            sel = np.flatnonzero(given)
-            C = np.diag(s[j] ** 2)[np.ix_(sel, sel)] + Qj[np.ix_(sel, sel)]
-            dd = g[j, sel] - Xj[sel]
+        if ok[j]:
+            sel = np.flatnonzero(given[j])
+            C = np.diag(s[j, sel] ** 2) + Qj[j][np.ix_(sel, sel)]
+            dd = g[j, sel] - Xj[j, sel]
             stat = float(dd @ np.linalg.solve(C, dd))
             d[sel] = dd
             sd[sel] = np.sqrt(np.diag(C))
@@ -553,14 +571,14 @@ def control_point_tests(
             ControlPointTest(
                 point=int(idx[j]),
                 name=nm[j],
-                testable=ok,
-                intersected=readonly(Xj),
+                testable=bool(ok[j]),
+                intersected=readonly(Xj[j]),
                 difference=readonly(d),
                 sigma_difference=readonly(sd),
                 statistic=stat,
                 critical_value=crit,
                 dof=dof,
-                failed=bool(ok and stat > crit),
+                failed=bool(ok[j] and stat > crit),
             )
         )
     return tuple(out)
