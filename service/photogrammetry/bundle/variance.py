@@ -97,8 +97,13 @@ _UNITS = {
     "imu_attitudes": "rad",
 }
 
-#: Fewest components with a redundancy number above 0.05 for a group estimate.
+#: Fewest components with a redundancy number above 1e-6 for a group estimate.
 MIN_COMPONENTS = 10
+#: Level of the test that a group with little redundancy has too small a priori sigmas.
+ALPHA_EXCESS = 0.001
+#: Largest change of a group's factor in one run (the first estimate of a group with a
+#: redundancy near 0 can be off by orders of magnitude; the iteration then settles).
+MAX_STEP = 10.0
 #: Most preparatory (non-final) evaluations of :func:`iterate_variance_components`.
 MAX_PREPARATORY = 50
 
@@ -159,7 +164,7 @@ def group_factor(
     Returns
     -------
     GroupEstimate or None
-        None when fewer than :data:`MIN_COMPONENTS` components have ``r > 0.05``, or the
+        None when fewer than :data:`MIN_COMPONENTS` components have ``r > 1e-6``, or the
         residuals are all zero.
     """
     u = np.asarray(whitened, dtype=np.float64).reshape(-1)
@@ -173,7 +178,7 @@ def group_factor(
     )
     if cl.shape != u.shape:
         raise ShapeMismatch(f"cluster: expected {u.size} entries, got {cl.size}")
-    ok = (r > 0.05) & np.isfinite(u) & np.isfinite(r)
+    ok = (r > 1e-6) & np.isfinite(u) & np.isfinite(r)
     if int(ok.sum()) < MIN_COMPONENTS:
         return None
     u, r, cl = u[ok], np.minimum(r[ok], 1.0), cl[ok]
@@ -211,6 +216,20 @@ def group_factor(
         s = new
     keep = kept(s)
     return GroupEstimate(s, float(np.sum(r[keep])), int(keep.sum()))
+
+
+def applicable(estimate: GroupEstimate | None, *, min_redundancy: float) -> bool:
+    """Whether a group's estimate is applied: its redundancy is at least ``min_redundancy``,
+    or, with less, its residuals show the a priori sigmas too small beyond doubt
+    (``s^2 r_g`` above the chi-square quantile of 0.999 with ``r_g`` degrees of freedom: a
+    precise control coordinate whose block disagrees with it by decimetres has a redundancy
+    near 0 at its a priori sigma, and a large one at its estimated sigma)."""
+    if estimate is None:
+        return False
+    if estimate.redundancy >= min_redundancy:
+        return True
+    q = estimate.factor**2 * estimate.redundancy
+    return bool(q > chi2.ppf(1.0 - ALPHA_EXCESS, max(estimate.redundancy, 1e-3)))
 
 
 def variance_factor(
@@ -365,13 +384,13 @@ def iterate_variance_components(
         apply = [
             g
             for g in groups
-            if g not in fixed and (e := est[g]) is not None and e.redundancy >= min_redundancy
+            if g not in fixed and applicable(est[g], min_redundancy=min_redundancy)
         ]
         settled = all(abs(est[g].factor - 1.0) <= tolerance for g in apply)  # type: ignore[union-attr]
         if final and (settled or finals >= max_runs):
             break
         for g in apply:
-            factors[g] *= est[g].factor  # type: ignore[union-attr]
+            factors[g] *= float(np.clip(est[g].factor, 1 / MAX_STEP, MAX_STEP))  # type: ignore[union-attr]
     total = sum(float(np.sum(np.clip(res[g].redundancy, 0.0, 1.0))) for g in groups if g in res)
     rows = []
     for g in groups:
@@ -380,7 +399,7 @@ def iterate_variance_components(
         count = 0 if gr is None else int(np.asarray(gr.whitened).size)
         red = 0.0 if gr is None else float(np.sum(np.clip(gr.redundancy, 0.0, 1.0)))
         applied = factors[g] != 1.0 or (
-            g not in fixed and e is not None and e.redundancy >= min_redundancy
+            g not in fixed and applicable(e, min_redundancy=min_redundancy)
         )
         if count == 0:
             note = "no observations"
@@ -740,8 +759,9 @@ def adjust_with_variance_components(
        (its image measurements stay) and the block adjusted again, until none fails, at most
        fewer than half of the tested points (more failures point at the control's stated
        sigmas or its CRS, said so), never one that the datum needs; the factors again;
-    3. with data snooping (``options``): the factors of the observations it kept, repeated
-       until all are within ``tolerance`` of 1 (at most ``max_runs`` adjustments of this
+    3. with data snooping (``options``): the plain factors of the observations it kept
+       (untrimmed: so that sigma0 comes out near 1), repeated until all are within
+       ``tolerance`` of 1 (at most ``max_runs`` adjustments of this
        step).
 
     Parameters
@@ -829,8 +849,9 @@ def adjust_with_variance_components(
             e = group_factor(
                 whitened=gr.whitened, redundancy=gr.redundancy, trim=trim, cluster=gr.cluster
             )
-            if g not in fixed_groups and e is not None and e.redundancy >= min_redundancy:
-                out[g] = out[g] * e.factor
+            if g not in fixed_groups and applicable(e, min_redundancy=min_redundancy):
+                assert e is not None
+                out[g] = out[g] * float(np.clip(e.factor, 1 / MAX_STEP, MAX_STEP))
         return out
 
     def demote(t: ControlPointTest) -> None:
@@ -950,7 +971,11 @@ def adjust_with_variance_components(
             res = run(factors, final_opts)
             final = True
         prob: BundleProblem = state["prob"]  # type: ignore[assignment]
-        return _group_residuals(prob, res, cm), trim_of(res, prob), final, used
+        # After data snooping the plain estimate over what it kept (the a posteriori sigma0
+        # then comes out near 1 even with heavy tails below the critical value); before it
+        # the trimmed one.
+        trim = None if final and snoop else trim_of(res, prob)
+        return _group_residuals(prob, res, cm), trim, final, used
 
     est = iterate_variance_components(
         evaluate=evaluate,

@@ -127,7 +127,9 @@ def test_monte_carlo_bias_and_spread_of_the_estimator() -> None:
 
 
 def test_group_without_enough_redundancy_keeps_its_sigma() -> None:
-    A, y, group = _linear_model(1, (1.0, 3.0), n=(200, 14))
+    """14 observations (redundancy about 13 < 20): sigma 1.2 against 1 a priori keeps the
+    a priori sigma; sigma 3 proves it too small (chi-square test) and is estimated."""
+    A, y, group = _linear_model(1, (1.0, 1.2), n=(200, 14))
     est = iterate_variance_components(
         evaluate=_least_squares_evaluate(A, y, group), groups=("a", "b"), min_redundancy=20.0
     )
@@ -137,6 +139,12 @@ def test_group_without_enough_redundancy_keeps_its_sigma() -> None:
     assert est.factors["b"] == 1.0
     assert "too little redundancy" in rows["b"].note
     assert rows["b"].factor is not None  # estimated and reported, not applied
+    A, y, group = _linear_model(1, (1.0, 3.0), n=(200, 14))
+    est = iterate_variance_components(
+        evaluate=_least_squares_evaluate(A, y, group), groups=("a", "b"), min_redundancy=20.0
+    )
+    assert {c.group: c for c in est.components}["b"].applied
+    assert est.factors["b"] == pytest.approx(3.0, rel=0.4)
     fixed = iterate_variance_components(
         evaluate=_least_squares_evaluate(A, y, group), groups=("a", "b"), fixed=("a",)
     )
