@@ -30,11 +30,7 @@ import numpy as np
 from service.crs import LocalFrame
 from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
 from service.photogrammetry.bundle.solver import AdjustmentOptions
-from service.photogrammetry.bundle.variance import (
-    BlockAdjustment,
-    ControlPointTest,
-    adjust_with_variance_components,
-)
+from service.photogrammetry.bundle.variance import adjust_with_variance_components
 from service.photogrammetry.rotation import (
     angles_from_matrix,
     from_radians,
@@ -49,73 +45,6 @@ from .interior import interior_orientations
 def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
     R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
     return np.stack(angles_from_matrix(M @ R), axis=-1)
-
-
-def _components(
-    block: BlockAdjustment, obs_mm_per_px: np.ndarray, unit: str
-) -> list[dict[str, Any]]:
-    """The report's rows of the variance components: a priori and estimated sigma (median
-    over the group; image groups in px and um, coordinates in m, IMU in the project's angle
-    unit), factor, redundancy share, applied."""
-    p0 = block.initial_problem
-    cm = block.control_measurement
-    image = {
-        "tie_measurements": ~cm,
-        "control_measurements": cm,
-    }
-    rows = []
-    for c in block.variance.components:
-        if c.group in image:
-            sel = image[c.group]
-            a = p0.obs_sigma_mm[sel, 0]
-            per_px = obs_mm_per_px[sel]
-            apriori = float(np.median(a / per_px)) if a.size else None
-            extra = {"apriori_sigma_um": float(np.median(a)) * 1000 if a.size else None}
-            u = "px"
-        elif c.group == "control_coordinates":
-            sig = p0.control_sigma_m[p0.point_role == PointRole.CONTROL]
-            fin = sig[np.isfinite(sig)]
-            apriori, extra, u = (float(np.median(fin)) if fin.size else None), {}, "m"
-        elif c.group == "gnss_positions":
-            sig = p0.gnss_sigma_m
-            apriori, extra, u = (float(np.median(sig)) if sig.size else None), {}, "m"
-        else:
-            sig = p0.imu_sigma_rad
-            apriori = float(from_radians(np.median(sig), unit)) if sig.size else None  # type: ignore[arg-type]
-            extra, u = {}, unit
-        rows.append(
-            {
-                "group": c.group,
-                "unit": u,
-                "apriori_sigma": apriori,
-                **extra,
-                "sigma": None if apriori is None or c.factor is None else apriori * c.factor,
-                "factor": c.factor,
-                "posterior_factor": c.posterior_factor,
-                "observations": c.count,
-                "redundancy": c.redundancy,
-                "redundancy_share": c.redundancy_share,
-                "applied": c.applied,
-                "note": c.note,
-            }
-        )
-    return rows
-
-
-def _control_test(t: ControlPointTest) -> dict[str, Any]:
-    def vec(v: np.ndarray) -> dict[str, float | None]:
-        return {c: (float(v[a]) if np.isfinite(v[a]) else None) for a, c in enumerate("XYZ")}
-
-    return {
-        "point": t.name,
-        "testable": t.testable,
-        "difference_m": vec(t.difference),
-        "sigma_difference_m": vec(t.sigma_difference),
-        "statistic": t.statistic,
-        "critical_value": t.critical_value,
-        "components": t.dof,
-        "failed": t.failed,
-    }
 
 
 def adjust(ctx: StageContext) -> None:
@@ -241,7 +170,13 @@ def adjust(ctx: StageContext) -> None:
     result, problem = block.result, block.problem
     tie_factor = block.variance.factors["tie_measurements"]
     tie_sigma = tie_sigma * tie_factor
-    components = _components(block, mm_px[oi], unit)
+    components = block.summary()
+    for row in components:  # the IMU group in the project's angle unit
+        if row["unit"] == "rad":
+            for key in ("apriori_sigma", "sigma"):
+                if row[key] is not None:
+                    row[key] = float(from_radians(row[key], unit))  # type: ignore[arg-type]
+            row["unit"] = unit
     factors = {c["group"]: c["posterior_factor"] for c in components}
     ctx.warnings.extend(block.warnings)
     # Back to the project CRS.
@@ -348,12 +283,14 @@ def adjust(ctx: StageContext) -> None:
             "multiplicity_histogram": {str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
             "rejected_observations": rejections,
             "image_sigma_um": float(np.median(np.atleast_1d(tie_sigma)) * 1000),
-            "image_sigma_estimated": "tie_measurements" not in fixed and tie_factor != 1.0,
+            "image_sigma_estimated": any(
+                c["applied"] for c in components if c["group"] == "tie_measurements"
+            ),
             "tie_sigma_factor": tie_factor,
             "adjustment_runs": block.runs,
             "variance_factors": factors,
             "variance_components": components,
-            "control_point_tests": [_control_test(t) for t in block.control_tests],
+            "control_point_tests": [t.as_dict() for t in block.control_tests],
             "control_turned_into_tie_points": list(block.demoted),
             "adjustment_timings": result.timings,
             "calibration": None if result.calibration is None else result.calibration.tolist(),

@@ -482,6 +482,25 @@ class ControlPointTest:
     dof: int
     failed: bool
 
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready: point (its name), testable, difference_m and sigma_difference_m
+        (``{X, Y, Z}``, None where not given), statistic, critical_value, components,
+        failed."""
+
+        def vec(v: FloatArray) -> dict[str, float | None]:
+            return {c: (float(v[a]) if np.isfinite(v[a]) else None) for a, c in enumerate("XYZ")}
+
+        return {
+            "point": self.name,
+            "testable": self.testable,
+            "difference_m": vec(self.difference),
+            "sigma_difference_m": vec(self.sigma_difference),
+            "statistic": self.statistic,
+            "critical_value": self.critical_value,
+            "components": self.dof,
+            "failed": self.failed,
+        }
+
 
 def _inv3(A: FloatArray) -> FloatArray:
     """Inverses of ``(n, 3, 3)`` matrices by cofactors (inf/NaN where singular)."""
@@ -643,6 +662,48 @@ class BlockAdjustment:
     demoted: tuple[str, ...]
     runs: int
     warnings: tuple[str, ...]
+
+    def summary(self) -> list[dict[str, object]]:
+        """One JSON-ready row per group: group, unit, apriori_sigma (the group's median;
+        px for image measurements, with apriori_sigma_um, m for coordinates and GNSS, rad
+        for IMU), sigma (estimated: factor times apriori_sigma), factor,
+        posterior_factor, observations, redundancy, redundancy_share, applied, note."""
+        p0, cm = self.initial_problem, self.control_measurement
+        ctrl = p0.point_role == PointRole.CONTROL
+        sig = p0.control_sigma_m[ctrl]
+        sources: dict[str, tuple[FloatArray, str]] = {
+            "control_coordinates": (sig[np.isfinite(sig)], "m"),
+            "gnss_positions": (p0.gnss_sigma_m.ravel(), "m"),
+            "imu_attitudes": (p0.imu_sigma_rad.ravel(), "rad"),
+        }
+        rows: list[dict[str, object]] = []
+        for c in self.variance.components:
+            extra: dict[str, object] = {}
+            if c.group in ("tie_measurements", "control_measurements"):
+                sel = cm if c.group == "control_measurements" else ~cm
+                mm = p0.obs_sigma_mm[sel, 0]
+                values, unit = mm / p0.obs_mm_per_px[sel], "px"
+                extra["apriori_sigma_um"] = float(np.median(mm)) * 1000 if mm.size else None
+            else:
+                values, unit = sources[c.group]
+            apriori = float(np.median(values)) if values.size else None
+            rows.append(
+                {
+                    "group": c.group,
+                    "unit": unit,
+                    "apriori_sigma": apriori,
+                    **extra,
+                    "sigma": None if apriori is None or c.factor is None else apriori * c.factor,
+                    "factor": c.factor,
+                    "posterior_factor": c.posterior_factor,
+                    "observations": c.count,
+                    "redundancy": c.redundancy,
+                    "redundancy_share": c.redundancy_share,
+                    "applied": c.applied,
+                    "note": c.note,
+                }
+            )
+        return rows
 
 
 def _wrap(a: FloatArray) -> FloatArray:

@@ -1,0 +1,156 @@
+"""Variance components and control point tests through the whole pipeline (slow: pycolmap).
+
+A 2 x 4 film block rendered by ``aerotri synth`` (scan 1000 px, control and check
+measurements with 0.2 px noise) is run once; the variants change only the control file or
+the stated sigmas and resume from stage 'ingest' (the images, features, matches and the SfM
+model are unchanged). The truth is the renderer's (truth/ in the block folder).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workers.block import read_block
+from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
+from workers.pipeline import PipelineResult, run_pipeline
+from workers.synth import write_block
+
+pytestmark = pytest.mark.slow
+
+OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=4000))
+ELEMENTS = ("X", "Y", "Z", "omega", "phi", "kappa")
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(path.read_text())))
+
+
+def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _exterior(block: Path, work: Path) -> dict[str, float]:
+    """RMS of the centre (in GSD) and angle errors against the truth, and the RMS of
+    error / reported sigma of the centres and of the angles."""
+    gsd = float(json.loads((block / "truth" / "block.json").read_text())["gsd_m"])
+    t = {r["image"]: r for r in _rows(block / "truth" / "exterior.csv")}
+    e = {r["image"]: r for r in _rows(work / "results" / "exterior.csv")}
+    err = np.array([[float(e[n][c]) - float(t[n][c]) for c in ELEMENTS] for n in e])
+    sig = np.array([[float(e[n][f"sigma_{c}"]) for c in ELEMENTS] for n in e])
+    z = err / sig
+    return {
+        "centre": float(np.sqrt(np.mean(err[:, :3] ** 2))) / gsd,
+        "angle": float(np.sqrt(np.mean(err[:, 3:] ** 2))),
+        "z_centre": float(np.sqrt(np.mean(z[:, :3] ** 2))),
+        "z_angle": float(np.sqrt(np.mean(z[:, 3:] ** 2))),
+    }
+
+
+@pytest.fixture(scope="module")
+def block(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("var") / "block"
+    write_block(
+        out, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000, noise_px=0.2
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def clean_run(block: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    work = tmp_path_factory.mktemp("var_run")
+    run_pipeline(read_block(block), work, OPTIONS)
+    return work
+
+
+def _variant(block: Path, clean_run: Path, tmp: Path) -> tuple[Path, Path]:
+    b, w = tmp / "block", tmp / "work"
+    shutil.copytree(block, b)
+    shutil.copytree(clean_run, w)
+    for f in (w / "stages").glob("*"):
+        if f.stem in ("ingest", "absolute", "adjust", "report"):
+            f.unlink()
+    return b, w
+
+
+def _run(b: Path, w: Path, options: PipelineOptions = OPTIONS) -> PipelineResult:
+    result = run_pipeline(read_block(b), w, options)
+    assert "features" in result.resumed
+    return result
+
+
+def test_control_measurements_stated_too_large_get_honest_sigmas(
+    block: Path, clean_run: Path, tmp_path: Path
+) -> None:
+    """Control and check measurements good to 0.2 px, stated as 0.5 px: their group's
+    factor comes out near 0.4 and is applied, and the reported exterior orientation sigmas
+    fit the errors (RMS of error / sigma 1.22 and 1.07 measured; one block of 8 images
+    sharing one datum error, so the bounds are wider than over several seeds). With the
+    group fixed at 0.5 px they are about twice too large (0.52 and 0.47: the issue)."""
+    b, w = _variant(block, clean_run, tmp_path)
+    rows = _rows(b / "observations.csv")
+    for r in rows:
+        r["sigma_px"] = "0.5"
+    _write_rows(b / "observations.csv", rows)
+    _run(b, w)
+    rep = json.loads((w / "results" / "report.json").read_text())
+    groups = {c["group"]: c for c in rep["variance_components"]}
+    cm = groups["control_measurements"]
+    assert cm["applied"], cm
+    assert cm["apriori_sigma"] == pytest.approx(0.5)
+    assert 0.3 < cm["factor"] < 0.55, cm
+    assert groups["tie_measurements"]["applied"]
+    assert 0.8 < rep["sigma0"] < 1.25
+    acc = _exterior(b, w)
+    assert 0.6 < acc["z_centre"] < 1.6, acc
+    assert 0.6 < acc["z_angle"] < 1.6, acc
+    # The stated sigma kept: the sigmas are too large.
+    for f in (w / "stages").glob("*"):
+        if f.stem in ("adjust", "report"):
+            f.unlink()
+    fixed = dataclasses.replace(
+        OPTIONS, adjustment=AdjustmentSettings(fixed_sigma_groups=("control_measurements",))
+    )
+    _run(b, w, fixed)
+    rep = json.loads((w / "results" / "report.json").read_text())
+    cm = {c["group"]: c for c in rep["variance_components"]}["control_measurements"]
+    assert not cm["applied"]
+    assert "fixed" in cm["note"]
+    acc_fixed = _exterior(b, w)
+    assert acc_fixed["z_centre"] < 0.75 * acc["z_centre"], (acc_fixed, acc)
+
+
+def test_wrong_control_point_is_named_and_turned_into_a_tie_point(
+    block: Path, clean_run: Path, tmp_path: Path
+) -> None:
+    """One control point (sigma 2 cm) moved 3 GSD (7 m) in easting. The absolute stage's
+    fixed leave-one-out tolerance is opened (100 m) so that the adjustment must find it:
+    named in the warnings, not used as control, and the exterior orientation as good as
+    the clean run's (within 1.3 times; measured 0.91 and 0.89 times)."""
+    b, w = _variant(block, clean_run, tmp_path)
+    gsd = float(json.loads((block / "truth" / "block.json").read_text())["gsd_m"])
+    rows = _rows(b / "points.csv")
+    victim = [r for r in rows if r["role"] == "control"][1]
+    victim["X"] = str(float(victim["X"]) + 3 * gsd)
+    _write_rows(b / "points.csv", rows)
+    result = _run(b, w, dataclasses.replace(OPTIONS, control_tolerance_m=100.0))
+    named = [w_ for w_ in result.report["warnings"] if f"'{victim['name']}'" in w_]
+    assert any("tie point" in w_ for w_ in named), result.report["warnings"]
+    pts = {r["name"]: r for r in _rows(w / "results" / "points.csv")}
+    assert pts[victim["name"]]["used_as_control"] == "False"
+    tests = {t["point"]: t for t in result.report["control_point_tests"]}
+    assert tests[victim["name"]]["failed"]
+    assert not any(t["failed"] for n, t in tests.items() if n != victim["name"])
+    wrong, clean = _exterior(b, w), _exterior(block, clean_run)
+    assert wrong["centre"] < 1.3 * clean["centre"], (wrong, clean)
+    assert wrong["angle"] < 1.3 * clean["angle"], (wrong, clean)
