@@ -218,16 +218,22 @@ def group_factor(
     return GroupEstimate(s, float(np.sum(r[keep])), int(keep.sum()))
 
 
-def applicable(estimate: GroupEstimate | None, *, min_redundancy: float) -> bool:
+def applicable(
+    estimate: GroupEstimate | None, *, min_redundancy: float, excess: bool = True
+) -> bool:
     """Whether a group's estimate is applied: its redundancy is at least ``min_redundancy``,
-    or, with less, its residuals show the a priori sigmas too small beyond doubt
-    (``s^2 r_g`` above the chi-square quantile of 0.999 with ``r_g`` degrees of freedom: a
-    precise control coordinate whose block disagrees with it by decimetres has a redundancy
-    near 0 at its a priori sigma, and a large one at its estimated sigma)."""
+    or, with less and ``excess``, its residuals show the a priori sigmas too small beyond
+    doubt (``s^2 r_g`` above the chi-square quantile of 0.999 with ``r_g`` degrees of
+    freedom: a precise control coordinate whose block disagrees with it by decimetres has a
+    redundancy near 0 at its a priori sigma, and a large one at its estimated sigma). Only
+    once blunders are out (a blunder of one such coordinate would otherwise widen them all
+    and hide itself)."""
     if estimate is None:
         return False
     if estimate.redundancy >= min_redundancy:
         return True
+    if not excess:
+        return False
     q = estimate.factor**2 * estimate.redundancy
     return bool(q > chi2.ppf(1.0 - ALPHA_EXCESS, max(estimate.redundancy, 1e-3)))
 
@@ -255,12 +261,14 @@ def variance_factor(
 @dataclass(frozen=True)
 class GroupResiduals:
     """One group's residuals over the sigmas of the adjustment that produced them, their
-    redundancy numbers (same shape) and optionally the unit (point, image) of each component
-    (:func:`group_factor`'s ``cluster``)."""
+    redundancy numbers (same shape), optionally the unit (point, image) of each component
+    (:func:`group_factor`'s ``cluster``) and a trim of this group's own (used when the
+    evaluation gives none)."""
 
     whitened: FloatArray
     redundancy: FloatArray
     cluster: NDArray[np.int64] | None = None
+    trim: float | None = None
 
 
 @dataclass(frozen=True)
@@ -377,14 +385,17 @@ def iterate_variance_components(
                 None
                 if gr is None
                 else group_factor(
-                    whitened=gr.whitened, redundancy=gr.redundancy, trim=trim, cluster=gr.cluster
+                    whitened=gr.whitened,
+                    redundancy=gr.redundancy,
+                    trim=trim if trim is not None else gr.trim,
+                    cluster=gr.cluster,
                 )
             )
         history.append({g: None if e is None else e.factor for g, e in est.items()})
         apply = [
             g
             for g in groups
-            if g not in fixed and applicable(est[g], min_redundancy=min_redundancy)
+            if g not in fixed and applicable(est[g], min_redundancy=min_redundancy, excess=final)
         ]
         settled = all(abs(est[g].factor - 1.0) <= tolerance for g in apply)  # type: ignore[union-attr]
         if final and (settled or finals >= max_runs):
@@ -820,9 +831,9 @@ def adjust_with_variance_components(
        (its image measurements stay) and the block adjusted again, until none fails, at most
        fewer than half of the tested points (more failures point at the control's stated
        sigmas or its CRS, said so), never one that the datum needs; the factors again;
-    3. with data snooping (``options``): the plain factors of the observations it kept
-       (untrimmed: so that sigma0 comes out near 1), repeated until all are within
-       ``tolerance`` of 1 (at most ``max_runs`` adjustments of this
+    3. with data snooping (``options``): the factors of the observations it kept (the tie
+       measurements' untrimmed: so that sigma0 comes out near 1), repeated until all are
+       within ``tolerance`` of 1 (at most ``max_runs`` adjustments of this
        step).
 
     Parameters
@@ -910,7 +921,7 @@ def adjust_with_variance_components(
             e = group_factor(
                 whitened=gr.whitened, redundancy=gr.redundancy, trim=trim, cluster=gr.cluster
             )
-            if g not in fixed_groups and applicable(e, min_redundancy=min_redundancy):
+            if g not in fixed_groups and applicable(e, min_redundancy=min_redundancy, excess=False):
                 assert e is not None
                 out[g] = out[g] * float(np.clip(e.factor, 1 / MAX_STEP, MAX_STEP))
         return out
@@ -1032,11 +1043,20 @@ def adjust_with_variance_components(
             res = run(factors, final_opts)
             final = True
         prob: BundleProblem = state["prob"]  # type: ignore[assignment]
-        # After data snooping the plain estimate over what it kept (the a posteriori sigma0
-        # then comes out near 1 even with heavy tails below the critical value); before it
-        # the trimmed one.
-        trim = None if final and snoop else trim_of(res, prob)
-        return _group_residuals(prob, res, cm), trim, final, used
+        # After data snooping the tie measurements' plain estimate over what it kept (the a
+        # posteriori sigma0 then comes out near 1 even with heavy tails below the critical
+        # value); the small groups' stay trimmed (a blunder of a control point that
+        # snooping did not see would otherwise inflate them and hide itself); before
+        # snooping all trimmed.
+        trim = trim_of(res, prob)
+        groups = _group_residuals(prob, res, cm)
+        if final and snoop:
+            groups = {
+                g: gr if g == "tie_measurements" else dataclasses.replace(gr, trim=trim)
+                for g, gr in groups.items()
+            }
+            return groups, None, final, used
+        return groups, trim, final, used
 
     est = iterate_variance_components(
         evaluate=evaluate,
