@@ -16,12 +16,14 @@ critical value ``c`` times ``s_g`` (fixed-point iteration from the robust start
 ``1.4826 median``), divided by the variance of the standard normal distribution truncated at
 ``+-c``, ``kappa(c) = 1 - 2 c phi(c) / (2 Phi(c) - 1)`` (Johnson, Kotz & Balakrishnan,
 "Continuous univariate distributions", vol. 1, 1994, sec. 13.10.1), so that a clean group is
-estimated without bias.
+estimated without bias; and a unit (a point's observations, an image's GNSS position) whose
+sum of squares fails a chi-square test is left out as a whole (:func:`group_factor`).
 
 Groups (:data:`GROUPS`): tie measurements, control measurements (the image coordinates of
 control and check points), control coordinates, GNSS projection centres, IMU attitudes. A
 group with less than ``min_redundancy`` keeps its a priori sigmas (its estimate's relative
-standard error ``1 / sqrt(2 r_g)`` would exceed 22 %), and so does a group the caller fixes.
+standard error ``1 / sqrt(2 r_g)`` would exceed 22 %) unless, once blunders are out, its
+residuals prove them too small (:func:`applicable`); so does a group the caller fixes.
 
 Control points tested as a whole: with the point's given coordinates ``l`` (covariance
 ``S``, weight ``P = S^-1`` on the given components), the adjusted coordinates ``X`` with
@@ -830,7 +832,10 @@ def adjust_with_variance_components(
        (:func:`control_point_tests`); the one that fails worst is turned into a tie point
        (its image measurements stay) and the block adjusted again, until none fails, at most
        fewer than half of the tested points (more failures point at the control's stated
-       sigmas or its CRS, said so), never one that the datum needs; the factors again;
+       sigmas or its CRS, said so), never one that the datum needs; the factors again. A
+       blunder widens the control measurements' factor and so hides itself: a point that
+       would fail with that factor at most 1 is tested again in the block adjusted without
+       it (with that block's factors) and turned into a tie point when it fails there;
     3. with data snooping (``options``): the factors of the observations it kept (the tie
        measurements' untrimmed: so that sigma0 comes out near 1), repeated until all are
        within ``tolerance`` of 1 (at most ``max_runs`` adjustments of this
