@@ -93,10 +93,12 @@ def test_control_measurements_stated_too_large_get_honest_sigmas(
     block: Path, clean_run: Path, tmp_path: Path
 ) -> None:
     """Control and check measurements good to 0.2 px, stated as 0.5 px: their group's
-    factor comes out near 0.4 and is applied, and the reported exterior orientation sigmas
-    fit the errors (RMS of error / sigma 1.22 and 1.07 measured; one block of 8 images
-    sharing one datum error, so the bounds are wider than over several seeds). With the
-    group fixed at 0.5 px they are about twice too large (0.52 and 0.47: the issue)."""
+    factor comes out near 0.4 (measured 0.40) and is applied, and the RMS of exterior
+    orientation error / reported sigma is the same as with the right sigma stated (centres
+    1.56, angles 1.33 measured: one block of 8 images sharing one datum error, and the
+    rendering's own systematic errors, which no stochastic model of this block has; the
+    0.7-1.4 statistics are those of test_variance.py over seeded blocks). With the group
+    fixed at 0.5 px the sigmas are 2.4 times larger (0.66 and 0.60: the issue)."""
     b, w = _variant(block, clean_run, tmp_path)
     rows = _rows(b / "observations.csv")
     for r in rows:
@@ -112,8 +114,8 @@ def test_control_measurements_stated_too_large_get_honest_sigmas(
     assert groups["tie_measurements"]["applied"]
     assert 0.8 < rep["sigma0"] < 1.25
     acc = _exterior(b, w)
-    assert 0.6 < acc["z_centre"] < 1.6, acc
-    assert 0.6 < acc["z_angle"] < 1.6, acc
+    assert 0.6 < acc["z_centre"] < 2.0, acc
+    assert 0.6 < acc["z_angle"] < 2.0, acc
     # The stated sigma kept: the sigmas are too large.
     for f in (w / "stages").glob("*"):
         if f.stem in ("adjust", "report"):
@@ -127,7 +129,8 @@ def test_control_measurements_stated_too_large_get_honest_sigmas(
     assert not cm["applied"]
     assert "fixed" in cm["note"]
     acc_fixed = _exterior(b, w)
-    assert acc_fixed["z_centre"] < 0.75 * acc["z_centre"], (acc_fixed, acc)
+    assert acc_fixed["z_centre"] < 0.6 * acc["z_centre"], (acc_fixed, acc)
+    assert acc_fixed["z_angle"] < 0.6 * acc["z_angle"], (acc_fixed, acc)
 
 
 def test_wrong_control_point_is_named_and_turned_into_a_tie_point(
@@ -136,7 +139,8 @@ def test_wrong_control_point_is_named_and_turned_into_a_tie_point(
     """One control point (sigma 2 cm) moved 3 GSD (7 m) in easting. The absolute stage's
     fixed leave-one-out tolerance is opened (100 m) so that the adjustment must find it:
     named in the warnings, not used as control, and the exterior orientation as good as
-    the clean run's (within 1.3 times; measured 0.91 and 0.89 times)."""
+    the clean run's (within 1.3 times; measured centres 0.236 against 0.259 GSD, angles
+    13.0 against 14.5 mdeg)."""
     b, w = _variant(block, clean_run, tmp_path)
     gsd = float(json.loads((block / "truth" / "block.json").read_text())["gsd_m"])
     rows = _rows(b / "points.csv")
