@@ -125,6 +125,8 @@ def report(ctx: StageContext) -> None:
         "calibration_table": adj.get("calibration_table") or [],
         "image_sigma_estimated": adj.get("image_sigma_estimated", False),
         "variance_factors": adj.get("variance_factors"),
+        "variance_components": adj.get("variance_components", []),
+        "control_point_tests": adj.get("control_point_tests", []),
         "timings": timings,
         "warnings": warnings,
     }
