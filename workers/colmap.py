@@ -56,6 +56,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import shutil
+import sqlite3
 import threading
 import time
 from collections import Counter
@@ -89,6 +90,7 @@ __all__ = [
     "MatchReport",
     "MatchingError",
     "NoModelError",
+    "ProgressCallback",
     "Reconstruction",
     "RegisteredImage",
     "colmap_versions",
@@ -647,6 +649,81 @@ class _Watch:
             self._thread.join()
 
 
+#: How often the progress of extraction and matching is read from the database (seconds).
+_PROGRESS_INTERVAL_S = 0.5
+
+#: ``progress(done, total)``: images extracted or pairs matched so far, of the total.
+ProgressCallback = Callable[[int, int], None]
+
+
+class _RowCounter:
+    """Reports the progress of a pycolmap call that writes one row per unit of work (a
+    ``keypoints`` row per image extracted, a ``matches`` row per pair matched) by counting the
+    table's rows from a helper thread while pycolmap works. COLMAP keeps its database in WAL
+    mode, so a reader neither blocks its writer nor sees a half-written row; the count comes
+    from a read-only connection of the standard library's sqlite3. ``progress`` is called from
+    that thread with counts that never decrease, and once more at the end with the total."""
+
+    def __init__(
+        self,
+        database_path: Path,
+        table: Literal["keypoints", "matches"],
+        total: int,
+        progress: ProgressCallback | None,
+        *,
+        base: int = 0,
+        interval: float = _PROGRESS_INTERVAL_S,
+    ) -> None:
+        self.uri = f"{Path(database_path).resolve().as_uri()}?mode=ro"
+        self.table = table
+        self.total = int(total)
+        self.progress = progress
+        self.base = base
+        self.interval = interval
+        self.done = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def count(self) -> int | None:
+        try:
+            con = sqlite3.connect(self.uri, uri=True, timeout=0.2)
+            try:
+                n = con.execute(f"SELECT COUNT(*) FROM {self.table}").fetchone()[0]
+            finally:
+                con.close()
+        except sqlite3.Error:  # busy or not there yet: the next tick tries again
+            return None
+        return int(n)
+
+    def _tick(self) -> None:
+        n = self.count()
+        if n is None or self.progress is None:
+            return
+        done = min(max(n - self.base, 0), self.total)
+        if done > self.done:
+            self.done = done
+            self.progress(done, self.total)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            self._tick()
+
+    def __enter__(self) -> _RowCounter:
+        if self.progress is not None:
+            self._thread = threading.Thread(
+                target=self._run, name=f"colmap-progress-{self.table}", daemon=True
+            )
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            if exc[0] is None:
+                self._tick()
+
+
 @contextlib.contextmanager
 def _pycolmap_call(watch: _Watch, error: type[ColmapError], context: str) -> Iterator[None]:
     """Translate pycolmap's exceptions (and its cancellation) into ours."""
@@ -780,6 +857,7 @@ def extract_features(
     cameras: Mapping[str, ColmapCamera],
     options: FeatureOptions | None = None,
     cancel: CancelCheck | None = None,
+    progress: ProgressCallback | None = None,
 ) -> ExtractionReport:
     """Create the COLMAP database and extract SIFT features of every image (CPU).
 
@@ -800,6 +878,9 @@ def extract_features(
     options : FeatureOptions, optional
     cancel : CancelCheck, optional
         See the module docstring (called from a helper thread too).
+    progress : callable (done, total), optional
+        Images extracted so far, of all (called from a helper thread, about twice a second
+        while the count grows; :class:`_RowCounter`).
 
     Returns
     -------
@@ -887,7 +968,7 @@ def extract_features(
         groups.append((plain, None))
     if masked:
         groups.append((sorted(im.name for im in masked), mask_dir))
-    with watch:
+    with watch, _RowCounter(database_path, "keypoints", len(images), progress):
         for names, mdir in groups:
             ro = pycolmap.ImageReaderOptions()
             if mdir is not None:
@@ -1060,6 +1141,7 @@ def match(
     order: Sequence[str] | None = None,
     positions: Mapping[str, Sequence[float]] | None = None,
     cancel: CancelCheck | None = None,
+    progress: ProgressCallback | None = None,
 ) -> MatchReport:
     """Select image pairs, match their features and verify them geometrically (CPU).
 
@@ -1070,7 +1152,8 @@ def match(
     ``options.max_pair_distance``. The list is written next to the database
     (``<stem>_pairs_<strategy>.txt``) and matched by pycolmap's ``match_image_pairs``
     (SIFT brute force, then two-view geometry with the cameras' priors). Pairs already matched
-    in the database are not matched again.
+    in the database are not matched again. ``progress(done, total)`` receives the pairs
+    matched so far (as :func:`extract_features`).
 
     Raises
     ------
@@ -1098,6 +1181,7 @@ def match(
     database_path = Path(database_path)
     with _database(database_path) as db:
         ids = {str(im.name): int(im.image_id) for im in db.read_all_images()}
+        matched_before = len(db.read_num_matches()[0])
     names = sorted(ids)
     if len(names) < 2:
         raise MatchingError(f"database {database_path}: {len(names)} image(s), at least 2 needed")
@@ -1153,7 +1237,8 @@ def match(
         vo = pycolmap.TwoViewGeometryOptions()
         vo.min_num_inliers = int(opts.min_num_inliers)
         vo.ransac.max_error = float(opts.max_error)
-        with watch, _pycolmap_call(watch, MatchingError, f"matching {len(pairs)} pairs"):
+        counter = _RowCounter(database_path, "matches", len(pairs), progress, base=matched_before)
+        with watch, counter, _pycolmap_call(watch, MatchingError, f"matching {len(pairs)} pairs"):
             pycolmap.match_image_pairs(
                 database_path,
                 matching_options=mo,

@@ -3,7 +3,8 @@
 Each finished stage leaves ``<workdir>/stages/<name>.npz`` (arrays) and
 ``<workdir>/stages/<name>.json`` (metadata, written last: its presence marks the stage done).
 Both are written to a temporary name and renamed, so a crash never leaves a half-written
-stage that looks finished.
+stage that looks finished. ``<name>.key`` holds the cache key (:mod:`workers.cache`) of the
+inputs the stage was made from, when the run had a cache.
 """
 
 from __future__ import annotations
@@ -67,5 +68,20 @@ class StageStore:
         return meta, arrays
 
     def clear(self, name: str) -> None:
-        for suffix in (".json", ".npz"):
+        for suffix in (".json", ".npz", ".key"):
             (self.root / f"{name}{suffix}").unlink(missing_ok=True)
+
+    def meta_path(self, name: str) -> Path:
+        """The file whose presence marks the stage done (relative to the work folder:
+        ``stages/<name>.json``)."""
+        return self.root / f"{name}.json"
+
+    def record_key(self, name: str, key: str) -> None:
+        """Remember the cache key (workers.cache) of the inputs a finished stage was made from."""
+        atomic_write_text(self.root / f"{name}.key", key)
+
+    def recorded_key(self, name: str) -> str | None:
+        try:
+            return (self.root / f"{name}.key").read_text("utf-8").strip()
+        except FileNotFoundError:
+            return None

@@ -78,8 +78,11 @@ def features(ctx: StageContext) -> None:
         cameras=cameras,
         options=colmap.FeatureOptions(max_image_size=m.max_image_size, max_features=m.max_features),
         cancel=ctx.cancelled,
+        progress=lambda done, total: ctx.report_progress(
+            0.8 * done / total, f"{done} of {total} images extracted"
+        ),
     )
-    ctx.report_progress(0.8)
+    ctx.report_progress(0.8, "keypoints to the interior orientation")
     ios = interior_orientations(ctx)
 
     def to_virtual(name: str) -> Any:
@@ -145,6 +148,9 @@ def matching(ctx: StageContext) -> None:
         order=list(ctx.inputs.images),
         positions=positions,
         cancel=ctx.cancelled,
+        progress=lambda done, total: ctx.report_progress(
+            done / total, f"{done} of {total} pairs matched"
+        ),
     )
     for name in report.isolated_images:
         ctx.warnings.append(f"image '{name}' overlaps no other image (no verified pair)")
