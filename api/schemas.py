@@ -249,25 +249,74 @@ class JobCreate(In):
 
 
 class JobError(BaseModel):
-    code: str
-    message: str
-    stage: str | None = None
+    code: str = Field(description="Short machine-readable reason, e.g. bad_input, stage_failed.")
+    message: str = Field(description="What is wrong, naming the point, image or parameter.")
+    stage: str | None = Field(default=None, description="The stage that failed.")
+    context: str | None = Field(
+        default=None,
+        description="What the stage was doing when it failed, where it reported it "
+        "(e.g. 'features: 12 of 40 images extracted').",
+    )
+
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+
+
+class StageReportPublic(BaseModel):
+    """One stage of a job's run."""
+
+    stage: str
+    status: Literal["done", "failed"]
+    source: Literal["computed", "cache", "resumed"] = Field(
+        description="computed: the stage ran; cache: its output was reused from an earlier "
+        "job with the same inputs (images, cameras, fiducials and the options it reads); "
+        "resumed: it had finished in an earlier attempt of this job."
+    )
+    seconds: float = Field(description="Time of the stage in this run (s).")
+    warnings: list[str] = Field(default_factory=list)
 
 
 class JobPublic(BaseModel):
     id: str
     project_id: str
-    status: Literal["queued", "running", "succeeded", "failed", "canceled"]
+    status: JobStatus
     stage: str | None
-    progress: float
+    progress: float = Field(description="Fraction of the run done, 0..1, also within a stage.")
+    eta_seconds: float | None = Field(
+        default=None,
+        description="Estimated seconds left while the job runs (from the pace of this run; "
+        "null until it can be told, and once the job has ended).",
+    )
     attempts: int
     created_at: dt.datetime
     started_at: dt.datetime | None
     finished_at: dt.datetime | None
     timings: dict[str, float]
     error: JobError | None
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="Every warning of the stages run so far, also of a failed job.",
+    )
+    stages: list[StageReportPublic] = Field(
+        default_factory=list,
+        description="The stages run so far, each with its time, source and warnings; a failed "
+        "job's last one is the stage that failed.",
+    )
     cancel_requested: bool
     options: dict[str, Any]
+
+
+class PartialReport(BaseModel):
+    """``GET .../results/report`` of a failed or canceled job: what ran before it ended."""
+
+    status: Literal["failed", "canceled"]
+    error: JobError | None
+    stages: list[StageReportPublic]
+    timings: dict[str, float]
+    warnings: list[str]
+    attempts: int
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
 
 
 # ----------------------------------------------------------------------------- results

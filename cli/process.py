@@ -11,9 +11,13 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from workers.block import read_block
+from workers.cache import StageCache
 from workers.errors import PipelineError
 from workers.options import MatchingOptions, PipelineOptions
-from workers.pipeline import run_pipeline
+from workers.pipeline import PipelineStatus, run_pipeline
+
+#: The default size limit of ``--cache`` (bytes).
+CACHE_MAX_BYTES = 20 * 1024**3
 
 
 def process(
@@ -24,10 +28,23 @@ def process(
     ] = "exhaustive",
     max_features: Annotated[int, typer.Option(help="SIFT features per image.")] = 8192,
     fresh: Annotated[bool, typer.Option(help="Start over instead of resuming.")] = False,
+    cache: Annotated[
+        Path | None,
+        typer.Option(
+            "--cache",
+            help="Folder of a stage cache: a run whose images, cameras and matching options "
+            "equal an earlier run's reuses its features, matches and SfM model.",
+        ),
+    ] = None,
+    cache_max_bytes: Annotated[
+        int, typer.Option(help="Size limit of --cache (bytes; least recently used go first).")
+    ] = CACHE_MAX_BYTES,
 ) -> None:
     """Run the aerial triangulation on a block folder and write the results to OUT/results:
     exterior.csv, exterior.opk, points.csv and report.json. A second run with the same OUT
-    resumes after the last finished stage."""
+    resumes after the last finished stage; with --cache, a run on a new OUT reuses the stages
+    of an earlier run whose inputs they read are the same (a control edit re-runs only
+    absolute, adjust and report)."""
     if strategy not in ("exhaustive", "sequential", "spatial"):
         raise typer.BadParameter(
             "expected exhaustive, sequential or spatial", param_hint="strategy"
@@ -43,23 +60,35 @@ def process(
         matching=MatchingOptions(strategy=strategy, max_features=max_features)  # type: ignore[arg-type]
     )
     with Progress(
-        TextColumn("{task.description:<10}"),
+        TextColumn("{task.description:<40}"),
         BarColumn(),
         TextColumn("{task.percentage:>3.0f}%"),
         TimeElapsedColumn(),
         transient=False,
     ) as bar:
         task = bar.add_task("ingest", total=1.0)
+        last: list[PipelineStatus] = []
 
-        def progress(stage: str, fraction: float) -> None:
-            bar.update(task, completed=fraction, description=stage)
+        def status(st: PipelineStatus) -> None:
+            last[:] = [st]
+            label = st.stage + (f" ({st.detail})" if st.detail else "")
+            if st.eta_seconds is not None:
+                label += f", {st.eta_seconds:.0f} s left"
+            bar.update(task, completed=st.progress, description=label)
 
+        stage_cache = StageCache(cache, max_bytes=cache_max_bytes) if cache is not None else None
         try:
-            result = run_pipeline(inputs, out, options, progress)
+            result = run_pipeline(
+                inputs, out, options, cancelled=None, cache=stage_cache, status=status
+            )
         except PipelineError as exc:
             bar.stop()
+            for w in last[0].warnings if last else []:
+                typer.echo(f"warning: {w}", err=True)
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from exc
+    if result.cached:
+        typer.echo(f"from the cache: {', '.join(result.cached)}")
     rep = result.report
     typer.echo(
         json.dumps(

@@ -60,6 +60,19 @@ class Settings(BaseSettings):
         "ask the database); a revoked key stops working within this time.",
     )
 
+    cache_dir: Path | None = Field(
+        default=None,
+        description="Folder of the cache of stage outputs (features, matches, SfM model) that "
+        "a job with the same images, cameras and matching options reuses; default "
+        "<data_dir>/cache.",
+    )
+    cache_max_bytes: int = Field(
+        default=20 * 1024**3,
+        ge=0,
+        description="Largest size of the stage cache (bytes); the least recently used entries "
+        "go first. 0 turns the cache off.",
+    )
+
     @field_validator("data_dir")
     @classmethod
     def _absolute(cls, v: Path) -> Path:
@@ -70,6 +83,16 @@ class Settings(BaseSettings):
         if self.heartbeat_seconds >= self.lease_seconds:
             raise ValueError("heartbeat_seconds must be shorter than lease_seconds")
         return self
+
+    @field_validator("cache_dir")
+    @classmethod
+    def _absolute_cache(cls, v: Path | None) -> Path | None:
+        return None if v is None else v.expanduser().resolve()
+
+    @property
+    def cache_path(self) -> Path:
+        """The stage cache's folder in use."""
+        return self.cache_dir or self.data_dir / "cache"
 
     @property
     def url(self) -> str:

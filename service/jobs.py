@@ -10,7 +10,9 @@
   if a cancel was asked for.
 - :func:`succeed`, :func:`fail`, :func:`mark_canceled`: the end of a run, each conditional on
   the lease, so a worker that lost its job cannot overwrite the state of the one that took it
-  over. :func:`succeed` writes every result row and the status in one transaction.
+  over. :func:`succeed` writes every result row and the status in one transaction. Each keeps
+  the run's warnings and stage reports (:class:`RunLog`), so a failed job still shows what its
+  stages found before the failure (:func:`partial_report`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,18 @@ from sqlalchemy.orm import Session
 
 from .db.models import Image, Job, Result, ResultExterior, ResultPoint
 from .ids import utcnow
+
+
+@dataclass(frozen=True)
+class RunLog:
+    """What a run has to say besides its status: every warning so far and one report per
+    stage (``{stage, status, source, seconds, warnings}``, workers.pipeline.StageReport)."""
+
+    warnings: list[str]
+    stages: list[dict[str, Any]]
+
+    def values(self) -> dict[str, Any]:
+        return {"warnings": list(self.warnings), "stages": list(self.stages)}
 
 
 @dataclass(frozen=True)
@@ -53,6 +67,7 @@ def claim(s: Session, worker: str, *, lease_seconds: float, max_attempts: int) -
                 heartbeat_at=now,
                 attempts=Job.attempts + 1,
                 error=None,
+                eta_seconds=None,
             )
         )
         s.commit()
@@ -80,6 +95,8 @@ def heartbeat(
     stage: str | None = None,
     progress: float | None = None,
     timings: dict[str, float] | None = None,
+    eta_seconds: float | None = None,
+    log: RunLog | None = None,
 ) -> Beat:
     now = utcnow()
     values: dict[str, Any] = {
@@ -92,6 +109,10 @@ def heartbeat(
         values["progress"] = float(min(max(progress, 0.0), 1.0))
     if timings is not None:
         values["timings"] = timings
+    if progress is not None or eta_seconds is not None:
+        values["eta_seconds"] = None if eta_seconds is None else max(float(eta_seconds), 0.0)
+    if log is not None:
+        values.update(log.values())
     res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
     s.commit()
     cancel = bool(s.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
@@ -146,6 +167,7 @@ def _end(
     status: str,
     error: dict[str, Any],
     timings: dict[str, float] | None,
+    log: RunLog | None = None,
 ) -> bool:
     """End a run with ``status`` while ``worker`` holds the lease; False when it does not."""
     values: dict[str, Any] = {
@@ -153,9 +175,12 @@ def _end(
         "finished_at": utcnow(),
         "lease_owner": None,
         "error": error,
+        "eta_seconds": None,
     }
     if timings is not None:
         values["timings"] = timings
+    if log is not None:
+        values.update(log.values())
     res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
     s.commit()
     return bool(res.rowcount == 1)  # type: ignore[attr-defined]
@@ -170,9 +195,15 @@ def fail(
     message: str,
     stage: str | None,
     timings: dict[str, float] | None = None,
+    log: RunLog | None = None,
+    context: str | None = None,
 ) -> bool:
-    error = {"code": code, "message": message, "stage": stage}
-    return _end(s, job_id, worker, "failed", error, timings)
+    """Fail the run; ``context`` says what the stage was doing (e.g. "12 of 40 images
+    extracted"), ``log`` keeps the warnings and the reports of the stages before."""
+    error: dict[str, Any] = {"code": code, "message": message, "stage": stage}
+    if context:
+        error["context"] = context
+    return _end(s, job_id, worker, "failed", error, timings, log)
 
 
 def mark_canceled(
@@ -182,9 +213,10 @@ def mark_canceled(
     *,
     stage: str | None,
     timings: dict[str, float] | None = None,
+    log: RunLog | None = None,
 ) -> bool:
     error = {"code": "canceled", "message": f"canceled during stage {stage}", "stage": stage}
-    return _end(s, job_id, worker, "canceled", error, timings)
+    return _end(s, job_id, worker, "canceled", error, timings, log)
 
 
 @dataclass(frozen=True)
@@ -202,7 +234,12 @@ class JobResults:
 
 
 def succeed(
-    s: Session, job_id: str, worker: str, results: JobResults, timings: dict[str, float]
+    s: Session,
+    job_id: str,
+    worker: str,
+    results: JobResults,
+    timings: dict[str, float],
+    log: RunLog | None = None,
 ) -> bool:
     """Write every result row and the succeeded status in one transaction (or nothing, when
     the worker no longer owns the job)."""
@@ -267,6 +304,8 @@ def succeed(
             stage="report",
             timings=timings,
             error=None,
+            eta_seconds=None,
+            **(log.values() if log is not None else {}),
         )
         .execution_options(synchronize_session=False)
     )
@@ -287,3 +326,19 @@ def release(s: Session, job_id: str, worker: str) -> bool:
     )
     s.commit()
     return bool(res.rowcount == 1)  # type: ignore[attr-defined]
+
+
+def partial_report(job: Job) -> dict[str, Any]:
+    """The report of a job that ended without results (failed or canceled): its status, the
+    error, the stages that ran with their timings, sources and warnings, and all warnings."""
+    stages = list(job.stages or [])
+    return {
+        "status": job.status,
+        "error": job.error,
+        "stages": stages,
+        "timings": dict(job.timings or {}),
+        "warnings": list(job.warnings or []),
+        "attempts": job.attempts,
+        "started_at": job.started_at,
+        "finished_at": job.finished_at,
+    }

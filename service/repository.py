@@ -43,6 +43,7 @@ from .db.models import (
 )
 from .errors import Conflict, InvalidInput, NotFound, Unauthorized
 from .ids import is_id, new_id, utcnow
+from .jobs import partial_report
 from .storage import Storage, Upload, check_image_name, inspect_image
 
 T = TypeVar("T")
@@ -804,6 +805,17 @@ def get_result(s: Session, job_id: str) -> tuple[Job, Result]:
     if res is None:  # pragma: no cover - written in the same transaction as the status
         raise NotFound(f"results of job {job.id} not found")
     return job, res
+
+
+def get_partial_report(s: Session, job_id: str) -> dict[str, Any] | None:
+    """The partial report of a failed or canceled job (service.jobs.partial_report), None for a
+    succeeded one; a queued or running job is a conflict (it has no report yet)."""
+    job = get_job(s, job_id)
+    if job.status == "succeeded":
+        return None
+    if job.status in ("failed", "canceled"):
+        return partial_report(job)
+    raise Conflict(f"job {job.id} is {job.status}: its report comes when it has ended")
 
 
 def result_exterior(s: Session, job_id: str) -> list[ResultExterior]:

@@ -211,7 +211,10 @@ def run_pipeline(
     reports: list[StageReport] = []
     keys = stage_keys(inputs, opts) if cache is not None else {}
 
+    last_detail: dict[str, str | None] = {}
+
     def emit(stage: str, fraction: float, eta_s: float | None, detail: str | None) -> None:
+        last_detail[stage] = detail
         notify(stage, fraction)
         on_status(PipelineStatus(stage, fraction, eta_s, detail, tuple(reports)))
 
@@ -297,7 +300,10 @@ def run_pipeline(
                     name, "failed", "computed", time.perf_counter() - t0, tuple(ctx.warnings)
                 )
             )
-            on_status(PipelineStatus(name, base / total, None, None, tuple(reports)))
+            # The last status names the failed stage, with what it was doing when it failed.
+            on_status(
+                PipelineStatus(name, base / total, None, last_detail.get(name), tuple(reports))
+            )
             raise
         timings[name] = time.perf_counter() - t0
         reports.append(StageReport(name, "done", "computed", timings[name], tuple(ctx.warnings)))

@@ -10,6 +10,11 @@ leaves its output in the job's work folder (:mod:`workers.store`).
 The job's inputs are written once, at the first start, as a block folder in its work folder
 (``block/``, the layout of :mod:`workers.block`; images are hard links to the stored files), so
 a resumed attempt sees exactly the inputs of the first, whatever changed in the project since.
+
+Stages whose inputs equal an earlier job's come from the stage cache (:mod:`workers.cache`,
+``Settings.cache_path``, at most ``cache_max_bytes``). The heartbeat also writes the estimate
+of the time left and, as stages finish, their reports and warnings; a failed or canceled job
+keeps them, with what the failing stage was doing in its error (``context``).
 """
 
 from __future__ import annotations
@@ -44,9 +49,10 @@ from service.options import JobOptions
 from service.storage import Storage
 
 from .block import read_block
+from .cache import StageCache
 from .errors import Cancelled, PipelineError
 from .options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
-from .pipeline import run_pipeline
+from .pipeline import PipelineStatus, run_pipeline
 from .store import StageStore, atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger("aerotri.worker")
@@ -235,8 +241,22 @@ class _Beat(threading.Thread):
         self.cancel = threading.Event()
         self.lost = threading.Event()
         self.done = threading.Event()
-        self._written: tuple[str | None, float] = ("", -1.0)
+        self.eta: float | None = None
+        self.detail: str | None = None
+        self.log = joblife.RunLog([], [])
+        self._written: tuple[str | None, float, int] = ("", -1.0, -1)
         self._stage_t0 = time.perf_counter()
+
+    def status(self, st: PipelineStatus) -> None:
+        """The pipeline's status hook: stage, progress, time left and the stage reports."""
+        self.update(st.stage, st.progress)
+        self.eta = st.eta_seconds
+        self.detail = st.detail
+        if len(st.stages) != len(self.log.stages):  # a stage finished or failed
+            self.log = joblife.RunLog(st.warnings, [r.to_dict() for r in st.stages])
+
+    def _key(self) -> tuple[str | None, float, int]:
+        return (self.stage, round(self.progress, 2), len(self.log.stages))
 
     def update(self, stage: str, fraction: float) -> None:
         if stage != self.stage:
@@ -255,7 +275,7 @@ class _Beat(threading.Thread):
                 canceled_at = canceled_at or time.monotonic()
                 if time.monotonic() - canceled_at > self.settings.cancel_grace_seconds:
                     self.hard_stop()
-            changed = (self.stage, round(self.progress, 2)) != self._written
+            changed = self._key() != self._written
             if not changed and time.monotonic() - last < self.settings.heartbeat_seconds:
                 continue
             try:
@@ -290,7 +310,12 @@ class _Beat(threading.Thread):
         try:
             with self.db.session() as s:
                 joblife.mark_canceled(
-                    s, self.job_id, self.worker, stage=self.stage, timings=dict(self.timings)
+                    s,
+                    self.job_id,
+                    self.worker,
+                    stage=self.stage,
+                    timings=dict(self.timings),
+                    log=self.log,
                 )
         finally:
             logging.shutdown()
@@ -306,8 +331,10 @@ class _Beat(threading.Thread):
                 stage=self.stage,
                 progress=self.progress,
                 timings=dict(self.timings),
+                eta_seconds=self.eta,
+                log=self.log,
             )
-        self._written = (self.stage, round(self.progress, 2))
+        self._written = self._key()
         if not b.owned:
             self.lost.set()
             self.cancel.set()
@@ -345,7 +372,15 @@ def run_job(
             options = pipeline_options(job.options)
             write_block(db, storage, job, workdir / "block")
             inputs = read_block(workdir / "block")
-            result = run_pipeline(inputs, workdir, options, beat.update, stop_requested)
+            result = run_pipeline(
+                inputs,
+                workdir,
+                options,
+                None,
+                stop_requested,
+                cache=stage_cache(settings),
+                status=beat.status,
+            )
             results = collect_results(workdir, crs, unit, storage.root)
         except Cancelled as exc:
             if beat.lost.is_set():
@@ -356,7 +391,12 @@ def run_job(
                 return "released"
             with db.session() as s:
                 joblife.mark_canceled(
-                    s, job.id, worker, stage=exc.stage or beat.stage, timings=beat.timings
+                    s,
+                    job.id,
+                    worker,
+                    stage=exc.stage or beat.stage,
+                    timings=beat.timings,
+                    log=beat.log,
                 )
             return "canceled"
         except PipelineError as exc:
@@ -369,6 +409,8 @@ def run_job(
                     message=str(exc.args[0]) if exc.args else exc.code,
                     stage=exc.stage or beat.stage,
                     timings=beat.timings,
+                    log=beat.log,
+                    context=_context(beat, exc.stage),
                 )
             return "failed"
         except Exception as exc:  # a bug: the job fails with its reason, the worker goes on
@@ -382,15 +424,34 @@ def run_job(
                     message=f"{type(exc).__name__}: {exc}",
                     stage=beat.stage,
                     timings=beat.timings,
+                    log=beat.log,
+                    context=_context(beat, beat.stage),
                 )
             return "failed"
         timings = {k: round(float(v), 3) for k, v in result.timings.items()}
+        run_log = joblife.RunLog(
+            [w for r in result.stages for w in r.warnings], [r.to_dict() for r in result.stages]
+        )
         with db.session() as s:
-            ok = joblife.succeed(s, job.id, worker, results, timings)
+            ok = joblife.succeed(s, job.id, worker, results, timings, run_log)
         return "succeeded" if ok else "lost"
     finally:
         beat.done.set()
         beat.join()
+
+
+def _context(beat: _Beat, stage: str | None) -> str | None:
+    """What the failing stage was doing when it failed (its last progress detail)."""
+    if beat.detail and (stage is None or stage == beat.stage):
+        return f"{beat.stage}: {beat.detail}"
+    return None
+
+
+def stage_cache(settings: Settings) -> StageCache | None:
+    """The stage cache of the settings (None when ``cache_max_bytes`` is 0)."""
+    if settings.cache_max_bytes <= 0:
+        return None
+    return StageCache(settings.cache_path, max_bytes=settings.cache_max_bytes)
 
 
 def _aerotri_version() -> str:

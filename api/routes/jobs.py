@@ -30,12 +30,15 @@ def public(j: Job) -> JobPublic:
         status=j.status,
         stage=j.stage,
         progress=j.progress,
+        eta_seconds=j.eta_seconds if j.status == "running" else None,
         attempts=j.attempts,
         created_at=j.created_at,
         started_at=j.started_at,
         finished_at=j.finished_at,
         timings=j.timings or {},
         error=j.error,
+        warnings=j.warnings or [],
+        stages=j.stages or [],
         cancel_requested=j.cancel_requested,
         options=j.options,
     )
@@ -93,8 +96,9 @@ def list_jobs(
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic, responses=problems(404))
 async def get_job(job_id: str, db: DatabaseDep) -> Response:
-    """The job's status, stage, progress, attempts, timings and error (one query; the status
-    route that clients poll, so it serialises once, without a second validation)."""
+    """The job's status, stage, progress with the estimated seconds left, attempts, timings,
+    the stages run so far with their warnings, and the error (one query; the status route that
+    clients poll, so it serialises once, without a second validation)."""
 
     def load() -> bytes:
         with db.session() as s:
@@ -122,8 +126,9 @@ def cancel_job(job_id: str, s: SessionDep) -> JobPublic:
         200: {
             "content": {"text/event-stream": {}},
             "description": "Server-sent events: "
-            "`event: job` with the Job as data on every stage or progress change, and a last "
-            "`event: end` with the final Job.",
+            "`event: job` with the Job as data on every stage or progress change (progress "
+            "moves within extraction and matching as images and pairs are done; `eta_seconds` "
+            "is the time left), and a last `event: end` with the final Job.",
         }
     },
 )

@@ -1,9 +1,12 @@
-"""/v1/jobs/{job_id}/results/... (of a succeeded job; another status is 409)"""
+"""/v1/jobs/{job_id}/results/... (of a succeeded job; another status is 409, except the report
+of a failed or canceled job, which is its partial report: the stages that ran, their warnings
+and the error)"""
 
 from __future__ import annotations
 
 import csv
 import functools
+import html
 import io
 from typing import Annotated, Any, Literal
 
@@ -22,6 +25,7 @@ from ..deps import DatabaseDep, Limit, SessionDep, StorageDep
 from ..schemas import (
     ExteriorResult,
     InteriorResult,
+    PartialReport,
     PointsResult,
     TiePointPage,
 )
@@ -137,9 +141,41 @@ def interior_orientation(job_id: str, s: SessionDep) -> Any:
     }
 
 
+def _partial_html(rep: PartialReport) -> str:
+    """A failed or canceled job's partial report as a small HTML page."""
+    e = html.escape
+    err = rep.error
+    rows = "".join(
+        f"<tr><td>{e(st.stage)}</td><td>{e(st.status)}</td><td>{e(st.source)}</td>"
+        f"<td>{st.seconds:.1f}</td><td>{'<br>'.join(e(w) for w in st.warnings)}</td></tr>"
+        for st in rep.stages
+    )
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'><title>aerotri: job "
+        f"{e(rep.status)}</title></head><body><h1>Job {e(rep.status)}</h1>"
+        + (
+            f"<p><b>{e(err.stage or '')}</b>: {e(err.message)}"
+            + (f" (while {e(err.context)})" if err.context else "")
+            + "</p>"
+            if err
+            else ""
+        )
+        + "<table border='1'><tr><th>stage</th><th>status</th><th>source</th><th>s</th>"
+        f"<th>warnings</th></tr>{rows}</table></body></html>"
+    )
+
+
 @router.get(
     "/report",
-    responses=problems(404, 409) | {200: {"content": {"application/json": {}, "text/html": {}}}},
+    responses=problems(404, 409)
+    | {
+        200: {
+            "model": dict[str, Any] | PartialReport,
+            "content": {"text/html": {}},
+            "description": "A succeeded job's report; a failed or canceled job's PartialReport "
+            "(its `status` says which).",
+        }
+    },
 )
 async def report(
     job_id: str,
@@ -149,10 +185,18 @@ async def report(
     ] = "json",
 ) -> Any:
     """sigma0, redundancy, residual RMS, tie points and multiplicity, rejected observations,
-    timings and warnings (every image that could not be oriented is named there)."""
+    timings and warnings (every image that could not be oriented is named there).
+
+    Of a failed or canceled job: the partial report (PartialReport): the error, every stage
+    that ran before the end with its time, source and warnings, and all the warnings. A queued
+    or running job is 409."""
 
     def build() -> Any:
         with db.session() as s:
+            partial = repo.get_partial_report(s, job_id)
+            if partial is not None:
+                rep = PartialReport.model_validate(partial)
+                return rep.model_dump(mode="json") if format == "json" else _partial_html(rep)
             res, exterior = _exterior(s, job_id)
             if format == "json":
                 return res.report

@@ -171,6 +171,12 @@ class Job(Base):
     timings: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     error: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=None)
     workdir: Mapped[str] = mapped_column(Text)  # relative to the data folder
+    #: Seconds left in the running job (the worker's estimate; None: not known yet or ended).
+    eta_seconds: Mapped[float | None] = mapped_column(Float, default=None)
+    #: Every warning of the stages run so far (also of a failed job's stages).
+    warnings: Mapped[list[str] | None] = mapped_column(JSON, default=None)
+    #: One report per stage run so far: {stage, status, source, seconds, warnings}.
+    stages: Mapped[list[dict[str, Any]] | None] = mapped_column(JSON, default=None)
 
 
 class Result(Base):

@@ -176,7 +176,12 @@ def test_events_follow_a_job_to_its_end(env: Env, block: Block) -> None:
     assert "match" in stages
     last = events[-1][1]
     assert last["status"] == "failed"
-    assert last["error"] == {"code": "too_few_tie_points", "message": "2 images", "stage": "match"}
+    assert last["error"] == {
+        "code": "too_few_tie_points",
+        "message": "2 images",
+        "stage": "match",
+        "context": None,
+    }
 
 
 def test_events_of_a_finished_job_end_at_once(env: Env, block: Block) -> None:

@@ -23,7 +23,20 @@ def test_migrations_build_the_models_schema(database: Database) -> None:
     assert diff == []
     database.migrate()  # a second time changes nothing
     with database.engine.connect() as conn:
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == _head()
+
+
+def _head() -> str:
+    """The one head of the migrations (two heads would be a merge left undone)."""
+    from alembic.config import Config
+    from alembic.script import ScriptDirectory
+
+    from service.db.engine import MIGRATIONS
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    (head,) = ScriptDirectory.from_config(cfg).get_heads()
+    return str(head)
 
 
 def test_sqlite_pragmas(tmp_path) -> None:  # type: ignore[no-untyped-def]
