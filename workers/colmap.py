@@ -56,7 +56,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import shutil
-import sqlite3
+import subprocess
+import sys
 import threading
 import time
 from collections import Counter
@@ -656,13 +657,41 @@ _PROGRESS_INTERVAL_S = 0.5
 ProgressCallback = Callable[[int, int], None]
 
 
+#: The counting process of :class:`_RowCounter`: prints the table's row count every interval
+#: until its parent ends or closes its stdin.
+_COUNTER_SCRIPT = """
+import os, select, sqlite3, sys
+uri, table, interval = sys.argv[1], sys.argv[2], float(sys.argv[3])
+parent = os.getppid()
+while os.getppid() == parent:
+    try:
+        con = sqlite3.connect(uri, uri=True, timeout=0.2)
+        try:
+            n = con.execute("SELECT COUNT(*) FROM " + table).fetchone()[0]
+        finally:
+            con.close()
+        print(n, flush=True)
+    except sqlite3.Error:
+        pass
+    if select.select([sys.stdin], [], [], interval)[0]:
+        break
+"""
+
+
 class _RowCounter:
     """Reports the progress of a pycolmap call that writes one row per unit of work (a
     ``keypoints`` row per image extracted, a ``matches`` row per pair matched) by counting the
-    table's rows from a helper thread while pycolmap works. COLMAP keeps its database in WAL
-    mode, so a reader neither blocks its writer nor sees a half-written row; the count comes
-    from a read-only connection of the standard library's sqlite3. ``progress`` is called from
-    that thread with counts that never decrease, and once more at the end with the total."""
+    table's rows while pycolmap works.
+
+    The count is taken in a separate small process (Python's sqlite3, read-only), never in
+    this one: pycolmap links its own SQLite, and two SQLite libraries in one process break
+    each other's POSIX locks (closing one's file descriptor drops the other's locks; measured:
+    pycolmap died with SIGBUS in its WAL checkpoint when this process read the database with
+    the standard library's sqlite3). Across processes SQLite's locking holds, and COLMAP keeps
+    its database in WAL mode, so the reader neither blocks the writer nor sees half a row.
+    ``progress(done, total)`` is called from a helper thread with counts that only grow, and
+    with the total once the call has succeeded.
+    """
 
     def __init__(
         self,
@@ -672,56 +701,67 @@ class _RowCounter:
         progress: ProgressCallback | None,
         *,
         base: int = 0,
-        interval: float = _PROGRESS_INTERVAL_S,
+        interval: float | None = None,
     ) -> None:
         self.uri = f"{Path(database_path).resolve().as_uri()}?mode=ro"
         self.table = table
         self.total = int(total)
         self.progress = progress
         self.base = base
-        self.interval = interval
+        self.interval = _PROGRESS_INTERVAL_S if interval is None else interval
         self.done = 0
-        self._stop = threading.Event()
+        self._proc: subprocess.Popen[str] | None = None
         self._thread: threading.Thread | None = None
 
-    def count(self) -> int | None:
-        try:
-            con = sqlite3.connect(self.uri, uri=True, timeout=0.2)
-            try:
-                n = con.execute(f"SELECT COUNT(*) FROM {self.table}").fetchone()[0]
-            finally:
-                con.close()
-        except sqlite3.Error:  # busy or not there yet: the next tick tries again
-            return None
-        return int(n)
-
-    def _tick(self) -> None:
-        n = self.count()
-        if n is None or self.progress is None:
-            return
+    def _seen(self, n: int) -> None:
         done = min(max(n - self.base, 0), self.total)
-        if done > self.done:
+        if done > self.done and self.progress is not None:
             self.done = done
             self.progress(done, self.total)
 
     def _run(self) -> None:
-        while not self._stop.wait(self.interval):
-            self._tick()
+        assert self._proc is not None
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
+            with contextlib.suppress(ValueError):
+                self._seen(int(line))
 
     def __enter__(self) -> _RowCounter:
-        if self.progress is not None:
-            self._thread = threading.Thread(
-                target=self._run, name=f"colmap-progress-{self.table}", daemon=True
+        if self.progress is None or self.total <= 0:
+            return self
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _COUNTER_SCRIPT, self.uri, self.table, str(self.interval)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+                text=True,
             )
-            self._thread.start()
+        except OSError:  # no progress within the call, the call itself goes on
+            return self
+        self._thread = threading.Thread(
+            target=self._run, name=f"colmap-progress-{self.table}", daemon=True
+        )
+        self._thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._stop.set()
+        if self._proc is not None:
+            assert self._proc.stdin is not None
+            with contextlib.suppress(OSError):
+                self._proc.stdin.close()  # the counter ends at once
+            try:
+                self._proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
         if self._thread is not None:
             self._thread.join()
-            if exc[0] is None:
-                self._tick()
+        if self._proc is not None and self._proc.stdout is not None:
+            self._proc.stdout.close()
+        if exc[0] is None and self.progress is not None and self.done < self.total:
+            self.done = self.total
+            self.progress(self.total, self.total)
 
 
 @contextlib.contextmanager
