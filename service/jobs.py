@@ -181,6 +181,8 @@ def _end(
         values["timings"] = timings
     if log is not None:
         values.update(log.values())
+    if error.get("stage"):
+        values["stage"] = error["stage"]  # where the run ended
     res = s.execute(update(Job).where(_owned(job_id, worker)).values(**values))
     s.commit()
     return bool(res.rowcount == 1)  # type: ignore[attr-defined]

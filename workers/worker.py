@@ -395,7 +395,7 @@ def run_job(
                     job.id,
                     worker,
                     stage=exc.stage or beat.stage,
-                    timings=beat.timings,
+                    timings=_timings(beat),
                     log=beat.log,
                 )
             return "canceled"
@@ -408,7 +408,7 @@ def run_job(
                     code=exc.code,
                     message=str(exc.args[0]) if exc.args else exc.code,
                     stage=exc.stage or beat.stage,
-                    timings=beat.timings,
+                    timings=_timings(beat),
                     log=beat.log,
                     context=_context(beat, exc.stage),
                 )
@@ -423,7 +423,7 @@ def run_job(
                     code="internal_error",
                     message=f"{type(exc).__name__}: {exc}",
                     stage=beat.stage,
-                    timings=beat.timings,
+                    timings=_timings(beat),
                     log=beat.log,
                     context=_context(beat, beat.stage),
                 )
@@ -438,6 +438,12 @@ def run_job(
     finally:
         beat.done.set()
         beat.join()
+
+
+def _timings(beat: _Beat) -> dict[str, float]:
+    """Seconds per stage of a run that ended early: from the stage reports (the failing
+    stage's too), else from the heartbeat's view of the stage changes."""
+    return {st["stage"]: st["seconds"] for st in beat.log.stages} or dict(beat.timings)
 
 
 def _context(beat: _Beat, stage: str | None) -> str | None:

@@ -9,7 +9,17 @@ import time
 from typing import Any
 
 from service import jobs as joblife
-from tests.api.conftest import Block, Env, assert_problem, snapshot
+from tests.api.conftest import (
+    POINTS,
+    PROJECT_BODY,
+    Block,
+    Env,
+    assert_problem,
+    digital_camera,
+    files_part,
+    image_bytes,
+    snapshot,
+)
 
 LEASE = 60.0
 
@@ -205,3 +215,101 @@ def test_project_with_a_running_job_cannot_be_deleted(env: Env, block: Block) ->
     with env.db.session() as s:
         assert joblife.mark_canceled(s, job["id"], "w1", stage="ingest")
     assert env.delete(block.base).status_code == 204
+
+
+def _digital_block(env: Env) -> str:
+    """A project of three 64 x 48 px noise images of a digital camera, the control of
+    conftest's block measured in each, and a control point '105' measured in none."""
+    r = env.post("/v1/projects", json={**PROJECT_BODY, "name": "noise"})
+    base = f"/v1/projects/{r.json()['id']}"
+    cam = env.post(f"{base}/cameras", json=digital_camera()).json()["id"]
+    files = [files_part(f"n{i}.png", image_bytes("png", seed=10 + i)) for i in range(3)]
+    assert env.post(f"{base}/images", files=files, data={"camera_id": cam}).status_code == 201
+    extra = {"name": "105", "role": "control", "X": 460300.0, "Y": 5550300.0, "Z": 301.0}
+    assert env.post(f"{base}/points", json={"items": [*POINTS, extra]}).status_code == 200
+    obs = [
+        {"image": f"n{i}.png", "point": p["name"], "col": 5.0 + 10 * k, "row": 4.0 + 8 * i}
+        for i in range(3)
+        for k, p in enumerate(POINTS)
+    ]
+    assert env.post(f"{base}/observations", json={"items": obs}).status_code == 200
+    return base
+
+
+def test_a_failed_job_shows_its_warnings_stages_and_partial_report(env: Env) -> None:
+    # The real worker on images of pure noise: the stages run until the structure from
+    # motion, which finds no model; the warnings of the stages before are kept.
+    from service.storage import Storage
+    from workers.worker import run_job
+
+    job_id = env.post(f"{_digital_block(env)}/jobs").json()["id"]
+    with env.db.session() as s:
+        job = joblife.claim(s, "w1", lease_seconds=LEASE, max_attempts=3)
+        assert job is not None
+    assert run_job(env.db, Storage(env.data_dir), env.settings, job, "w1") == "failed"
+
+    j = env.get(f"/v1/jobs/{job_id}").json()
+    assert j["status"] == "failed"
+    assert j["eta_seconds"] is None
+    assert j["error"]["stage"] == "sfm"
+    assert j["stage"] == "sfm"
+    assert "control point '105' is measured in no image" in j["warnings"]
+    assert [(st["stage"], st["status"], st["source"]) for st in j["stages"]] == [
+        ("ingest", "done", "computed"),
+        ("interior", "done", "computed"),
+        ("features", "done", "computed"),
+        ("matching", "done", "computed"),
+        ("sfm", "failed", "computed"),
+    ]
+    assert j["stages"][0]["warnings"] == ["control point '105' is measured in no image"]
+    # The warnings of every stage before the failure, in order.
+    assert j["warnings"] == [w for st in j["stages"] for w in st["warnings"]]
+    assert any("overlaps no other image" in w for w in j["stages"][3]["warnings"])
+
+    r = env.get(f"/v1/jobs/{job_id}/results/report")
+    assert r.status_code == 200, r.text
+    rep = r.json()
+    assert rep["status"] == "failed"
+    assert rep["error"] == j["error"]
+    assert rep["stages"] == j["stages"]
+    assert rep["warnings"] == j["warnings"]
+    assert rep["timings"] == {st["stage"]: st["seconds"] for st in j["stages"]}
+    page = env.get(f"/v1/jobs/{job_id}/results/report", params={"format": "html"})
+    assert page.status_code == 200
+    assert page.headers["content-type"].startswith("text/html")
+    assert "sfm" in page.text
+    assert "measured in no image" in page.text
+    # The results proper come only with a succeeded job.
+    assert_problem(env.get(f"/v1/jobs/{job_id}/results/exterior-orientation"), 409, "failed")
+
+
+def test_a_running_job_shows_the_time_left_and_the_stages_so_far(env: Env, block: Block) -> None:
+    job_id = queue(env, block).json()["id"]
+    claim(env)
+    stages = [{"stage": "ingest", "status": "done", "source": "computed", "seconds": 0.5,
+               "warnings": ["w"]},
+              {"stage": "interior", "status": "done", "source": "cache", "seconds": 0.01,
+               "warnings": []}]  # fmt: skip
+    with env.db.session() as s:
+        joblife.heartbeat(
+            s,
+            job_id,
+            "w1",
+            lease_seconds=LEASE,
+            stage="features",
+            progress=0.2,
+            eta_seconds=123.4,
+            log=joblife.RunLog(["w"], stages),
+        )
+    j = env.get(f"/v1/jobs/{job_id}").json()
+    assert j["eta_seconds"] == 123.4
+    assert j["stages"] == stages
+    assert j["warnings"] == ["w"]
+    assert_problem(env.get(f"/v1/jobs/{job_id}/results/report"), 409, "running")
+    events = []
+    with env.client.stream("GET", f"/v1/jobs/{job_id}/events", headers=env.auth) as resp:
+        for line in resp.iter_lines():
+            if line.startswith("data: "):
+                events.append(json.loads(line[6:]))
+                break
+    assert events[0]["eta_seconds"] == 123.4
