@@ -24,7 +24,11 @@ changes the keys of that stage and of every later one. What each stage reads:
   named there: new options can make the cache miss, never go stale.
 
 Control points, their image measurements and every sigma enter no key: only absolute,
-adjust and report read them, and those stages are never cached.
+adjust and report read them, and those stages are never cached. This is checked while a
+cached stage runs: it sees its inputs through :class:`RecordingInputs`, and a stage that read
+a field of :class:`~workers.block.BlockInputs` that its key does not cover
+(:func:`covered_reads`; e.g. the control points, should the SfM stage one day use them) is not
+stored, nor is any stage after it, and the pipeline logs which field it was.
 
 Entries
 -------
@@ -175,6 +179,39 @@ def stage_reads(
         everything = dataclasses.asdict(options)
         return {"options": {k: v for k, v in everything.items() if k not in LATER_ONLY_OPTIONS}}
     raise KeyError(f"stage {stage!r} is not cached")
+
+
+#: The fields of BlockInputs that every cached stage's key covers (the images with their
+#: checksums and cameras, the measured fiducials; ``root`` and ``image_dir`` locate them).
+_COVERED_ALWAYS: frozenset[str] = frozenset(
+    {"root", "image_dir", "images", "cameras", "image_camera", "camera_of", "camera",
+     "camera_names", "fiducials"}
+)  # fmt: skip
+_COVERED_SPATIAL: frozenset[str] = frozenset(
+    {"approximate", "project_crs", "crs_horizontal", "crs_vertical"}
+)
+
+
+def covered_reads(stage: str, options: PipelineOptions) -> frozenset[str]:
+    """The fields of BlockInputs that the key of ``stage`` covers (:func:`stage_reads`)."""
+    if stage in ("matching", "sfm") and options.matching.strategy == "spatial":
+        return _COVERED_ALWAYS | _COVERED_SPATIAL
+    return _COVERED_ALWAYS
+
+
+class RecordingInputs:
+    """A stage's view of the BlockInputs that records every field (or method) it reads."""
+
+    def __init__(self, inputs: BlockInputs) -> None:
+        object.__setattr__(self, "_inputs", inputs)
+        object.__setattr__(self, "read", set())
+
+    def __getattr__(self, name: str) -> Any:
+        self.read.add(name)
+        return getattr(self._inputs, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("BlockInputs are read-only")
 
 
 def stage_keys(

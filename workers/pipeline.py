@@ -29,10 +29,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, cast
 
 from .block import BlockInputs
-from .cache import CACHED_STAGES, StageCacheLike, changed_files, snapshot, stage_keys
+from .cache import (
+    CACHED_STAGES,
+    RecordingInputs,
+    StageCacheLike,
+    changed_files,
+    covered_reads,
+    snapshot,
+    stage_keys,
+)
 from .errors import Cancelled, PipelineError, StageFailed
 from .options import PipelineOptions
 from .store import StageStore
@@ -282,7 +290,16 @@ def run_pipeline(
                 detail,
             )
 
-        ctx = StageContext(inputs, wd, opts, store, name, report, is_cancelled)
+        seen = RecordingInputs(inputs) if key is not None else None
+        ctx = StageContext(
+            cast(BlockInputs, seen) if seen is not None else inputs,
+            wd,
+            opts,
+            store,
+            name,
+            report,
+            is_cancelled,
+        )
         before = snapshot(wd) if key is not None else None
         emit(name, base / total, eta.estimate(name, 0.0, 0.0), None)
         try:
@@ -308,10 +325,20 @@ def run_pipeline(
         timings[name] = time.perf_counter() - t0
         reports.append(StageReport(name, "done", "computed", timings[name], tuple(ctx.warnings)))
         eta.finished(name, timings[name])
-        if key is not None and cache is not None and before is not None:
-            if consistent_before(name):
-                _put(cache, key, name, wd, changed_files(before, snapshot(wd)))
-            store.record_key(name, key)
+        if key is not None and cache is not None and before is not None and seen is not None:
+            uncovered = sorted(seen.read - covered_reads(name, opts))
+            if uncovered:
+                # Its output depends on inputs that its key does not cover: neither it nor a
+                # later stage may be stored (no key is recorded for it).
+                log.warning(
+                    "stage %s read %s, which its cache key does not cover: not cached",
+                    name,
+                    ", ".join(uncovered),
+                )
+            else:
+                if consistent_before(name):
+                    _put(cache, key, name, wd, changed_files(before, snapshot(wd)))
+                store.record_key(name, key)
         done_weight += weight
         emit(name, done_weight / total, eta.estimate(None, 0.0, 0.0), None)
         if stop_after == name:

@@ -258,6 +258,7 @@ class FakeStages:
     def __init__(self) -> None:
         self.ran: list[str] = []
         self.fail: str | None = None
+        self.sfm_reads_control = False
 
     def make(self, name: str) -> Any:
         def stage(ctx: StageContext) -> None:
@@ -267,12 +268,15 @@ class FakeStages:
             if name == "features":
                 for i in range(3):
                     ctx.report_progress((i + 1) / 3, f"{i + 1} of 3 images extracted")
-            payload = {
-                "interior": ctx.options.interior.transform,
-                "features": ctx.options.matching.max_features,
-                "matching": ctx.options.matching.strategy,
-                "absolute": [p.Z for p in ctx.inputs.points],
-            }.get(name, name)
+            if name == "sfm" and self.sfm_reads_control:
+                ctx.warnings.append(f"{len(ctx.inputs.points)} control points")
+            reads: dict[str, Any] = {
+                "interior": lambda: ctx.options.interior.transform,
+                "features": lambda: ctx.options.matching.max_features,
+                "matching": lambda: ctx.options.matching.strategy,
+                "absolute": lambda: [p.Z for p in ctx.inputs.points],
+            }
+            payload = reads[name]() if name in reads else name
             folder = ctx.workdir / ("colmap" if name in ("features", "matching") else name)
             folder.mkdir(parents=True, exist_ok=True)
             with (folder / "out.txt").open("a") as fh:
@@ -378,3 +382,22 @@ def test_the_time_left_follows_the_pace_of_the_work_done() -> None:
     eta2.skipped("b")  # from the cache: neither pace nor work left
     eta2.finished("a", 10.0)
     assert eta2.estimate(None, 0.0, 0.0) == pytest.approx(50.0)
+
+
+def test_a_stage_that_reads_inputs_its_key_does_not_cover_is_not_cached(
+    fake: FakeStages, tmp_path: Path
+) -> None:
+    # Should the SfM stage come to use the control (e.g. to join a separate model), a control
+    # edit must not reuse its output: such a run stores no sfm entry.
+    fake.sfm_reads_control = True
+    cache = StageCache(tmp_path / "cache", max_bytes=10**7)
+    inputs = _inputs(tmp_path / "block")
+    run_pipeline(inputs, tmp_path / "w1", cache=cache)
+    keys = stage_keys(inputs, PipelineOptions())
+    assert [cache.has(keys[s]) for s in CACHED_STAGES] == [True, True, True, False]
+    assert not (tmp_path / "w1" / "stages" / "sfm.key").exists()
+    fake.ran.clear()
+    moved = (PointRecord("101", "control", 460000.0, 5550000.0, 301.5),)
+    again = run_pipeline(_inputs(tmp_path / "block", points=moved), tmp_path / "w2", cache=cache)
+    assert again.cached == ("interior", "features", "matching")
+    assert "sfm" in fake.ran
