@@ -142,9 +142,11 @@ def runtime_versions() -> dict[str, str]:
     }
 
 
-def image_checksums(inputs: BlockInputs) -> dict[str, str]:
-    """SHA-256 of every image file of the block, by name."""
-    return {name: file_sha256(inputs.image_dir / name) for name in inputs.images}
+def image_checksums(inputs: BlockInputs, known: Mapping[str, str] | None = None) -> dict[str, str]:
+    """SHA-256 of every image file of the block, by name; ``known`` gives those already
+    taken (the service's, from the upload), the others are read."""
+    known = known or {}
+    return {n: known.get(n) or file_sha256(inputs.image_dir / n) for n in inputs.images}
 
 
 def stage_reads(

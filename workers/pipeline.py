@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol, cast
@@ -38,6 +38,7 @@ from .cache import (
     StageCacheLike,
     changed_files,
     covered_reads,
+    image_checksums,
     snapshot,
     stage_keys,
 )
@@ -196,10 +197,12 @@ def run_pipeline(
     stop_after: str | None = None,
     cache: StageCacheLike | None = None,
     status: StatusFn | None = None,
+    checksums: Mapping[str, str] | None = None,
 ) -> PipelineResult:
     """Run (or resume) the pipeline; see the module docstring.
 
     ``stop_after`` ends the run after the named stage (for tests and for resuming).
+    ``checksums`` are SHA-256 of image files already known (by name; the others are read).
     """
     from . import stages as stage_functions
 
@@ -217,7 +220,12 @@ def run_pipeline(
     resumed: list[str] = []
     cached: list[str] = []
     reports: list[StageReport] = []
-    keys = stage_keys(inputs, opts) if cache is not None else {}
+    keys: dict[str, str] = {}
+    if cache is not None:
+        try:
+            keys = stage_keys(inputs, opts, checksums=image_checksums(inputs, checksums))
+        except OSError as exc:  # an image that cannot be read is named by ingest
+            log.warning("no stage cache for this run: %s", exc)
 
     last_detail: dict[str, str | None] = {}
 

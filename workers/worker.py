@@ -380,6 +380,7 @@ def run_job(
                 stop_requested,
                 cache=stage_cache(settings),
                 status=beat.status,
+                checksums=known_checksums(db, storage, job, workdir / "block"),
             )
             results = collect_results(workdir, crs, unit, storage.root)
         except Cancelled as exc:
@@ -438,6 +439,24 @@ def run_job(
     finally:
         beat.done.set()
         beat.join()
+
+
+def known_checksums(db: Database, storage: Storage, job: Job, block: Path) -> dict[str, str]:
+    """The upload's SHA-256 of every image of the job's block that is still the stored file
+    (the block's hard link to it): the stage cache's keys need not read them again. An image
+    replaced in the project since the block was written is not the same file, and is read."""
+    with db.session() as s:
+        rows = s.execute(
+            select(Image.name, Image.sha256, Image.path).where(Image.project_id == job.project_id)
+        ).all()
+    out: dict[str, str] = {}
+    for name, sha, rel in rows:
+        try:
+            if os.path.samefile(block / "images" / name, storage.path(rel)):
+                out[name] = sha
+        except OSError:
+            continue
+    return out
 
 
 def _timings(beat: _Beat) -> dict[str, float]:

@@ -150,6 +150,16 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
     assert (tmp_path / "block/images/f1.tif").read_bytes() == storage.path(
         f"projects/{p.id}/images/{names['f1.tif']}.tif"
     ).read_bytes()
+    # The upload's checksums key the stage cache (the same as reading the block's files) ...
+    from workers.cache import file_sha256
+    from workers.worker import known_checksums
+
+    truth = {n: file_sha256(tmp_path / "block" / "images" / n) for n in b.images}
+    assert known_checksums(db, storage, job, tmp_path / "block") == truth
+    # ... but not for an image that is no longer the stored file (replaced since).
+    (tmp_path / "block/images/f2.tif").unlink()
+    (tmp_path / "block/images/f2.tif").write_bytes(b"other")
+    assert set(known_checksums(db, storage, job, tmp_path / "block")) == {"d1.png", "f1.tif"}
     db.dispose()
 
 
