@@ -8,8 +8,9 @@ adjust and report run; interior, features, matching and sfm are restored and ver
 Printed: time per stage of both, the medians over the rounds, and the ratio re-run / first run
 (goal < 5 %), plus the size of the cache.
 
-Run: ``.venv/bin/python bench/rerun.py [--runs 3 --strips 3 --images-per-strip 5
---scan-px 1500 --max-features 8192]``.
+Run: ``.venv/bin/python bench/rerun.py [--runs 3 --reruns 1 --strips 3 --images-per-strip 5
+--scan-px 1500 --max-features 8192]`` (``--reruns``: re-runs after each first run, each
+with another control edit).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ def timed(fn: object, *args: object, **kw: object) -> tuple[PipelineResult, floa
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--reruns", type=int, default=1)
     parser.add_argument("--strips", type=int, default=3)
     parser.add_argument("--images-per-strip", type=int, default=5)
     parser.add_argument("--scan-px", type=int, default=1500)
@@ -86,38 +88,40 @@ def main() -> None:
             camera="film",
             scan_px=args.scan_px,
         )
-        edited = Path(tmp) / "edited"
-        edit_control(block, edited, dz=0.05)
+        edits = []
+        for k in range(args.reruns):
+            edits.append(Path(tmp) / f"edited{k}")
+            edit_control(block, edits[-1], dz=0.05 * (k + 1))
         n_images = len(read_block(block).images)
         for r in range(args.runs):
             cache = StageCache(Path(tmp) / f"cache{r}", max_bytes=50 * 1024**3)
             first, t_first = timed(
                 run_pipeline, read_block(block), Path(tmp) / f"first{r}", options, cache=cache
             )
-            # read_block is part of the re-run's time: it is what a new job does.
-            t0 = time.perf_counter()
-            again = run_pipeline(
-                read_block(edited), Path(tmp) / f"again{r}", edited_options, cache=cache
-            )
-            t_again = time.perf_counter() - t0
             assert first.cached == (), first.cached
-            assert again.cached == CACHED_STAGES, again.cached
             firsts.append(t_first)
-            reruns.append(t_again)
             first_stages.append(first.timings)
-            rerun_stages.append(again.timings)
+            for k, edited in enumerate(edits):
+                # read_block is part of the re-run's time: it is what a new job does.
+                work = Path(tmp) / f"again{r}_{k}"
+                t0 = time.perf_counter()
+                again = run_pipeline(read_block(edited), work, edited_options, cache=cache)
+                t_again = time.perf_counter() - t0
+                assert again.cached == CACHED_STAGES, again.cached
+                reruns.append(t_again)
+                rerun_stages.append(again.timings)
+                print(
+                    f"round {r + 1}: first {t_first:7.2f} s, re-run {k + 1} {t_again:6.2f} s "
+                    f"({100 * t_again / t_first:.1f} %)",
+                    flush=True,
+                )
+                shutil.rmtree(work)
             cache_bytes = cache.size()
-            print(
-                f"round {r + 1}: first {t_first:7.2f} s, re-run {t_again:6.2f} s "
-                f"({100 * t_again / t_first:.1f} %)",
-                flush=True,
-            )
             shutil.rmtree(Path(tmp) / f"first{r}")
-            shutil.rmtree(Path(tmp) / f"again{r}")
             shutil.rmtree(Path(tmp) / f"cache{r}")
     print(
         f"block: {n_images} film scans of {args.scan_px} px, max {args.max_features} features, "
-        f"{args.runs} rounds (medians); cache {cache_bytes / 1e6:.1f} MB"
+        f"{args.runs} first runs, {len(reruns)} re-runs (medians); cache {cache_bytes / 1e6:.1f} MB"
     )
     print(f"  {'stage':10s} {'first':>8s} {'re-run':>8s}")
     for name in first_stages[0]:

@@ -103,6 +103,17 @@ def test_a_control_edit_reruns_only_absolute_adjust_and_report(
     # The adjustment ran on the edited control: the report's control differs from the first.
     assert second.report["summary"] != first.report["summary"]
 
+    # The command line, with the same cache folder: the same reuse.
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    args = ["process", str(edited), "--out", str(tmp_path / "w4"), "--cache", str(cache.root)]
+    args += ["--max-features", str(OPTIONS.matching.max_features)]
+    cli = CliRunner().invoke(app, args)
+    assert cli.exit_code == 0, cli.output
+    assert "from the cache: interior, features, matching, sfm" in cli.output
+
     # A changed scan misses from interior on.
     changed = tmp_path / "changed"
     shutil.copytree(block, changed)
