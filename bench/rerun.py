@@ -65,6 +65,7 @@ def main() -> None:
     parser.add_argument("--images-per-strip", type=int, default=5)
     parser.add_argument("--scan-px", type=int, default=1500)
     parser.add_argument("--max-features", type=int, default=8192)
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     import pycolmap  # only to quieten its log; workers/colmap.py does the work
 
@@ -82,7 +83,7 @@ def main() -> None:
         block = Path(tmp) / "block"
         write_block(
             block,
-            seed=0,
+            seed=args.seed,
             strips=args.strips,
             images_per_strip=args.images_per_strip,
             camera="film",

@@ -401,3 +401,13 @@ def test_a_stage_that_reads_inputs_its_key_does_not_cover_is_not_cached(
     again = run_pipeline(_inputs(tmp_path / "block", points=moved), tmp_path / "w2", cache=cache)
     assert again.cached == ("interior", "features", "matching")
     assert "sfm" in fake.ran
+
+
+def test_a_failed_stage_says_what_it_was_doing(fake: FakeStages, tmp_path: Path) -> None:
+    fake.fail = "features"
+    seen: list[PipelineStatus] = []
+    with pytest.raises(StageFailed):
+        run_pipeline(_inputs(tmp_path / "block"), tmp_path / "w", status=seen.append)
+    assert seen[-1].stage == "features"
+    assert seen[-1].detail == "3 of 3 images extracted"
+    assert seen[-1].stages[-1].status == "failed"
