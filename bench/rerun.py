@@ -2,8 +2,8 @@
 
 The block is rendered once by ``aerotri synth`` (film, LMK 15 scans). Each round runs the
 whole pipeline on it with a new, empty stage cache (the baseline: the first run of a block),
-then moves every control point's height by 5 cm, changes its sigma and the adjustment's robust
-loss, and runs again on a new work folder with the same cache (ours: only ingest, absolute,
+then moves every control point's height by 5 cm, changes its sigma and the adjustment's
+iteration limit, and runs again on a new work folder with the same cache (ours: only ingest, absolute,
 adjust and report run; interior, features, matching and sfm are restored and verified).
 Printed: time per stage of both, the medians over the rounds, and the ratio re-run / first run
 (goal < 5 %), plus the size of the cache.
@@ -71,8 +71,10 @@ def main() -> None:
 
     pycolmap.logging.minloglevel = 2
     options = PipelineOptions(matching=MatchingOptions(max_features=args.max_features))
+    # An adjustment option changes too (a robust loss did not converge on these blocks:
+    # "bundle adjustment: no convergence in 100 iterations" with huber, not a cache matter).
     edited_options = PipelineOptions(
-        matching=options.matching, adjustment=AdjustmentSettings(robust="huber")
+        matching=options.matching, adjustment=AdjustmentSettings(max_iterations=150)
     )
     firsts: list[float] = []
     reruns: list[float] = []
@@ -100,6 +102,7 @@ def main() -> None:
                 run_pipeline, read_block(block), Path(tmp) / f"first{r}", options, cache=cache
             )
             assert first.cached == (), first.cached
+            print(f"round {r + 1}: first run {t_first:7.2f} s", flush=True)
             firsts.append(t_first)
             first_stages.append(first.timings)
             for k, edited in enumerate(edits):
