@@ -3,8 +3,9 @@
 The block is rendered once by ``aerotri synth`` (film, LMK 15 scans). Each round runs the
 whole pipeline on it with a new, empty stage cache (the baseline: the first run of a block),
 then moves every control point's height by 5 cm, changes its sigma and the adjustment's
-iteration limit, and runs again on a new work folder with the same cache (ours: only ingest, absolute,
-adjust and report run; interior, features, matching and sfm are restored and verified).
+iteration limit, and runs again on a new work folder with the same cache (ours: only ingest,
+absolute, adjust and report run; interior, features, matching and sfm are restored and
+verified).
 Printed: time per stage of both, the medians over the rounds, and the ratio re-run / first run
 (goal < 5 %), plus the size of the cache.
 
