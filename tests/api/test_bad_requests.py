@@ -625,7 +625,7 @@ CASES = [
         for part in ("exterior-orientation", "points", "interior-orientation", "report",
                      "tie-points")
     ),
-    C("results-failed", "GET", "/v1/jobs/{failed}/results/report", 409, "failed"),
+    C("results-failed", "GET", "/v1/jobs/{failed}/results/points", 409, "failed"),
     C("results-unknown-job", "GET", f"/v1/jobs/{UNKNOWN}/results/points", 404, UNKNOWN),
     C("results-bad-format", "GET", "/v1/jobs/{done}/results/exterior-orientation?format=xml",
       422, "format"),
