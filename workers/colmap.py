@@ -58,6 +58,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import shutil
+import subprocess
+import sys
 import threading
 import time
 from collections import Counter
@@ -91,6 +93,7 @@ __all__ = [
     "MatchReport",
     "MatchingError",
     "NoModelError",
+    "ProgressCallback",
     "Reconstruction",
     "RegisteredImage",
     "camera_cam_from_img",
@@ -703,6 +706,120 @@ class _Watch:
             self._thread.join()
 
 
+#: How often the progress of extraction and matching is read from the database (seconds).
+_PROGRESS_INTERVAL_S = 0.5
+
+#: ``progress(done, total)``: images extracted or pairs matched so far, of the total.
+ProgressCallback = Callable[[int, int], None]
+
+
+#: The counting process of :class:`_RowCounter`: prints the table's row count every interval
+#: until its parent ends or closes its stdin.
+_COUNTER_SCRIPT = """
+import os, select, sqlite3, sys
+uri, table, interval = sys.argv[1], sys.argv[2], float(sys.argv[3])
+parent = os.getppid()
+while os.getppid() == parent:
+    try:
+        con = sqlite3.connect(uri, uri=True, timeout=0.2)
+        try:
+            n = con.execute("SELECT COUNT(*) FROM " + table).fetchone()[0]
+        finally:
+            con.close()
+        print(n, flush=True)
+    except sqlite3.Error:
+        pass
+    if select.select([sys.stdin], [], [], interval)[0]:
+        break
+"""
+
+
+class _RowCounter:
+    """Reports the progress of a pycolmap call that writes one row per unit of work (a
+    ``keypoints`` row per image extracted, a ``matches`` row per pair matched) by counting the
+    table's rows while pycolmap works.
+
+    The count is taken in a separate small process (Python's sqlite3, read-only), never in
+    this one: pycolmap links its own SQLite, and two SQLite libraries in one process break
+    each other's POSIX locks (closing one's file descriptor drops the other's locks; measured:
+    pycolmap died with SIGBUS in its WAL checkpoint when this process read the database with
+    the standard library's sqlite3). Across processes SQLite's locking holds, and COLMAP keeps
+    its database in WAL mode, so the reader neither blocks the writer nor sees half a row.
+    ``progress(done, total)`` is called from a helper thread with counts that only grow, and
+    with the total once the call has succeeded.
+    """
+
+    def __init__(
+        self,
+        database_path: Path,
+        table: Literal["keypoints", "matches"],
+        total: int,
+        progress: ProgressCallback | None,
+        *,
+        base: int = 0,
+        interval: float | None = None,
+    ) -> None:
+        self.uri = f"{Path(database_path).resolve().as_uri()}?mode=ro"
+        self.table = table
+        self.total = int(total)
+        self.progress = progress
+        self.base = base
+        self.interval = _PROGRESS_INTERVAL_S if interval is None else interval
+        self.done = 0
+        self._proc: subprocess.Popen[str] | None = None
+        self._thread: threading.Thread | None = None
+
+    def _seen(self, n: int) -> None:
+        done = min(max(n - self.base, 0), self.total)
+        if done > self.done and self.progress is not None:
+            self.done = done
+            self.progress(done, self.total)
+
+    def _run(self) -> None:
+        assert self._proc is not None
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
+            with contextlib.suppress(ValueError):
+                self._seen(int(line))
+
+    def __enter__(self) -> _RowCounter:
+        if self.progress is None or self.total <= 0:
+            return self
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _COUNTER_SCRIPT, self.uri, self.table, str(self.interval)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+                text=True,
+            )
+        except OSError:  # no progress within the call, the call itself goes on
+            return self
+        self._thread = threading.Thread(
+            target=self._run, name=f"colmap-progress-{self.table}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._proc is not None:
+            assert self._proc.stdin is not None
+            with contextlib.suppress(OSError):
+                self._proc.stdin.close()  # the counter ends at once
+            try:
+                self._proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        if self._thread is not None:
+            self._thread.join()
+        if self._proc is not None and self._proc.stdout is not None:
+            self._proc.stdout.close()
+        if exc[0] is None and self.progress is not None and self.done < self.total:
+            self.done = self.total
+            self.progress(self.total, self.total)
+
+
 @contextlib.contextmanager
 def _pycolmap_call(watch: _Watch, error: type[ColmapError], context: str) -> Iterator[None]:
     """Translate pycolmap's exceptions (and its cancellation) into ours."""
@@ -836,6 +953,7 @@ def extract_features(
     cameras: Mapping[str, ColmapCamera],
     options: FeatureOptions | None = None,
     cancel: CancelCheck | None = None,
+    progress: ProgressCallback | None = None,
 ) -> ExtractionReport:
     """Create the COLMAP database and extract SIFT features of every image (CPU).
 
@@ -856,6 +974,9 @@ def extract_features(
     options : FeatureOptions, optional
     cancel : CancelCheck, optional
         See the module docstring (called from a helper thread too).
+    progress : callable (done, total), optional
+        Images extracted so far, of all (called from a helper thread, about twice a second
+        while the count grows; :class:`_RowCounter`).
 
     Returns
     -------
@@ -943,7 +1064,7 @@ def extract_features(
         groups.append((plain, None))
     if masked:
         groups.append((sorted(im.name for im in masked), mask_dir))
-    with watch:
+    with watch, _RowCounter(database_path, "keypoints", len(images), progress):
         for names, mdir in groups:
             ro = pycolmap.ImageReaderOptions()
             if mdir is not None:
@@ -1116,6 +1237,7 @@ def match(
     order: Sequence[str] | None = None,
     positions: Mapping[str, Sequence[float]] | None = None,
     cancel: CancelCheck | None = None,
+    progress: ProgressCallback | None = None,
 ) -> MatchReport:
     """Select image pairs, match their features and verify them geometrically (CPU).
 
@@ -1126,7 +1248,8 @@ def match(
     ``options.max_pair_distance``. The list is written next to the database
     (``<stem>_pairs_<strategy>.txt``) and matched by pycolmap's ``match_image_pairs``
     (SIFT brute force, then two-view geometry with the cameras' priors). Pairs already matched
-    in the database are not matched again.
+    in the database are not matched again. ``progress(done, total)`` receives the pairs
+    matched so far (as :func:`extract_features`).
 
     Raises
     ------
@@ -1154,6 +1277,7 @@ def match(
     database_path = Path(database_path)
     with _database(database_path) as db:
         ids = {str(im.name): int(im.image_id) for im in db.read_all_images()}
+        matched_before = len(db.read_num_matches()[0])
     names = sorted(ids)
     if len(names) < 2:
         raise MatchingError(f"database {database_path}: {len(names)} image(s), at least 2 needed")
@@ -1209,7 +1333,8 @@ def match(
         vo = pycolmap.TwoViewGeometryOptions()
         vo.min_num_inliers = int(opts.min_num_inliers)
         vo.ransac.max_error = float(opts.max_error)
-        with watch, _pycolmap_call(watch, MatchingError, f"matching {len(pairs)} pairs"):
+        counter = _RowCounter(database_path, "matches", len(pairs), progress, base=matched_before)
+        with watch, counter, _pycolmap_call(watch, MatchingError, f"matching {len(pairs)} pairs"):
             pycolmap.match_image_pairs(
                 database_path,
                 matching_options=mo,
