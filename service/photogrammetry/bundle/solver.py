@@ -981,7 +981,8 @@ class _Solver:
           ``log(ftol cost / d) / log r`` more steps are needed to bring the relative decrease
           ``d`` below the function tolerance, and more than twice the iterations left means it
           will not converge (a parameter direction the block hardly determines, along which
-          the damped steps creep).
+          the damped steps creep). Not with a robust loss, whose iteratively reweighted steps
+          converge linearly by design (Holland & Welsch 1977).
         """
         o = self.options
         lam = o.initial_damping
@@ -1066,7 +1067,10 @@ class _Solver:
                 if self.pause_at_plateau and decreases[-1] < 1e-2:
                     self.paused = True  # for the caller's hold rule, then run again
                     break
-                if o.early_stop and len(decreases) >= CRAWL_MIN_ITERATIONS:
+                # IRLS (a robust loss) reweights every step and converges linearly by design:
+                # the crawl rule, which reads linear convergence as failure, is for least
+                # squares only.
+                if o.early_stop and o.robust == "none" and len(decreases) >= CRAWL_MIN_ITERATIONS:
                     rate = (decreases[-1] / max(decreases[-5], 1e-300)) ** 0.25
                     if rate > 0.5 and decreases[-1] < CRAWL_PLATEAU:
                         need = (

@@ -76,6 +76,19 @@ def test_robust_loss_resists_blunders_without_snooping() -> None:
         assert err.max() < 1.0
 
 
+def test_robust_loss_is_not_stopped_as_crawling() -> None:
+    """IRLS converges linearly by design (Holland & Welsch 1977): with many blunders Huber's
+    reweighting takes about 60 steps here (stopped as crawling after 11 before), which the
+    early stop must not read as a crawl."""
+    dirty = simulate_block(rng_seed=15, strips=2, images_per_strip=4, image_blunders=20)
+    r = adjust(
+        dirty.problem,
+        AdjustmentOptions(blunder_detection=False, robust="huber", compute_covariance=False),
+    )
+    assert r.converged
+    assert r.iterations > 20
+
+
 def test_accuracy_on_a_film_block() -> None:
     """PITFALLS.md: a correct adjustment of a 2 x 4 film block reaches check points near
     0.35 GSD and projection centres near 0.5 GSD (here with 3 um = 0.25 px noise)."""
