@@ -85,6 +85,13 @@ def synth(
     ),
     relief_m: float = typer.Option(100.0, help="Peak-to-valley terrain relief (m)."),
     targets: bool = typer.Option(True, help="Paint targets at control and check points."),
+    fiducial_shape: str = typer.Option(
+        "dot", help="Film fiducial mark: dot, cross, ring_dot, ring, cross_ring or square."
+    ),
+    fiducial_size_mm: float | None = typer.Option(
+        None, help="Film fiducial mark diameter (mm); default 1.2, larger on coarse scans."
+    ),
+    fiducial_polarity: str = typer.Option("dark", help="Film fiducial marks: dark or bright."),
 ) -> None:
     """Render a synthetic aerial block with known truth (images, camera, points, truth/)."""
     from service.crs import CRSError
@@ -114,6 +121,9 @@ def synth(
             flying_height_m=flying_height_m,
             terrain_relief_m=relief_m,
             targets=targets,
+            fiducial_shape=fiducial_shape,
+            fiducial_size_mm=fiducial_size_mm,
+            fiducial_polarity=fiducial_polarity,
         )
     except (FileExistsError, CRSError, ValueError, TypeError) as exc:
         typer.echo(f"aerotri synth: {exc}", err=True)

@@ -194,6 +194,10 @@ class SynthOptions:
         pixel size and image size); the first camera is ``A``. The folder then has
         ``cameras/A.json``, ``cameras/B.json`` and ``image_cameras.csv`` instead of
         ``camera.json``.
+    fiducial_shape, fiducial_size_mm, fiducial_polarity
+        Film only: the fiducial marks' kind (dot, cross, ring_dot, ring, cross_ring, square),
+        diameter (mm; default 1.2 mm, larger on coarse scans so that a mark stays >= 6 px
+        across) and polarity (dark marks on a bright surround, or bright on dark).
     """
 
     seed: int = 0
@@ -220,6 +224,10 @@ class SynthOptions:
     targets: bool = True
     image_format: Literal["tif", "jpg"] | None = None
     second_camera_px: int | None = None
+    # Fiducial marks of film scans.
+    fiducial_shape: str = "dot"
+    fiducial_size_mm: float | None = None
+    fiducial_polarity: Literal["dark", "bright"] = "dark"
 
     def __post_init__(self) -> None:
         if self.camera not in ("film", "digital"):
@@ -245,6 +253,11 @@ class SynthOptions:
         for name in ("image_noise_dn", "blur_px", "wrong_control_m"):
             if not float(getattr(self, name)) >= 0:
                 raise ShapeMismatch(f"{name}: must be >= 0, got {getattr(self, name)}")
+        _mark_for(0.1, self)  # the fiducial options: a mark can be made of them
+        if self.fiducial_polarity not in ("dark", "bright"):
+            raise ShapeMismatch(
+                f"fiducial_polarity: expected 'dark' or 'bright', got {self.fiducial_polarity!r}"
+            )
 
     @property
     def format(self) -> Literal["tif", "jpg"]:
@@ -406,7 +419,8 @@ def plan_block(options: SynthOptions) -> BlockPlan:
     if o.camera == "film":
         film = FilmFrame(
             fiducials_mm=dict(calibration.fiducials_mm),
-            mark=_mark_for(pixel_mm),
+            mark=_mark_for(pixel_mm, o),
+            polarity=o.fiducial_polarity,
             format_half_mm=_FILM_FORMAT_MM / 2,
         )
         rot = scan_rng.uniform(-0.4, 0.4, k)
@@ -537,9 +551,18 @@ def _csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[object]]) ->
         w.writerows(rows)
 
 
-def _mark_for(pixel_mm: float) -> FiducialMark:
-    """Dot marks of 1.2 mm, larger on coarse scans so that they stay >= 6 pixels across."""
-    return FiducialMark(kind="dot", diameter_mm=round(max(1.2, 6.0 * pixel_mm), 3))
+def _mark_for(pixel_mm: float, o: SynthOptions) -> FiducialMark:
+    """The options' fiducial mark; by default 1.2 mm, larger on coarse scans so that it stays
+    >= 6 pixels across."""
+    size = o.fiducial_size_mm
+    if size is None:
+        size = round(max(1.2, 6.0 * pixel_mm), 3)
+    elif not 0.1 <= float(size) <= 10.0:
+        raise ShapeMismatch(f"fiducial_size_mm: expected 0.1..10 mm, got {size}")
+    try:
+        return FiducialMark(kind=o.fiducial_shape, diameter_mm=float(size))  # type: ignore[arg-type]
+    except ShapeMismatch as exc:
+        raise ShapeMismatch(f"fiducial_shape: {exc}") from exc
 
 
 def write_block(

@@ -79,28 +79,36 @@ from .errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
 from .transforms2d import MIN_POINTS, Transform2D, Transform2DFit, TransformKind, fit_transform2d
 
 __all__ = [
+    "DEFAULT_MARK_SIZE_MM",
     "ArrayWindowReader",
     "FiducialDetection",
     "FiducialMark",
     "InteriorFit",
     "InteriorOrientation",
+    "LearnedMark",
     "MarkDiagnostics",
     "MarkKind",
+    "MarkSpec",
     "Polarity",
     "WindowReader",
     "as_window_reader",
     "detect_fiducials",
     "feature_mask",
     "fit_interior",
+    "learn_mark",
 ]
 
-MarkKind = Literal["dot", "cross", "ring_dot"]
+MarkKind = Literal["dot", "cross", "ring_dot", "ring", "cross_ring", "square"]
 Polarity = Literal["dark", "bright", "auto"]
 
 #: ``(x, y)`` -> ``(x, -y)``: pixel (col, row) to a right-handed frame (col, -row), so that the
 #: congruent and similarity kinds, which cannot reflect, map pixels to image mm (y up).
 _FLIP = np.diag([1.0, -1.0, 1.0])
-_KINDS: tuple[MarkKind, ...] = ("dot", "cross", "ring_dot")
+_KINDS: tuple[MarkKind, ...] = ("dot", "cross", "ring_dot", "ring", "cross_ring", "square")
+#: The marks tried when no mark is given: every kind, at unit diameter (the size is searched).
+_GENERIC: tuple[MarkKind, ...] = _KINDS
+#: Default range of mark diameters (mm) searched when no mark is given.
+DEFAULT_MARK_SIZE_MM = (0.4, 5.0)
 #: Pixels held at once while block-averaging a window (a band of rows at a time).
 _BAND_PIXELS = 1 << 22
 
@@ -232,14 +240,21 @@ class _CountingReader:
 class FiducialMark:
     """Shape of a fiducial mark, in film mm.
 
+    Every kind is point-symmetric about its centre (the detector's sub-pixel step relies on
+    that), axis-aligned with the film frame x', y'.
+
     Attributes
     ----------
-    kind : {'dot', 'cross', 'ring_dot'}
-        A filled disc; a cross of two bars along x' and y'; a ring with a central dot.
+    kind : {'dot', 'cross', 'ring_dot', 'ring', 'cross_ring', 'square'}
+        A filled disc; a cross of two bars along x' and y'; a ring with a central dot; a ring
+        (circle); a cross inside a ring, its arms touching the ring; a filled square.
     diameter_mm : float
-        Disc diameter, the cross's length from arm end to arm end, the ring's outer diameter.
+        Disc diameter, the cross's length from arm end to arm end, the ring's outer diameter,
+        the square's side.
     line_width_mm : float, optional
-        Width of the cross's bars (default ``diameter / 6``) or of the ring (``diameter / 10``).
+        Width of the cross's bars (default ``diameter / 6``), of the ring (``diameter / 10``),
+        of the bars and the ring of a cross in a ring (``diameter / 12``); unused by dots and
+        squares.
     dot_diameter_mm : float, optional
         Diameter of the ring's central dot (default ``0.3 * diameter``).
     polarity : {'dark', 'bright', 'auto'}
@@ -260,7 +275,8 @@ class FiducialMark:
         d = positive_scalar("mark.diameter_mm", self.diameter_mm)
         object.__setattr__(self, "diameter_mm", d)
         lw = self.line_width_mm
-        lw = (d / 6 if self.kind == "cross" else d / 10) if lw is None else lw
+        if lw is None:
+            lw = {"cross": d / 6, "cross_ring": d / 12}.get(self.kind, d / 10)
         lw = positive_scalar("mark.line_width_mm", lw)
         dd = positive_scalar(
             "mark.dot_diameter_mm",
@@ -289,9 +305,20 @@ class FiducialMark:
             ax, ay = np.abs(x), np.abs(y)
             out = ((ax <= h) & (ay <= w)) | ((ay <= h) & (ax <= w))
             return out
+        if self.kind == "square":
+            out = (np.abs(x) <= h) & (np.abs(y) <= h)
+            return out
         r2 = x * x + y * y
+        ring = (r2 <= h * h) & (r2 >= (h - 2 * w) ** 2)
+        if self.kind == "ring":
+            return ring
+        if self.kind == "cross_ring":
+            ax, ay = np.abs(x), np.abs(y)
+            bars = ((ax <= w) | (ay <= w)) & (r2 <= h * h)
+            out = ring | bars
+            return out
         rd = float(self.dot_diameter_mm or 0.0) / 2
-        out = ((r2 <= h * h) & (r2 >= (h - 2 * w) ** 2)) | (r2 <= rd * rd)
+        out = ring | (r2 <= rd * rd)
         return out
 
     def template(self, pixel_mm: float, *, span: float = 2.0, supersample: int = 4) -> FloatArray:
@@ -310,14 +337,84 @@ class FiducialMark:
         return tmpl
 
 
-def _default_marks(mark: FiducialMark | Sequence[FiducialMark] | None) -> tuple[FiducialMark, ...]:
+@dataclass(frozen=True, kw_only=True, eq=False)
+class LearnedMark:
+    """A camera's fiducial mark as seen in a scan, cut out and used as the template.
+
+    Made by :func:`learn_mark` from marks found or measured in one scan; used by
+    :func:`detect_fiducials` (``mark=``) on the other scans of the camera, at any pixel size
+    (the template is resampled). The mark must be point-symmetric, as every mark the detector
+    refines (module docstring).
+
+    Attributes
+    ----------
+    image : (n, n) float array, n odd
+        The mark's mean appearance, scaled so that its surround is 0 and the mark about 1
+        whatever its polarity; the mark's centre is the centre pixel.
+    pixel_mm : float
+        Spacing of ``image`` (film mm).
+    diameter_mm : float
+        Outer diameter of the mark (mm), from the size that matched it best.
+    polarity : {'dark', 'bright'}
+        The mark's polarity in the scan it was learned from.
+    source : str
+        Where it was learned (e.g. ``"user marks of image 'x.tif'"``), for reports.
+    """
+
+    image: FloatArray
+    pixel_mm: float
+    diameter_mm: float
+    polarity: Literal["dark", "bright"]
+    source: str = ""
+    kind: Literal["learned"] = field(default="learned", init=False)
+
+    def __post_init__(self) -> None:
+        img = as_float_array("mark.image", self.image)
+        if img.ndim != 2 or img.shape[0] != img.shape[1] or img.shape[0] % 2 != 1:
+            raise ShapeMismatch(f"mark.image: expected an odd square array, got {img.shape}")
+        if img.shape[0] < 5 or float(np.ptp(img)) <= 0:
+            raise ShapeMismatch("mark.image: too small or flat to be a template")
+        if self.polarity not in ("dark", "bright"):
+            raise ShapeMismatch(f"mark.polarity: expected dark or bright, {self.polarity!r}")
+        object.__setattr__(self, "image", readonly(img))
+        object.__setattr__(self, "pixel_mm", positive_scalar("mark.pixel_mm", self.pixel_mm))
+        d = positive_scalar("mark.diameter_mm", self.diameter_mm)
+        object.__setattr__(self, "diameter_mm", d)
+
+    def template(self, pixel_mm: float, *, span: float = 2.0, supersample: int = 4) -> FloatArray:
+        """The learned image resampled to a grid of ``pixel_mm`` (odd size, ``span`` diameters
+        across, centre at the centre pixel): Gaussian pre-filtering when the grid is coarser
+        than the learned one (sigma ``0.5 sqrt(r^2 - 1)`` source pixels for a ratio ``r``),
+        then cubic spline interpolation; outside the learned image the surround (0)."""
+        del supersample
+        p = positive_scalar("pixel_mm", pixel_mm)
+        t = max(2, math.ceil(span * self.diameter_mm / p / 2))
+        ratio = p / self.pixel_mm
+        src = np.asarray(self.image, dtype=np.float64)
+        if ratio > 1:
+            src = ndimage.gaussian_filter(src, 0.5 * math.sqrt(ratio * ratio - 1), mode="nearest")
+        c = (src.shape[0] - 1) / 2
+        u = np.arange(-t, t + 1) * ratio + c
+        rr, cc = np.meshgrid(u, u, indexing="ij")
+        out: FloatArray = ndimage.map_coordinates(src, [rr, cc], order=3, mode="constant", cval=0)
+        return out
+
+
+#: A mark the detector can search for: a drawn shape or one learned from a scan.
+MarkSpec = FiducialMark | LearnedMark
+
+
+def _default_marks(mark: MarkSpec | Sequence[MarkSpec] | None) -> tuple[MarkSpec, ...]:
+    """The given marks; ``None``: every kind at unit diameter (sizes are then searched)."""
     if mark is None:
-        return tuple(FiducialMark(kind=k) for k in _KINDS)
-    if isinstance(mark, FiducialMark):
+        return tuple(FiducialMark(kind=k, diameter_mm=1.0) for k in _GENERIC)
+    if isinstance(mark, (FiducialMark, LearnedMark)):
         return (mark,)
     marks = tuple(mark)
-    if not marks or not all(isinstance(m, FiducialMark) for m in marks):
-        raise ShapeMismatch("mark: expected a FiducialMark or a non-empty sequence of them")
+    if not marks or not all(isinstance(m, (FiducialMark, LearnedMark)) for m in marks):
+        raise ShapeMismatch(
+            "mark: expected a FiducialMark or LearnedMark or a non-empty sequence of them"
+        )
     return marks
 
 
@@ -352,6 +449,7 @@ class _Correlator:
         self.c1 = self._integral(img)
         self.c2 = self._integral(img * img)
         self.flat_var = (1e-6 * float(np.max(np.abs(img)))) ** 2 if img.size else 0.0
+        self._den: dict[tuple[int, int], FloatArray] = {}
 
     @staticmethod
     def _integral(a: FloatArray) -> FloatArray:
@@ -364,21 +462,36 @@ class _Correlator:
         out: FloatArray = c[h:, w:] - c[:-h, w:] - c[h:, :-w] + c[:-h, :-w]
         return out
 
-    def ncc(self, template: FloatArray) -> FloatArray:
+    def ncc(
+        self, template: FloatArray, cache: dict[Any, Any] | None = None, key: object = None
+    ) -> FloatArray:
         """``out[i, j]``: the template's top-left corner at ``image[i, j]``; flat windows
-        (no variance) score 0."""
+        (no variance) score 0. ``cache`` (with a ``key`` naming the template) keeps the
+        template's spectrum for windows of the same FFT size; the local variances are kept per
+        template size."""
         th, tw = template.shape
         H, W = self.shape
-        t = template - template.mean()
-        tn = float(np.sqrt(np.sum(t * t)))
-        n = th * tw
-        corr = _fft.irfft2(self.spectrum * _fft.rfft2(t[::-1, ::-1], self.fshape), self.fshape)
+        ck = (key, self.fshape)
+        if cache is not None and ck in cache:
+            spec_t, tn = cache[ck]
+        else:
+            t = template - template.mean()
+            tn = float(np.sqrt(np.sum(t * t)))
+            spec_t = _fft.rfft2(t[::-1, ::-1], self.fshape)
+            if cache is not None:
+                cache[ck] = (spec_t, tn)
+        corr = _fft.irfft2(self.spectrum * spec_t, self.fshape)
         corr = corr[th - 1 : H, tw - 1 : W]
-        s1 = self._box(self.c1, th, tw)
-        var = np.maximum(self._box(self.c2, th, tw) - s1 * s1 / n, 0.0)
-        flat = var <= self.flat_var * n + 1e-300
-        out: FloatArray = np.where(flat, 0.0, corr / (np.sqrt(np.where(flat, 1.0, var)) * tn))
-        return np.clip(out, -1.0, 1.0)
+        den = self._den.get((th, tw))
+        if den is None:
+            n = th * tw
+            s1 = self._box(self.c1, th, tw)
+            var = np.maximum(self._box(self.c2, th, tw) - s1 * s1 / n, 0.0)
+            flat = var <= self.flat_var * n + 1e-300
+            den = np.where(flat, np.inf, np.sqrt(np.where(flat, 1.0, var)))
+            self._den[(th, tw)] = den
+        out: FloatArray = np.clip(corr / (den * tn), -1.0, 1.0)
+        return out
 
 
 def _peaks(score: FloatArray, threshold: float, radius: int, count: int) -> FloatArray:
@@ -563,7 +676,11 @@ class MarkDiagnostics:
         Normalised cross-correlation of the best candidate with its template, signed so that
         the expected polarity is positive.
     kind, polarity : str or None
-        Template kind and polarity of the accepted (or best) candidate.
+        Template kind (``"learned"`` for a :class:`LearnedMark`) and polarity of the accepted
+        candidate.
+    diameter_mm : float or None
+        The accepted candidate's mark diameter (mm at the fitted pixel size): the size of the
+        template that found it (when sizes are searched) or the given mark's.
     sigma_px : (float, float) or None
         Standard deviation of the centre (col, row) from the symmetry fit (px).
     symmetry : float or None
@@ -577,8 +694,9 @@ class MarkDiagnostics:
     reason: str = ""
     window: tuple[int, int, int, int] | None = None
     score: float | None = None
-    kind: MarkKind | None = None
+    kind: MarkKind | Literal["learned"] | None = None
     polarity: Literal["dark", "bright"] | None = None
+    diameter_mm: float | None = None
     sigma_px: tuple[float, float] | None = None
     symmetry: float | None = None
     residual_mm: float | None = None
@@ -642,6 +760,7 @@ class _Priors:
     tolerance_mm: float
     diameter_mm: float
     k: int
+    pad_diameters: float = 0.7  # window margin beyond the offset prior, in mark diameters
 
 
 def _pixel_size_range(
@@ -676,7 +795,7 @@ def _windows(
     s = 1.0 / np.array([pr.p_lo, 0.5 * (pr.p_lo + pr.p_hi), pr.p_hi])
     a = (s[:, None] * np.exp(1j * th)[None, :]).ravel()
     z = zc + a[None, :] * w[:, None]  # (marks, hypotheses)
-    pad = (pr.max_offset_mm + 0.7 * pr.diameter_mm) / pr.p_lo + 2 * pr.k + 2
+    pad = (pr.max_offset_mm + pr.pad_diameters * pr.diameter_mm) / pr.p_lo + 2 * pr.k + 2
     c_lo, c_hi = z.real.min(axis=1) - pad, z.real.max(axis=1) + pad
     r_lo, r_hi = (-z.imag).min(axis=1) - pad, (-z.imag).max(axis=1) + pad
     out: list[tuple[int, int, int, int] | None] = []
@@ -694,62 +813,162 @@ class _Search:
     spec: NDArray[np.intp]  # (n,) index into the mark specs
     sign: NDArray[np.intp]  # (n,) +1 bright, -1 dark
     best: float  # best score in the window (also below the threshold)
+    size_px: FloatArray  # (n,) diameter of the template that scored (full-res px)
+
+
+@dataclass(frozen=True)
+class _Level:
+    """Templates correlated at one decimation: ``factor`` times the plan's base ``k``."""
+
+    factor: int
+    templates: tuple[tuple[int, FloatArray, float], ...]  # (spec, template, diameter full-res px)
+    sep: float  # peak separation (px at this level)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How a window is searched: read block-averaged by ``k``, then each level."""
+
+    k: int
+    levels: tuple[_Level, ...]
+    specs: tuple[MarkSpec, ...]
+    adaptive: bool  # sizes searched (True) or taken from the given marks
+    cache: dict[Any, Any] = field(default_factory=dict, compare=False)  # template spectra
+
+
+def _fixed_plan(k: int, pixel_mm: tuple[float, float], specs: tuple[MarkSpec, ...]) -> _Plan:
+    """The given marks at sizes 10 % apart across the pixel-size bracket, at decimation ``k``."""
+    lo, hi = pixel_mm
+    steps = max(1, math.ceil(math.log(hi / lo) / math.log(1.1)) + 1) if hi > 1.05 * lo else 1
+    sizes = np.geomspace(lo, hi, steps) if steps > 1 else np.array([math.sqrt(lo * hi)])
+    templates = tuple(
+        (j, spec.template(float(q) * k), spec.diameter_mm / float(q))
+        for j, spec in enumerate(specs)
+        for q in sizes
+    )
+    sep = 0.5 * max(s.diameter_mm for s in specs) / hi / k
+    return _Plan(k, (_Level(1, templates, sep),), specs, adaptive=False)
+
+
+#: Scale-adaptive search: template diameters at a level (px), ratio between sizes.
+_LEVEL_PX = (6.0, 12.0)
+_SIZE_RATIO = 2.0 ** (1 / 3)
+
+
+def _adaptive_plan(size_px: tuple[float, float], specs: tuple[MarkSpec, ...]) -> _Plan:
+    """Every kind at diameters ``_SIZE_RATIO`` apart across ``size_px`` (full-resolution px),
+    each correlated at the octave of a pyramid where it is 6-12 px across (a scale space of
+    templates, Lindeberg 1994, "Scale-Space Theory in Computer Vision", ch. 13: the search
+    at each size is at a resolution proportional to the size)."""
+    d_lo, d_hi = size_px
+    k = max(1, int(d_lo / _LEVEL_PX[0]))
+    n = max(1, math.ceil(math.log(d_hi / d_lo) / math.log(_SIZE_RATIO)) + 1)
+    sizes = np.geomspace(d_lo, d_hi, n) if n > 1 else np.array([d_lo])
+    by_level: dict[int, list[tuple[int, FloatArray, float]]] = {}
+    for d in sizes:
+        lev = max(0, math.floor(math.log2(d / k / _LEVEL_PX[0]))) if d / k > 12 else 0
+        f = 1 << lev
+        for j, spec in enumerate(specs):
+            by_level.setdefault(f, []).append((j, spec.template(spec.diameter_mm * k * f / d), d))
+    levels = tuple(
+        _Level(f, tuple(t), max(1.0, 0.5 * min(d for _, _, d in t) / (k * f)))
+        for f, t in sorted(by_level.items())
+    )
+    return _Plan(k, levels, specs, adaptive=True)
 
 
 def _search(
     cr: _CountingReader,
     window: tuple[int, int, int, int],
-    k: int,
-    pixel_mm: tuple[float, float],
-    specs: tuple[FiducialMark, ...],
+    plan: _Plan,
     min_score: float,
     count: int,
 ) -> _Search:
-    """Candidates of a mark in a window: NCC peaks of the templates at decimation ``k``.
+    """Candidates of a mark in a window: NCC peaks of the plan's templates.
 
-    ``pixel_mm`` brackets the pixel size: templates are made at sizes 10 % apart across it.
-    The correlation maps of all templates and signs are aligned on the template centre and
-    their maximum is searched for peaks once.
+    The window is read block-averaged by ``plan.k``; each level block-averages it further. The
+    correlation maps of all templates and signs of a level are aligned on the template centre
+    and their maximum is searched for peaks; the peaks of all levels are merged (a peak near a
+    better one of another level is the same mark at another size).
     """
     r0, r1, c0, c1 = window
-    img = cr.decimated(r0, r1, c0, c1, k)
-    lo, hi = pixel_mm
-    steps = max(1, math.ceil(math.log(hi / lo) / math.log(1.1)) + 1) if hi > 1.05 * lo else 1
-    sizes = np.geomspace(lo, hi, steps) if steps > 1 else np.array([math.sqrt(lo * hi)])
-    best_map = np.full(img.shape, -np.inf)
-    spec_map = np.zeros(img.shape, dtype=np.intp)
-    sign_map = np.ones(img.shape, dtype=np.intp)
-    templates = [
-        (j, spec, spec.template(float(q) * k)) for j, spec in enumerate(specs) for q in sizes
-    ]
-    templates = [tp for tp in templates if tp[2].shape[0] <= min(img.shape)]
-    corr = _Correlator(img, max((tp[2].shape[0] for tp in templates), default=1))
-    for j, spec, tmpl in templates:
-        t = tmpl.shape[0] // 2
-        ncc = corr.ncc(tmpl)
-        if spec.polarity == "auto":
-            sign = np.where(ncc >= 0, 1, -1)
-            val = np.abs(ncc)
+    base = cr.decimated(r0, r1, c0, c1, plan.k)
+    xs: list[FloatArray] = []
+    scores: list[FloatArray] = []
+    spec_l: list[NDArray[np.intp]] = []
+    sign_l: list[NDArray[np.intp]] = []
+    size_l: list[FloatArray] = []
+    best = 0.0
+    for level in plan.levels:
+        f = level.factor
+        if f == 1:
+            img = base
         else:
-            sgn = 1 if spec.polarity == "bright" else -1
-            sign = np.full(ncc.shape, sgn, dtype=np.intp)
-            val = sgn * ncc
-        view = (slice(t, img.shape[0] - t), slice(t, img.shape[1] - t))
-        bm, sm, gm = best_map[view], spec_map[view], sign_map[view]
-        better = val > bm
-        bm[better] = val[better]
-        sm[better] = j
-        gm[better] = sign[better]
-    finite = np.isfinite(best_map)
-    best = float(best_map[finite].max()) if np.any(finite) else 0.0
-    if best < min_score:
-        e = np.zeros(0, dtype=np.intp)
-        return _Search(np.zeros((0, 2)), np.zeros(0), e, e, max(best, 0.0))
-    sep = 0.5 * max(s.diameter_mm for s in specs) / hi / k
-    pk = _peaks(np.where(finite, best_map, -1.0), min_score, max(1, int(sep)), count)
-    ri, ci = np.rint(pk[:, 0]).astype(np.intp), np.rint(pk[:, 1]).astype(np.intp)
-    xy = np.column_stack([c0 + k * (pk[:, 1] + 0.5), r0 + k * (pk[:, 0] + 0.5)])
-    return _Search(xy, pk[:, 2], spec_map[ri, ci], sign_map[ri, ci], best)
+            h, w = base.shape[0] // f, base.shape[1] // f
+            if h < 4 or w < 4:
+                continue
+            img = base[: h * f, : w * f].reshape(h, f, w, f).mean(axis=(1, 3))
+        kk = plan.k * f
+        templates = [tp for tp in level.templates if tp[1].shape[0] <= min(img.shape)]
+        if not templates:
+            continue
+        # The best template per pixel (the correlation maps aligned on the template centre).
+        best_map = np.full(img.shape, -np.inf)
+        which = np.zeros(img.shape, dtype=np.intp)
+        pos_map = np.ones(img.shape, dtype=bool)
+        corr = _Correlator(img, max(tp[1].shape[0] for tp in templates))
+        for ti, (j, tmpl, dpx) in enumerate(templates):
+            t = tmpl.shape[0] // 2
+            ncc = corr.ncc(tmpl, plan.cache, (f, j, dpx))
+            polarity = plan.specs[j].polarity
+            view = (slice(t, img.shape[0] - t), slice(t, img.shape[1] - t))
+            val = np.abs(ncc) if polarity == "auto" else (ncc if polarity == "bright" else -ncc)
+            bm = best_map[view]
+            better = val > bm
+            np.copyto(bm, val, where=better)
+            np.copyto(which[view], ti, where=better)
+            np.copyto(
+                pos_map[view],
+                ncc >= 0 if polarity == "auto" else polarity == "bright",
+                where=better,
+            )
+        spec_of = np.array([tp[0] for tp in templates], dtype=np.intp)
+        size_of = np.array([tp[2] for tp in templates])
+        spec_map = spec_of[which]
+        sign_map = np.where(pos_map, 1, -1).astype(np.intp)
+        size_map = size_of[which]
+        finite = np.isfinite(best_map)
+        if not np.any(finite):
+            continue
+        best = max(best, float(best_map[finite].max()))
+        pk = _peaks(np.where(finite, best_map, -1.0), min_score, max(1, int(level.sep)), count)
+        ri, ci = np.rint(pk[:, 0]).astype(np.intp), np.rint(pk[:, 1]).astype(np.intp)
+        xs.append(np.column_stack([c0 + kk * (pk[:, 1] + 0.5), r0 + kk * (pk[:, 0] + 0.5)]))
+        scores.append(pk[:, 2])
+        spec_l.append(spec_map[ri, ci])
+        sign_l.append(sign_map[ri, ci])
+        size_l.append(size_map[ri, ci])
+    e = np.zeros(0, dtype=np.intp)
+    if best < min_score or not xs:
+        return _Search(np.zeros((0, 2)), np.zeros(0), e, e, max(best, 0.0), np.zeros(0))
+    xy, sc = np.concatenate(xs), np.concatenate(scores)
+    sp, sg, sz = np.concatenate(spec_l), np.concatenate(sign_l), np.concatenate(size_l)
+    if len(xs) > 1:  # merge the levels: best first, dropping peaks near a better one
+        order = np.argsort(-sc, kind="stable")
+        keep: list[int] = []
+        for i in order:
+            near = [
+                q
+                for q in keep
+                if np.hypot(*(xy[i] - xy[q])) <= 0.3 * min(sz[i], sz[q]) + 2 * plan.k
+            ]
+            if not near:
+                keep.append(int(i))
+            if len(keep) >= count:
+                break
+        idx = np.asarray(keep, dtype=np.intp)
+        xy, sc, sp, sg, sz = xy[idx], sc[idx], sp[idx], sg[idx], sz[idx]
+    return _Search(xy, sc, sp, sg, best, sz)
 
 
 def _consensus(
@@ -805,15 +1024,46 @@ class _Found:
     cov: FloatArray
     symmetry: float
     score: float
-    spec: int
+    kind: MarkKind | Literal["learned"]
     sign: int
+    diameter_px: float
+
+
+def _majority_mark(found: dict[int, _Found], pixel_mm: float) -> FiducialMark | None:
+    """The scan's own mark: the kind and polarity of the found marks with the highest summed
+    score, at the median size of those marks (None when nothing was found)."""
+    votes: dict[tuple[str, int], float] = {}
+    for f in found.values():
+        votes[(f.kind, f.sign)] = votes.get((f.kind, f.sign), 0.0) + f.score
+    if not votes:
+        return None
+    kind, sign = max(votes, key=lambda kv: votes[kv])
+    if kind == "learned":
+        return None
+    size = float(
+        np.median([f.diameter_px for f in found.values() if (f.kind, f.sign) == (kind, sign)])
+    )
+    return FiducialMark(
+        kind=cast(MarkKind, kind),
+        diameter_mm=size * pixel_mm,
+        polarity="bright" if sign > 0 else "dark",
+    )
+
+
+def _diameter_px(plan: _Plan, srch: _Search, j: int, pixel_mm: float) -> float:
+    """The candidate's mark diameter (full-resolution px): the size of the template that found
+    it (sizes searched), or the given mark's diameter at the fitted pixel size."""
+    if plan.adaptive:
+        return float(srch.size_px[j])
+    return plan.specs[int(srch.spec[j])].diameter_mm / pixel_mm
 
 
 def _detect_rotation(
     cr: _CountingReader,
     names: tuple[str, ...],
     layout: FloatArray,
-    specs: tuple[FiducialMark, ...],
+    specs: tuple[MarkSpec, ...],
+    size_mm: tuple[float, float] | None,
     rotation_deg: int,
     pixel_size_mm: float | None,
     max_rotation_deg: float,
@@ -827,12 +1077,20 @@ def _detect_rotation(
     min_score_few: float,
 ) -> FiducialDetection:
     shape = (cr.rows, cr.cols)
-    diameter = max(s.diameter_mm for s in specs)
+    if size_mm is None:
+        diameter = smallest = max(s.diameter_mm for s in specs)
+    else:
+        smallest, diameter = size_mm
     p_lo, p_hi = _pixel_size_range(
-        shape, layout, rotation_deg, diameter, pixel_size_mm, max_border_mm
+        shape, layout, rotation_deg, smallest, pixel_size_mm, max_border_mm
     )
-    p_mid = 0.5 * (p_lo + p_hi)
-    k = max(1, int(diameter / p_mid / 10))
+    if size_mm is None:
+        p_mid = 0.5 * (p_lo + p_hi)
+        k = max(1, int(diameter / p_mid / 10))
+        plan = _fixed_plan(k, (p_lo, p_hi), specs)
+    else:
+        plan = _adaptive_plan((size_mm[0] / p_hi, size_mm[1] / p_lo), specs)
+        k = plan.k
     pr = _Priors(
         p_lo,
         p_hi,
@@ -842,6 +1100,8 @@ def _detect_rotation(
         tolerance_mm,
         diameter,
         k,
+        # Searched sizes: the largest template (two diameters) must fit about the mark.
+        1.05 if plan.adaptive else 0.7,
     )
     w = layout[:, 0] + 1j * layout[:, 1]
     zc = complex(cr.cols / 2, -cr.rows / 2)
@@ -852,7 +1112,7 @@ def _detect_rotation(
         if win is None:
             reasons[m] = "its search window lies outside the scan"
             continue
-        searches[m] = _search(cr, win, k, (p_lo, p_hi), specs, min_score, candidates)
+        searches[m] = _search(cr, win, plan, min_score, candidates)
         if searches[m].score.size == 0:
             reasons[m] = (
                 f"no mark-like peak in its window (best correlation {searches[m].best:.2f} "
@@ -911,10 +1171,9 @@ def _detect_rotation(
                 m,
                 srch.xy[j],
                 float(srch.score[j]),
-                int(srch.spec[j]),
+                plan.specs[int(srch.spec[j])].kind,
                 int(srch.sign[j]),
-                specs,
-                1.0 / abs(a),
+                _diameter_px(plan, srch, j, 1.0 / abs(a)),
                 k,
                 min_symmetry,
                 found,
@@ -922,19 +1181,28 @@ def _detect_rotation(
             )
     sim = _check_similarity(names, layout, found, reasons, tolerance_mm)
     if sim is not None:
-        # Second chance for marks not found above: a small window about the prediction.
+        # Second chance for marks not found above: a small window about the prediction. When
+        # the sizes were searched, every mark is searched again there with the scan's own mark
+        # (the marks of one camera look alike): the kind and polarity that found most of them,
+        # at their median size, so that each is refined and reported as the same mark.
+        p_fit = sim.transform.scale
+        plan2, k2, diameter2 = plan, k, diameter
+        if plan.adaptive:
+            own = _majority_mark(found, p_fit)
+            if own is not None:
+                k2 = max(1, int(own.diameter_mm / p_fit / 10))
+                plan2, diameter2 = _fixed_plan(k2, (p_fit, p_fit), (own,)), own.diameter_mm
         for m in range(len(names)):
-            if m in found or windows[m] is None:
+            if windows[m] is None or (m in found and plan2 is plan):
                 continue
             pz = sim.inverse().apply(layout[m : m + 1])[0]
             pxy = np.array([pz[0], -pz[1]])
-            p_fit = sim.transform.scale
-            half = (tolerance_mm + 0.7 * diameter) / p_fit + 2 * k + 2
+            half = (tolerance_mm + 0.7 * diameter2) / p_fit + 2 * k2 + 2
             r0, r1 = max(0, int(pxy[1] - half)), min(cr.rows, (math.ceil(pxy[1] + half)))
             c0, c1 = max(0, int(pxy[0] - half)), min(cr.cols, (math.ceil(pxy[0] + half)))
-            if r1 - r0 < 4 * k or c1 - c0 < 4 * k:
+            if r1 - r0 < 4 * k2 or c1 - c0 < 4 * k2:
                 continue
-            srch = _search(cr, (r0, r1, c0, c1), k, (p_lo, p_hi), specs, pool_min, 1)
+            srch = _search(cr, (r0, r1, c0, c1), plan2, pool_min, 1)
             if srch.score.size == 0:
                 continue
             trial: dict[int, _Found] = {}
@@ -944,11 +1212,10 @@ def _detect_rotation(
                 m,
                 srch.xy[0],
                 float(srch.score[0]),
-                int(srch.spec[0]),
+                plan2.specs[int(srch.spec[0])].kind,
                 int(srch.sign[0]),
-                specs,
-                p_fit,
-                k,
+                _diameter_px(plan2, srch, 0, p_fit),
+                k2,
                 min_symmetry,
                 trial,
                 trial_reasons,
@@ -983,10 +1250,9 @@ def _accept(
     m: int,
     xy: FloatArray,
     score: float,
-    spec: int,
+    kind: MarkKind | Literal["learned"],
     sign: int,
-    specs: tuple[FiducialMark, ...],
-    pixel_mm: float,
+    diameter_px: float,
     k: int,
     min_symmetry: float,
     found: dict[int, _Found],
@@ -994,14 +1260,14 @@ def _accept(
 ) -> None:
     """Refine a candidate and record it as found, or record why not."""
     try:
-        pos, cov, sym = _refine(cr, xy, specs[spec].diameter_mm / pixel_mm, k)
+        pos, cov, sym = _refine(cr, xy, diameter_px, k)
     except _RefineFailed as exc:
         reasons[m] = f"sub-pixel refinement failed: {exc}"
         return
     if sym < min_symmetry:
         reasons[m] = f"the candidate is not point-symmetric (symmetry {sym:.2f} < {min_symmetry:g})"
         return
-    found[m] = _Found(pos, cov, sym, score, spec, sign)
+    found[m] = _Found(pos, cov, sym, score, kind, sign, diameter_px)
 
 
 def _check_similarity(
@@ -1039,7 +1305,7 @@ def _result(
     reasons: dict[int, str],
     sim: Transform2DFit | None,
     rotation_deg: int,
-    specs: tuple[FiducialMark, ...],
+    specs: tuple[MarkSpec, ...],
     cr: _CountingReader,
     shape: tuple[int, int],
 ) -> FiducialDetection:
@@ -1068,8 +1334,9 @@ def _result(
                     found=True,
                     window=windows[m],
                     score=f.score,
-                    kind=specs[f.spec].kind,
+                    kind=f.kind,
                     polarity="bright" if f.sign > 0 else "dark",
+                    diameter_mm=None if sim is None else f.diameter_px * sim.transform.scale,
                     sigma_px=(float(sd[0]), float(sd[1])),
                     symmetry=f.symmetry,
                     residual_mm=res,
@@ -1102,7 +1369,8 @@ def detect_fiducials(
     *,
     fiducials_mm: Mapping[str, ArrayLike] | Mapping[int, ArrayLike],
     pixel_size_mm: float | None = None,
-    mark: FiducialMark | Sequence[FiducialMark] | None = None,
+    mark: MarkSpec | Sequence[MarkSpec] | None = None,
+    mark_size_mm: tuple[float, float] = DEFAULT_MARK_SIZE_MM,
     scan_rotation_deg: int | None = 0,
     max_rotation_deg: float = 3.0,
     max_offset_mm: float = 5.0,
@@ -1126,9 +1394,14 @@ def detect_fiducials(
         ``CameraCalibration.fiducials_mm``.
     pixel_size_mm : float, optional
         Scan pixel size (mm); bracketed from the image size when omitted (module docstring).
-    mark : FiducialMark or sequence of them, optional
-        Expected mark shapes; the default tries a dot, a cross and a ring with a dot, each of
-        1 mm, either polarity. Giving the camera's own mark is faster and more selective.
+    mark : FiducialMark, LearnedMark or a sequence of them, optional
+        Expected marks, at their size. By default (None) the size is searched too: every kind
+        of :class:`FiducialMark` (dot, cross, ring with a dot, ring, cross in a ring, square),
+        either polarity, at diameters ``2^(1/3)`` apart across ``mark_size_mm`` (a scale-space
+        search, module docstring). Giving the camera's own mark (e.g. one learned from an
+        earlier scan, :func:`learn_mark`) is faster and more selective.
+    mark_size_mm : (min, max)
+        Range of mark diameters searched when ``mark`` is None (mm).
     scan_rotation_deg : {0, 90, 180, 270} or None
         Counter-clockwise rotation of the film in the scan (0: x' to the right, y' up). None
         tries all four; see Raises.
@@ -1181,6 +1454,13 @@ def detect_fiducials(
     if len(names) < 2:
         raise TooFewPoints(f"fiducials_mm: {len(names)} mark given, at least 2 needed")
     specs = _default_marks(mark)
+    size_mm: tuple[float, float] | None = None
+    if mark is None:
+        lo = positive_scalar("mark_size_mm", mark_size_mm[0])
+        hi = positive_scalar("mark_size_mm", mark_size_mm[1])
+        if hi < lo:
+            raise ShapeMismatch(f"mark_size_mm: expected (min, max), got {mark_size_mm}")
+        size_mm = (lo, hi)
     for nm, val in (
         ("max_rotation_deg", max_rotation_deg),
         ("max_offset_mm", max_offset_mm),
@@ -1217,11 +1497,135 @@ def detect_fiducials(
         min_score_few,
     )
     results = [
-        _detect_rotation(cr, names, layout, specs, rot, pixel_size_mm, *args) for rot in rotations
+        _detect_rotation(cr, names, layout, specs, size_mm, rot, pixel_size_mm, *args)
+        for rot in rotations
     ]
     if len(results) == 1:
         return results[0]
     return _choose_rotation(results, layout, names)
+
+
+def learn_mark(
+    image: object,
+    *,
+    marks_px: Mapping[str, ArrayLike],
+    pixel_size_mm: float,
+    mark_size_mm: tuple[float, float] = DEFAULT_MARK_SIZE_MM,
+    source: str = "",
+) -> LearnedMark:
+    """Cut a camera's fiducial mark out of a scan at known mark positions (a template learned
+    from the scan itself).
+
+    At each given position (measured by a user, or found by :func:`detect_fiducials`):
+
+    1. the scale-adaptive search of :func:`detect_fiducials` in a window of the largest mark
+       size about it gives the mark's size and polarity (the best candidate within a third of
+       its size of the position; the median size and the majority polarity over the marks);
+    2. the centre is the mark's centre of point symmetry (as in detection) when that converges
+       within a fifth of the size of the position, else the position as given;
+    3. the windows of two diameters about the centres are resampled on a common grid of the
+       scan's pixel (cubic spline, Unser 1999) and their median is taken; it is scaled so that
+       the surround (the median of the ring at 0.75-1 diameter) is 0 and the mark (the 99th
+       percentile of the deviation, in the mark's polarity) is 1.
+
+    Parameters
+    ----------
+    image : array or WindowReader
+        The scan.
+    marks_px : mapping id -> (col, row)
+        Positions of at least one mark (COLMAP pixel convention).
+    pixel_size_mm : float
+        The scan's pixel size (e.g. from the fit of the marks to the calibrated layout).
+    mark_size_mm : (min, max)
+        Range of mark diameters searched (mm).
+    source : str
+        Recorded in :attr:`LearnedMark.source`.
+
+    Returns
+    -------
+    LearnedMark
+
+    Raises
+    ------
+    ShapeMismatch
+        Bad image, positions or options (named).
+    DegenerateConfiguration
+        No mark-like structure at a given position (the mark named).
+    """
+    cr = _CountingReader(as_window_reader(image))
+    p = positive_scalar("pixel_size_mm", pixel_size_mm)
+    if not isinstance(marks_px, Mapping) or not marks_px:
+        raise ShapeMismatch("marks_px: expected a non-empty mapping {mark id: (col, row)}")
+    names = [str(k) for k in marks_px]
+    xy = as_points("marks_px", cast(ArrayLike, [marks_px[k] for k in marks_px]), 2)
+    lo = positive_scalar("mark_size_mm", mark_size_mm[0])
+    hi = positive_scalar("mark_size_mm", mark_size_mm[1])
+    if hi < lo:
+        raise ShapeMismatch(f"mark_size_mm: expected (min, max), got {mark_size_mm}")
+    plan = _adaptive_plan((lo / p, hi / p), _default_marks(None))
+    sizes: list[float] = []
+    signs: list[int] = []
+    for name, c in zip(names, xy, strict=True):  # a loop over the (few) marks
+        half = math.ceil(1.2 * hi / p) + 2 * plan.k + 4
+        r0, r1 = max(0, int(c[1]) - half), min(cr.rows, int(c[1]) + half + 1)
+        c0, c1 = max(0, int(c[0]) - half), min(cr.cols, int(c[0]) + half + 1)
+        if r1 - r0 < 8 or c1 - c0 < 8:
+            raise ShapeMismatch(f"marks_px: mark {name} at {tuple(c)} lies outside the scan")
+        srch = _search(cr, (r0, r1, c0, c1), plan, 0.05, 10)
+        d = np.hypot(*(srch.xy - c).T) if srch.score.size else np.zeros(0)
+        near = np.flatnonzero(d <= srch.size_px / 3 + 2 * plan.k + 1)
+        if near.size == 0:
+            raise DegenerateConfiguration(
+                f"marks_px: no mark-like structure at mark {name} ({c[0]:.1f}, {c[1]:.1f}); "
+                "is the position right?"
+            )
+        j = near[np.argmax(srch.score[near])]
+        sizes.append(float(srch.size_px[j]))
+        signs.append(int(srch.sign[j]))
+    d_px = float(np.median(sizes))
+    sign = 1 if sum(signs) > 0 else -1
+    t = math.ceil(d_px) + 2
+    g = np.arange(-t, t + 1, dtype=np.float64)
+    gx, gy = np.meshgrid(g, g)
+    stack = []
+    for c in xy:  # a loop over the marks: centre, then resample about it
+        centre = c
+        try:
+            pos, _, _ = _refine(cr, c, d_px, max(1, int(d_px / 10)))
+            if float(np.hypot(*(pos - c))) <= 0.2 * d_px + 1:
+                centre = pos
+        except _RefineFailed:
+            pass
+        half = t + 4
+        ci, ri = math.floor(centre[0]), math.floor(centre[1])
+        r0, r1 = ri - half, ri + half + 1
+        c0, c1 = ci - half, ci + half + 1
+        if r0 < 0 or c0 < 0 or r1 > cr.rows or c1 > cr.cols:
+            continue
+        patch = np.asarray(cr.gray(r0, r1, c0, c1), dtype=np.float64)
+        coef = ndimage.spline_filter(patch, order=3, mode="mirror")
+        rr = centre[1] - 0.5 - r0 + gy
+        cc = centre[0] - 0.5 - c0 + gx
+        stack.append(
+            ndimage.map_coordinates(coef, [rr, cc], order=3, prefilter=False, mode="mirror")
+        )
+    if not stack:
+        raise DegenerateConfiguration("marks_px: every mark lies too close to the scan's edge")
+    mean = np.median(np.stack(stack), axis=0)
+    r = np.hypot(gx, gy)
+    ring = (r >= 0.75 * d_px) & (r <= 1.0 * d_px)
+    surround = float(np.median(mean[ring])) if np.any(ring) else float(np.median(mean))
+    dev = sign * (mean - surround)
+    level = float(np.percentile(dev[r <= 0.55 * d_px], 99))
+    if not level > 0:
+        raise DegenerateConfiguration("marks_px: the marks show no contrast to their surround")
+    return LearnedMark(
+        image=dev / level,
+        pixel_mm=p,
+        diameter_mm=d_px * p,
+        polarity="bright" if sign > 0 else "dark",
+        source=source,
+    )
 
 
 def _choose_rotation(

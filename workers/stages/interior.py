@@ -1,9 +1,12 @@
 """Stage 2, interior: per image, pixel -> ideal image mm, and the feature mask.
 
-Film: the fiducial marks are detected (or taken from fiducials.csv; after the first scan of a
-camera whose marks were all found with one template, only that template is tried, and all
-again should a mark be missing), the 2D transform fitted
+Film: the fiducial marks are detected (or taken from fiducials.csv), the 2D transform fitted
 with named rejections (service.photogrammetry.interior.fit_interior); digital: the pixel size.
+Detection needs no template: the first scan of a camera is searched for every kind of mark at
+every size; the camera's mark is then cut out of that scan (learn_mark) and only it is tried on
+the camera's other scans (all again should a mark be missing). When the user measured the marks
+of one image of a camera (fiducials.csv, the fiducials route), the mark is cut out there and
+teaches the detector the camera's mark for the rest of the block.
 The distortion model is the protocol's (service.photogrammetry.distortion); each image
 through its own camera's protocol (BlockInputs.camera_of). Saved per image:
 the InteriorOrientation (to_dict), the fiducial report, and a mask file for extraction.
@@ -21,12 +24,13 @@ from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import PhotogrammetryError
 from service.photogrammetry.interior import (
     FiducialDetection,
-    FiducialMark,
     InteriorOrientation,
+    LearnedMark,
     as_window_reader,
     detect_fiducials,
     feature_mask,
     fit_interior,
+    learn_mark,
 )
 
 from ..errors import StageFailed
@@ -58,36 +62,86 @@ def interior_orientations(ctx: StageContext) -> dict[str, InteriorOrientation]:
     }
 
 
-def _learned_mark(detection: FiducialDetection) -> FiducialMark | None:
-    """The mark template that found every mark of a scan (at least 4): all of one kind and
-    polarity, else None."""
-    found = [(d.kind, d.polarity) for d in detection.diagnostics if d.found]
-    kinds = set(found)
-    if len(found) < 4 or len(kinds) != 1:
+def _read_gray(ctx: StageContext, name: str) -> np.ndarray:
+    img = cv2.imread(str(ctx.inputs.image_dir / name), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise StageFailed(f"images/{name}: not readable", stage="interior")
+    return img
+
+
+def _mark_report(mark: LearnedMark) -> dict[str, Any]:
+    return {
+        "diameter_mm": mark.diameter_mm,
+        "polarity": mark.polarity,
+        "learned_from": mark.source,
+    }
+
+
+def _taught_marks(ctx: StageContext) -> dict[str, LearnedMark]:
+    """Per camera, the mark learned at the user's fiducial measurements (fiducials.csv) of
+    its first image that has them: the user teaches the detector the camera's mark."""
+    inputs = ctx.inputs
+    out: dict[str, LearnedMark] = {}
+    for name in inputs.images:
+        cam_name = inputs.image_camera[name]
+        marks = inputs.fiducials.get(name)
+        cam = inputs.camera_of(name)
+        if cam.kind != "film" or not marks or cam_name in out:
+            continue
+        try:
+            fit = fit_interior(marks_px=marks, fiducials_mm=cam.fiducials_mm, threshold_mm=None)
+            pixel_mm = InteriorOrientation.from_fit(fit).mm_per_pixel
+            out[cam_name] = learn_mark(
+                as_window_reader(_read_gray(ctx, name)),
+                marks_px=marks,
+                pixel_size_mm=pixel_mm,
+                source=f"user marks of image '{name}'",
+            )
+        except PhotogrammetryError as exc:
+            ctx.warnings.append(
+                f"image '{name}': its measured fiducials could not teach the detector the "
+                f"mark of camera '{cam_name}': {exc}"
+            )
+    return out
+
+
+def _learn_from(detection: FiducialDetection, img: np.ndarray, name: str) -> LearnedMark | None:
+    """The mark cut out of a scan at the marks the detector found (at least 4, none missing),
+    or None."""
+    if detection.missing or len(detection) < 4 or detection.pixel_size_mm is None:
         return None
-    kind, polarity = kinds.pop()
-    if kind is None or polarity is None:
+    try:
+        return learn_mark(
+            as_window_reader(img),
+            marks_px=dict(detection),
+            pixel_size_mm=detection.pixel_size_mm,
+            source=f"detected marks of image '{name}'",
+        )
+    except PhotogrammetryError:
         return None
-    return FiducialMark(kind=kind, polarity=polarity)
 
 
 def _detect(
-    img: np.ndarray, cam: CameraCalibration, o: Any, mark: FiducialMark | None
+    img: np.ndarray, cam: CameraCalibration, o: Any, mark: LearnedMark | None
 ) -> FiducialDetection:
-    """The fiducial marks of one scan. With ``mark`` (the template that found all marks of an
-    earlier scan of the same camera) only that template is tried (a sixth of the default
-    search: three kinds in both polarities); should a mark be missing then, the scan is
-    searched again with every template."""
+    """The fiducial marks of one scan. With ``mark`` (the camera's mark, learned from the
+    user's marks or from an earlier scan) only that template is tried; should a mark be
+    missing then, the scan is searched again without a template (every kind of mark at every
+    size, :func:`detect_fiducials`), and the detection with more marks is kept."""
     reader = as_window_reader(img)
+    first = None
     if mark is not None:
-        detection = detect_fiducials(
+        first = detect_fiducials(
             reader, fiducials_mm=cam.fiducials_mm, scan_rotation_deg=o.scan_rotation_deg, mark=mark
         )
-        if not detection.missing:
-            return detection
-    return detect_fiducials(
+        if not first.missing:
+            return first
+    generic = detect_fiducials(
         reader, fiducials_mm=cam.fiducials_mm, scan_rotation_deg=o.scan_rotation_deg
     )
+    if first is not None and len(first) >= len(generic):
+        return first
+    return generic
 
 
 def interior(ctx: StageContext) -> None:
@@ -98,7 +152,9 @@ def interior(ctx: StageContext) -> None:
     out: dict[str, Any] = {}
     mask_dir = ctx.workdir / "masks"
     mask_dir.mkdir(parents=True, exist_ok=True)
-    marks_of: dict[str, FiducialMark] = {}  # camera name -> its learned mark template
+    # Camera name -> its mark: taught by the user's marks, else learned from its first scan
+    # whose marks were all found.
+    marks_of: dict[str, LearnedMark] = _taught_marks(ctx)
     for i, name in enumerate(inputs.images):
         ctx.check_cancel()
         w, h = sizes[name]
@@ -108,13 +164,16 @@ def interior(ctx: StageContext) -> None:
         if cam.kind == "film":
             marks = inputs.fiducials.get(name)
             if marks is None:
-                img = cv2.imread(str(inputs.image_dir / name), cv2.IMREAD_GRAYSCALE)
-                if img is None:
-                    raise StageFailed(f"images/{name}: not readable", stage="interior")
+                img = _read_gray(ctx, name)
                 cam_name = inputs.image_camera[name]
-                detection = _detect(img, cam, o, marks_of.get(cam_name))
+                template = marks_of.get(cam_name)
+                detection = _detect(img, cam, o, template)
+                if template is not None and all(
+                    d.kind == "learned" for d in detection.diagnostics if d.found
+                ):
+                    entry["mark"] = _mark_report(template)
                 if cam_name not in marks_of:
-                    learned = _learned_mark(detection)
+                    learned = _learn_from(detection, img, name)
                     if learned is not None:
                         marks_of[cam_name] = learned
                 marks = dict(detection)
