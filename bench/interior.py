@@ -16,6 +16,13 @@ time (goal <= 0.5), and peak memory as a ratio to the decoded image size (goal <
 files sit in the page cache (just written), so the decode baseline is CPU-bound, as is ours.
 
 Run: ``.venv/bin/python bench/interior.py [--size 15000] [--runs 3]``.
+
+``--marks`` instead measures detection without a template (the scale-adaptive search) across
+mark kinds, sizes (0.5-4 mm), scan resolutions (10-120 um) and both polarities, on a reduced
+format (four marks at about +-18 mm, so that 10 um scans stay small; the search windows do not
+depend on the format): a table of marks found and RMS error against the rendered truth (px),
+and the CPU time of each detection. ``--old`` adds the detector's former default (1 mm dot,
+cross and ring-dot templates) for comparison.
 """
 
 from __future__ import annotations
@@ -150,6 +157,82 @@ def _run(mode: str, path: Path, runs: int, pixel: float | None) -> dict[str, obj
     return res
 
 
+SMALL = {"1": (18.02, 17.97), "2": (-17.96, 18.03), "3": (-18.01, -17.98), "4": (17.99, -18.04)}
+KINDS = ("dot", "cross", "ring_dot", "ring", "cross_ring", "square")
+
+
+def _run_marks(
+    reader: object, P: np.ndarray, given: float | None, priors: dict[str, float], **kw: object
+) -> tuple[int, float, float, float]:
+    """Marks found, RMS and largest error (px) against the truth, CPU seconds."""
+    from service.photogrammetry.interior import detect_fiducials
+
+    t0 = time.process_time()
+    det = detect_fiducials(reader, fiducials_mm=SMALL, pixel_size_mm=given, **priors, **kw)  # type: ignore[arg-type]
+    cpu = time.process_time() - t0
+    err = np.array([np.subtract(det[k], (P @ [*SMALL[k], 1.0])[:2]) for k in det]).reshape(-1, 2)
+    rms = float(np.sqrt(np.mean(err**2))) if len(det) else float("nan")
+    mx = float(np.max(np.hypot(err[:, 0], err[:, 1]))) if len(det) else float("nan")
+    return len(det), rms, mx, cpu
+
+
+def marks_table(sizes: list[float], resolutions: list[int], old: bool) -> None:
+    """Print the kind x size x resolution table of the template-free detection."""
+    from service.photogrammetry.interior import FiducialMark
+    from service.photogrammetry.synthetic_scan import SyntheticScanReader, scan_geometry
+
+    priors = {"max_offset_mm": 1.0, "max_rotation_deg": 1.0, "max_border_mm": 8.0}
+    print(
+        f"{'kind':10s} {'mm':>4s} {'um':>4s} {'polarity':8s} {'found':>5s} {'rms px':>7s} "
+        f"{'max px':>7s} {'cpu s':>6s}" + ("  old default: found, rms px" if old else "")
+    )
+    worst = 0.0
+    missed = 0
+    for i, (kind, size, um) in enumerate(
+        (k, d, u) for k in KINDS for d in sizes for u in resolutions
+    ):
+        polarity = "dark" if i % 2 == 0 else "bright"
+        p = um / 1000
+        n = round(48.0 / p)
+        rng = np.random.default_rng(i)
+        P = scan_geometry(
+            shape=(n, n),
+            pixel_size_mm=p,
+            rotation_deg=float(rng.uniform(-0.8, 0.8)),
+            scale=(0.9996, 0.9991),
+            offset_mm=(float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-0.8, 0.8))),
+        )
+        mark = FiducialMark(kind=kind, diameter_mm=size)  # type: ignore[arg-type]
+        reader = SyntheticScanReader(
+            (n, n),
+            {
+                "pixel_from_film": P,
+                "fiducials_mm": SMALL,
+                "mark": mark,
+                "polarity": polarity,
+                "noise_dn": 3.0,
+                "seed": i,
+                "format_half_mm": 20.0,
+            },
+        )
+        given = p if um < 60 else None
+
+        found, rms, mx, cpu = _run_marks(reader, P, given, priors)
+        missed += len(SMALL) - found
+        if found:
+            worst = max(worst, rms)
+        line = (
+            f"{kind:10s} {size:4.1f} {um:4d} {polarity:8s} {found:3d}/{len(SMALL)} {rms:7.3f} "
+            f"{mx:7.3f} {cpu:6.2f}"
+        )
+        if old:
+            legacy = [FiducialMark(kind=k) for k in ("dot", "cross", "ring_dot")]  # type: ignore[misc]
+            f0, r0, _, _ = _run_marks(reader, P, given, priors, mark=legacy)
+            line += f"  {f0:d}/{len(SMALL)} {r0:7.3f}"
+        print(line, flush=True)
+    print(f"marks missed: {missed}; worst RMS of a scan: {worst:.3f} px (goal <= 0.3)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=15000)
@@ -157,7 +240,18 @@ def main() -> None:
     ap.add_argument("--child", choices=["decode", "detect"])
     ap.add_argument("--path")
     ap.add_argument("--pixel", type=float)
+    ap.add_argument("--marks", action="store_true", help="the mark kind/size/resolution table")
+    ap.add_argument("--old", action="store_true", help="with --marks: also the old default")
+    ap.add_argument("--mark-sizes", default="0.5,1,2,4")
+    ap.add_argument("--resolutions", default="10,20,40,80,120")
     args = ap.parse_args()
+    if args.marks:
+        marks_table(
+            [float(v) for v in args.mark_sizes.split(",")],
+            [int(v) for v in args.resolutions.split(",")],
+            args.old,
+        )
+        return
     if args.child:
         child(args.child, args.path, args.runs, args.pixel)
         return

@@ -28,18 +28,25 @@ the scan centre, rotated by at most ``max_rotation_deg`` from one of the four sc
 layout cannot tell them apart), not mirrored (a film scanned emulsion down must be flipped by
 the caller). The pixel size is either given or bracketed from the image size: the scan must
 contain the fiducial layout and extend at most ``max_border_mm`` beyond it on each side. Marks
-are point-symmetric (dots, crosses, rings with a central dot), dark on bright or bright on
+are point-symmetric (dots, crosses, rings with or without a central dot, crosses in a ring,
+squares, or any other point-symmetric mark learned from a scan), dark on bright or bright on
 dark, on a locally uniform surround, at least ~4 px across. Grey or colour (averaged), 8 or
 16 bit, or float data.
 
 The method per mark (a loop over marks, each reading its own window):
 
 - coarse: the window where the mark must lie given the priors is read block-averaged by an
-  integer factor ``k`` (the mark ~10 px across), and correlated with synthetic templates of
-  the mark and its uniform surround (two diameters square), at sizes 10 % apart across the
-  pixel-size bracket (zero-mean normalised cross-correlation, Lewis 1995, "Fast normalized
-  cross-correlation", with running sums for the local statistics); the best peaks (of either
-  sign when the polarity is ``"auto"``) are candidates;
+  integer factor ``k``, and correlated with synthetic templates of the mark and its uniform
+  surround (two diameters square) by zero-mean normalised cross-correlation (Lewis 1995, "Fast
+  normalized cross-correlation", with running sums for the local statistics); the best peaks
+  (of either sign when the polarity is ``"auto"``) are candidates. Without a given mark the
+  search is scale-adaptive: every kind at diameters ``2^(1/3)`` apart across ``mark_size_mm``
+  (default 0.4-5 mm; the pixel size's own uncertainty only widens that range in pixels), each
+  size correlated at the octave of a block-averaged pyramid where it is 6-12 px across, image
+  and templates smoothed alike (Gaussian, 0.7 px) so that thin bars and rings score alike at
+  any sub-pixel phase, the peaks of all levels merged (Lindeberg 1994, "Scale-Space Theory in
+  Computer Vision", ch. 13). A given mark is correlated at sizes 10 % apart across the
+  pixel-size bracket, with ``k`` putting it ~10 px across;
 - appearance: the marks of one camera look alike, so candidates scoring more than
   ``score_spread`` below the best candidate of the scan are dropped as image texture;
 - consistency: the candidates of all marks are matched to the layout by a two-point similarity
@@ -49,6 +56,9 @@ The method per mark (a loop over marks, each reading its own window):
   Two or three consistent marks can be chance agreement of texture peaks (the priors leave
   room for that), so then each must also score ``min_score_few``; a single mark cannot be
   verified at all and is reported missing;
+- the scan's own mark (scale-adaptive search only): the kind and polarity that found most
+  marks, at their median size, is searched again in the small window about every mark's
+  predicted position, so that all marks are refined and reported as the same mark;
 - fine: the centre of point symmetry, ``I(c + d) = I(c - d)`` for all offsets ``d`` within a
   disc about the mark, solved by Gauss-Newton on a cubic-spline interpolation of the pixels
   with a linear background term, first on the block-averaged patch then at full resolution
@@ -59,6 +69,10 @@ The method per mark (a loop over marks, each reading its own window):
 
 A mark that is not found is left out of the result, never guessed, and
 :attr:`FiducialDetection.missing` says why.
+
+:func:`learn_mark` cuts a camera's mark out of a scan at known mark positions (the user's
+measurements, or a detection's) as a :class:`LearnedMark`, the template for the camera's other
+scans at any pixel size.
 """
 
 from __future__ import annotations
@@ -833,11 +847,15 @@ class _Plan:
     levels: tuple[_Level, ...]
     specs: tuple[MarkSpec, ...]
     adaptive: bool  # sizes searched (True) or taken from the given marks
+    smooth: bool = False  # Gaussian-smooth image and templates (_SMOOTH_PX)
     cache: dict[Any, Any] = field(default_factory=dict, compare=False)  # template spectra
 
 
-def _fixed_plan(k: int, pixel_mm: tuple[float, float], specs: tuple[MarkSpec, ...]) -> _Plan:
-    """The given marks at sizes 10 % apart across the pixel-size bracket, at decimation ``k``."""
+def _fixed_plan(
+    k: int, pixel_mm: tuple[float, float], specs: tuple[MarkSpec, ...], smooth: bool = False
+) -> _Plan:
+    """The given marks at sizes 10 % apart across the pixel-size bracket, at decimation ``k``
+    (``smooth``: image and templates smoothed as in the scale-adaptive search)."""
     lo, hi = pixel_mm
     steps = max(1, math.ceil(math.log(hi / lo) / math.log(1.1)) + 1) if hi > 1.05 * lo else 1
     sizes = np.geomspace(lo, hi, steps) if steps > 1 else np.array([math.sqrt(lo * hi)])
@@ -846,13 +864,21 @@ def _fixed_plan(k: int, pixel_mm: tuple[float, float], specs: tuple[MarkSpec, ..
         for j, spec in enumerate(specs)
         for q in sizes
     )
+    if smooth:
+        templates = tuple(
+            (j, ndimage.gaussian_filter(t, _SMOOTH_PX, mode="constant"), d) for j, t, d in templates
+        )
     sep = 0.5 * max(s.diameter_mm for s in specs) / hi / k
-    return _Plan(k, (_Level(1, templates, sep),), specs, adaptive=False)
+    return _Plan(k, (_Level(1, templates, sep),), specs, adaptive=False, smooth=smooth)
 
 
 #: Scale-adaptive search: template diameters at a level (px), ratio between sizes.
 _LEVEL_PX = (6.0, 12.0)
 _SIZE_RATIO = 2.0 ** (1 / 3)
+#: Gaussian smoothing (level px) of the image and the templates of a scale-adaptive search: the
+#: thin bars and rings of a mark are about a pixel wide at their level, and the correlation of
+#: such a line with its template would depend on where it falls within the pixel.
+_SMOOTH_PX = 0.7
 
 
 def _adaptive_plan(size_px: tuple[float, float], specs: tuple[MarkSpec, ...]) -> _Plan:
@@ -869,12 +895,14 @@ def _adaptive_plan(size_px: tuple[float, float], specs: tuple[MarkSpec, ...]) ->
         lev = max(0, math.floor(math.log2(d / k / _LEVEL_PX[0]))) if d / k > 12 else 0
         f = 1 << lev
         for j, spec in enumerate(specs):
-            by_level.setdefault(f, []).append((j, spec.template(spec.diameter_mm * k * f / d), d))
+            tmpl = spec.template(spec.diameter_mm * k * f / d)
+            tmpl = ndimage.gaussian_filter(tmpl, _SMOOTH_PX, mode="constant")
+            by_level.setdefault(f, []).append((j, tmpl, d))
     levels = tuple(
         _Level(f, tuple(t), max(1.0, 0.5 * min(d for _, _, d in t) / (k * f)))
         for f, t in sorted(by_level.items())
     )
-    return _Plan(k, levels, specs, adaptive=True)
+    return _Plan(k, levels, specs, adaptive=True, smooth=True)
 
 
 def _search(
@@ -909,6 +937,8 @@ def _search(
                 continue
             img = base[: h * f, : w * f].reshape(h, f, w, f).mean(axis=(1, 3))
         kk = plan.k * f
+        if plan.smooth:
+            img = ndimage.gaussian_filter(img, _SMOOTH_PX, mode="nearest")
         templates = [tp for tp in level.templates if tp[1].shape[0] <= min(img.shape)]
         if not templates:
             continue
@@ -953,7 +983,11 @@ def _search(
         return _Search(np.zeros((0, 2)), np.zeros(0), e, e, max(best, 0.0), np.zeros(0))
     xy, sc = np.concatenate(xs), np.concatenate(scores)
     sp, sg, sz = np.concatenate(spec_l), np.concatenate(sign_l), np.concatenate(size_l)
-    if len(xs) > 1:  # merge the levels: best first, dropping peaks near a better one
+    if len(xs) > 1:
+        # Merge the levels: best first, dropping peaks near a better one. Each level keeps its
+        # own best ``count``: small templates match image texture more easily than large ones
+        # (a blob of a few pixels is everywhere), so the large marks must not be crowded out;
+        # the consistency test sorts them out.
         order = np.argsort(-sc, kind="stable")
         keep: list[int] = []
         for i in order:
@@ -964,8 +998,6 @@ def _search(
             ]
             if not near:
                 keep.append(int(i))
-            if len(keep) >= count:
-                break
         idx = np.asarray(keep, dtype=np.intp)
         xy, sc, sp, sg, sz = xy[idx], sc[idx], sp[idx], sg[idx], sz[idx]
     return _Search(xy, sc, sp, sg, best, sz)
@@ -1191,7 +1223,8 @@ def _detect_rotation(
             own = _majority_mark(found, p_fit)
             if own is not None:
                 k2 = max(1, int(own.diameter_mm / p_fit / 10))
-                plan2, diameter2 = _fixed_plan(k2, (p_fit, p_fit), (own,)), own.diameter_mm
+                plan2 = _fixed_plan(k2, (p_fit, p_fit), (own,), smooth=True)
+                diameter2 = own.diameter_mm
         for m in range(len(names)):
             if windows[m] is None or (m in found and plan2 is plan):
                 continue
@@ -1202,7 +1235,9 @@ def _detect_rotation(
             c0, c1 = max(0, int(pxy[0] - half)), min(cr.cols, (math.ceil(pxy[0] + half)))
             if r1 - r0 < 4 * k2 or c1 - c0 < 4 * k2:
                 continue
-            srch = _search(cr, (r0, r1, c0, c1), plan2, pool_min, 1)
+            # The scan's own mark, about a predicted position: the texture filter is moot.
+            floor = min_score if plan2 is not plan else pool_min
+            srch = _search(cr, (r0, r1, c0, c1), plan2, floor, 1)
             if srch.score.size == 0:
                 continue
             trial: dict[int, _Found] = {}
@@ -1419,7 +1454,8 @@ def detect_fiducials(
         Largest distance of a mark from the similarity fit of the others (gross errors only; the
         interior orientation's own test is :func:`fit_interior`'s).
     candidates : int
-        Candidates kept per mark for the consistency test.
+        Candidates kept per mark for the consistency test (per octave of sizes when the sizes
+        are searched).
     score_spread : float
         Candidates scoring more than this below the best candidate of the scan are taken for
         image texture (the marks of one camera look alike).
@@ -1511,6 +1547,8 @@ def learn_mark(
     marks_px: Mapping[str, ArrayLike],
     pixel_size_mm: float,
     mark_size_mm: tuple[float, float] = DEFAULT_MARK_SIZE_MM,
+    diameter_mm: float | None = None,
+    polarity: Literal["dark", "bright"] | None = None,
     source: str = "",
 ) -> LearnedMark:
     """Cut a camera's fiducial mark out of a scan at known mark positions (a template learned
@@ -1538,6 +1576,9 @@ def learn_mark(
         The scan's pixel size (e.g. from the fit of the marks to the calibrated layout).
     mark_size_mm : (min, max)
         Range of mark diameters searched (mm).
+    diameter_mm, polarity : optional
+        The mark's size and polarity when known (e.g. from :class:`MarkDiagnostics` of a
+        detection): step 1 is skipped when both are given.
     source : str
         Recorded in :attr:`LearnedMark.source`.
 
@@ -1565,6 +1606,12 @@ def learn_mark(
     plan = _adaptive_plan((lo / p, hi / p), _default_marks(None))
     sizes: list[float] = []
     signs: list[int] = []
+    if diameter_mm is not None and polarity is not None:
+        sizes = [positive_scalar("diameter_mm", diameter_mm) / p]
+        if polarity not in ("dark", "bright"):
+            raise ShapeMismatch(f"polarity: expected dark or bright, got {polarity!r}")
+        signs = [1 if polarity == "bright" else -1]
+        names, xy = names[:0], xy[:0]  # nothing to search
     for name, c in zip(names, xy, strict=True):  # a loop over the (few) marks
         half = math.ceil(1.2 * hi / p) + 2 * plan.k + 4
         r0, r1 = max(0, int(c[1]) - half), min(cr.rows, int(c[1]) + half + 1)
@@ -1588,6 +1635,7 @@ def learn_mark(
     g = np.arange(-t, t + 1, dtype=np.float64)
     gx, gy = np.meshgrid(g, g)
     stack = []
+    xy = as_points("marks_px", cast(ArrayLike, [marks_px[k] for k in marks_px]), 2)
     for c in xy:  # a loop over the marks: centre, then resample about it
         centre = c
         try:

@@ -240,14 +240,28 @@ def render_film_scan(
             box[d2 <= R_s**2] = sur_val
             if not drawn[i]:
                 continue
-            # The mark, anti-aliased: supersample the pixels near it.
+            # The mark, anti-aliased: supersample the pixels near it. When its thinnest
+            # feature is wider than a pixel's diagonal (1.5 px), a pixel whose four corners are
+            # all on or all off the mark is whole (a strip wider than the diagonal that meets
+            # the pixel holds a corner), and only the others are supersampled.
             near = np.argwhere(d2 <= reach**2)
             if near.size == 0:
                 continue
-            sc = (b0 + near[:, 1] + 0.5)[:, None] + np.repeat(sub, ss)[None, :]
-            sr = (a0 + near[:, 0] + 0.5)[:, None] + np.tile(sub, ss)[None, :]
-            sx, sy = to_film(sc, sr)
-            cov = mark.coverage(sx - fxy[i, 0], sy - fxy[i, 1]).mean(axis=1)
+            cov = np.zeros(near.shape[0])
+            todo: NDArray[np.bool_] = np.ones(near.shape[0], dtype=bool)
+            if _thinnest_mm(mark) > 1.5 * pix_mm:
+                kc = (b0 + near[:, 1])[:, None] + np.array([0.0, 1.0, 0.0, 1.0])[None, :]
+                kr = (a0 + near[:, 0])[:, None] + np.array([0.0, 0.0, 1.0, 1.0])[None, :]
+                kx, ky = to_film(kc, kr)
+                corners = mark.coverage(kx - fxy[i, 0], ky - fxy[i, 1])
+                whole = np.asarray(corners.all(axis=1), dtype=bool)
+                cov[whole] = 1.0
+                todo = np.asarray(~whole & corners.any(axis=1), dtype=bool)
+            if np.any(todo):
+                sc = (b0 + near[todo, 1] + 0.5)[:, None] + np.repeat(sub, ss)[None, :]
+                sr = (a0 + near[todo, 0] + 0.5)[:, None] + np.tile(sub, ss)[None, :]
+                sx, sy = to_film(sc, sr)
+                cov[todo] = mark.coverage(sx - fxy[i, 0], sy - fxy[i, 1]).mean(axis=1)
             v = box[near[:, 0], near[:, 1]]
             box[near[:, 0], near[:, 1]] = v + cov * (mark_val - v)
     if noise_dn > 0:
@@ -255,6 +269,16 @@ def render_film_scan(
     if bit_depth == 16:
         return np.clip(np.rint(img * np.float32(257.0)), 0, 65535).astype(np.uint16)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _thinnest_mm(mark: FiducialMark) -> float:
+    """Width of the mark's thinnest feature (a bar, the ring, the dot; mm)."""
+    widths = [mark.diameter_mm]
+    if mark.kind in ("cross", "ring", "ring_dot", "cross_ring"):
+        widths.append(float(mark.line_width_mm or 0.0))
+    if mark.kind == "ring_dot":
+        widths.append(float(mark.dot_diameter_mm or 0.0))
+    return min(widths)
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,7 +14,7 @@ the InteriorOrientation (to_dict), the fiducial report, and a mask file for extr
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -110,11 +110,17 @@ def _learn_from(detection: FiducialDetection, img: np.ndarray, name: str) -> Lea
     or None."""
     if detection.missing or len(detection) < 4 or detection.pixel_size_mm is None:
         return None
+    found = [d for d in detection.diagnostics if d.found]
+    sizes = [d.diameter_mm for d in found if d.diameter_mm is not None]
+    bright = sum(d.polarity == "bright" for d in found) * 2 > len(found)
+    polarity: Literal["dark", "bright"] = "bright" if bright else "dark"
     try:
         return learn_mark(
             as_window_reader(img),
             marks_px=dict(detection),
             pixel_size_mm=detection.pixel_size_mm,
+            diameter_mm=float(np.median(sizes)) if sizes else None,
+            polarity=polarity,
             source=f"detected marks of image '{name}'",
         )
     except PhotogrammetryError:

@@ -33,9 +33,11 @@ from service.photogrammetry.interior import (
     FiducialDetection,
     FiducialMark,
     InteriorOrientation,
+    LearnedMark,
     detect_fiducials,
     feature_mask,
     fit_interior,
+    learn_mark,
 )
 from service.photogrammetry.synthetic_scan import (
     SyntheticScanReader,
@@ -283,6 +285,178 @@ def test_one_visible_mark_cannot_be_verified() -> None:
     det = detect_fiducials(reader, fiducials_mm=LMK, mark=DOT)
     assert len(det) == 0
     assert "verify" in det.missing["5"]
+
+
+# ----------------------------------------------------------------------------- any mark
+
+# A reduced format (marks at about +-18 mm, texture inside +-20 mm) so that scans of 10 um stay
+# small: the search windows (about 13 mm square) do not depend on the format, the number of
+# marks does. The layout is not symmetric (so a wrong label cannot fit).
+SMALL = {"1": (18.02, 17.97), "2": (-17.96, 18.03), "3": (-18.01, -17.98), "4": (17.99, -18.04)}
+SMALL_PRIORS = {"max_offset_mm": 1.0, "max_rotation_deg": 1.0, "max_border_mm": 8.0}
+
+
+def small_scan(
+    pixel_mm: float, mark: FiducialMark, polarity: str, seed: int, **render: Any
+) -> tuple[SyntheticScanReader, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n = round(48.0 / pixel_mm)
+    P = scan_geometry(
+        shape=(n, n),
+        pixel_size_mm=pixel_mm,
+        rotation_deg=float(rng.uniform(-0.8, 0.8)),
+        scale=(0.9996, 0.9991),
+        offset_mm=(float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-0.8, 0.8))),
+    )
+    opts = {"noise_dn": 3.0, "seed": seed, "format_half_mm": 20.0, **render}
+    reader = SyntheticScanReader(
+        (n, n),
+        {"pixel_from_film": P, "fiducials_mm": SMALL, "mark": mark, "polarity": polarity, **opts},
+    )
+    return reader, P
+
+
+def small_errors(det: FiducialDetection, P: np.ndarray) -> np.ndarray:
+    out = []
+    for k in det:
+        h = P @ np.array([*SMALL[k], 1.0])
+        out.append(np.subtract(det[k], h[:2] / h[2]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize(
+    ("kind", "size_mm", "pixel_um", "polarity"),
+    [
+        ("dot", 0.5, 120, "dark"),
+        ("cross", 4.0, 120, "bright"),
+        ("ring", 0.5, 120, "bright"),
+        ("square", 4.0, 120, "dark"),
+        ("ring_dot", 0.5, 10, "bright"),
+        ("cross_ring", 4.0, 10, "dark"),
+        ("square", 0.5, 10, "dark"),
+        ("ring", 4.0, 10, "bright"),
+        ("cross_ring", 1.0, 60, "bright"),
+        ("cross", 2.0, 25, "dark"),
+    ],
+)
+def test_any_mark_without_a_template(
+    kind: str, size_mm: float, pixel_um: int, polarity: str
+) -> None:
+    """Marks of six kinds, 0.5-4 mm, on scans of 10-120 um, dark and bright: no template, no
+    size given (the sizes 0.4-5 mm are searched), every mark found to <= 0.3 px RMS (measured
+    0.01-0.2 px) and reported as the kind, polarity and size it is."""
+    mark = FiducialMark(kind=kind, diameter_mm=size_mm)  # type: ignore[arg-type]
+    p = pixel_um / 1000
+    reader, P = small_scan(p, mark, polarity, seed=pixel_um + int(10 * size_mm))
+    det = detect_fiducials(
+        JpegReader(reader, 90),
+        fiducials_mm=SMALL,
+        pixel_size_mm=p if pixel_um < 60 else None,
+        **SMALL_PRIORS,  # type: ignore[arg-type]
+    )
+    assert sorted(det) == sorted(SMALL), det.missing
+    assert np.sqrt(np.mean(small_errors(det, P) ** 2)) <= 0.3
+    diag = [d for d in det.diagnostics if d.found]
+    assert {d.polarity for d in diag} == {polarity}
+    assert len({(d.kind, d.diameter_mm) for d in diag}) == 1  # each the scan's own mark
+    if size_mm / p >= 12:  # well resolved: the size is the mark's (the kind may be another
+        # of about the same outline: a square and a disc correlate to ~0.95)
+        assert diag[0].diameter_mm == pytest.approx(size_mm, rel=0.25)
+
+
+def test_old_one_mm_templates_miss_a_large_fine_mark_that_the_search_finds() -> None:
+    """The user's case: 3 mm marks at 15 um. The 1 mm templates of the three old kinds find
+    no mark; the size search finds all."""
+    mark = FiducialMark(kind="cross", diameter_mm=3.0)
+    reader, P = small_scan(0.015, mark, "dark", seed=31)
+    old = detect_fiducials(
+        reader,
+        fiducials_mm=SMALL,
+        mark=[FiducialMark(kind=k) for k in ("dot", "cross", "ring_dot")],  # type: ignore[misc]
+        pixel_size_mm=0.015,
+        **SMALL_PRIORS,  # type: ignore[arg-type]
+    )
+    assert len(old) < len(SMALL)
+    new = detect_fiducials(
+        reader,
+        fiducials_mm=SMALL,
+        pixel_size_mm=0.015,
+        **SMALL_PRIORS,  # type: ignore[arg-type]
+    )
+    assert sorted(new) == sorted(SMALL), new.missing
+    assert np.sqrt(np.mean(small_errors(new, P) ** 2)) <= 0.3
+
+
+@pytest.mark.parametrize(
+    ("kind", "size_mm", "learn_um", "use_um", "polarity"),
+    [("cross_ring", 3.0, 30, 12, "bright"), ("dot", 0.6, 80, 20, "dark")],
+)
+def test_mark_learned_from_user_marks_finds_the_other_scans(
+    kind: str, size_mm: float, learn_um: int, use_um: int, polarity: str
+) -> None:
+    """A mark cut out at a user's measurements (truth + 0.5 px noise) on one scan finds the
+    marks of another scan of the same camera at another resolution to <= 0.3 px."""
+    mark = FiducialMark(kind=kind, diameter_mm=size_mm)  # type: ignore[arg-type]
+    reader, P = small_scan(learn_um / 1000, mark, polarity, seed=41)
+    rng = np.random.default_rng(5)
+    user = {k: (P @ np.array([*v, 1.0]))[:2] + rng.normal(0.0, 0.5, 2) for k, v in SMALL.items()}
+    learned = learn_mark(reader, marks_px=user, pixel_size_mm=learn_um / 1000, source="user")
+    assert isinstance(learned, LearnedMark)
+    assert learned.polarity == polarity
+    assert learned.diameter_mm == pytest.approx(size_mm, rel=0.2)
+    other, P2 = small_scan(use_um / 1000, mark, polarity, seed=43)
+    det = detect_fiducials(
+        JpegReader(other, 90),
+        fiducials_mm=SMALL,
+        mark=learned,
+        **SMALL_PRIORS,  # type: ignore[arg-type]
+    )
+    assert sorted(det) == sorted(SMALL), det.missing
+    assert {d.kind for d in det.diagnostics} == {"learned"}
+    assert np.sqrt(np.mean(small_errors(det, P2) ** 2)) <= 0.3
+
+
+def test_learned_mark_template_and_errors() -> None:
+    dot = FiducialMark(kind="dot", diameter_mm=1.0)
+    # A learned image of a drawn dot resamples to the drawn template at another pixel size.
+    src = dot.template(0.01, supersample=8)
+    lm = LearnedMark(image=src, pixel_mm=0.01, diameter_mm=1.0, polarity="dark")
+    t = lm.template(0.05)
+    assert t.shape == dot.template(0.05).shape
+    assert np.abs(t - dot.template(0.05, supersample=8)).max() < 0.2
+    assert np.corrcoef(t.ravel(), dot.template(0.05).ravel())[0, 1] > 0.98
+    with pytest.raises(ShapeMismatch, match=r"mark\.image"):
+        LearnedMark(image=np.zeros((4, 4)), pixel_mm=0.01, diameter_mm=1.0, polarity="dark")
+    with pytest.raises(ShapeMismatch, match=r"mark\.image"):
+        LearnedMark(image=np.zeros((7, 7)), pixel_mm=0.01, diameter_mm=1.0, polarity="dark")
+    blank, _ = make_scan(0.12, blank=True)
+    with pytest.raises(DegenerateConfiguration, match="mark 1"):
+        learn_mark(blank, marks_px={"1": (1000.0, 1000.0)}, pixel_size_mm=0.12)
+    with pytest.raises(ShapeMismatch, match="marks_px"):
+        learn_mark(blank, marks_px={}, pixel_size_mm=0.12)
+    with pytest.raises(ShapeMismatch, match="mark_size_mm"):
+        detect_fiducials(blank, fiducials_mm=LMK, mark_size_mm=(2.0, 1.0))
+
+
+def test_new_mark_kinds_are_point_symmetric_and_sized() -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-3, 3, (2000, 2))
+    for kind in ("dot", "cross", "ring_dot", "ring", "cross_ring", "square"):
+        m = FiducialMark(kind=kind, diameter_mm=2.0)  # type: ignore[arg-type]
+        cov = m.coverage(xy[:, 0], xy[:, 1])
+        assert np.array_equal(cov, m.coverage(-xy[:, 0], -xy[:, 1])), kind
+        assert cov.any(), kind
+        outside = np.max(np.abs(xy), axis=1) > 1.0
+        assert not cov[outside].any(), kind  # nothing beyond the diameter (square: its side)
+    ring = FiducialMark(kind="ring", diameter_mm=2.0)
+    assert not ring.coverage(0.0, 0.0)
+    assert ring.coverage(0.95, 0.0)
+    cr = FiducialMark(kind="cross_ring", diameter_mm=2.0)
+    assert cr.coverage(0.0, 0.0)
+    assert cr.coverage(0.5, 0.0)
+    assert not cr.coverage(0.5, 0.5)
+    with pytest.raises(ShapeMismatch, match=r"mark\.kind"):
+        FiducialMark(kind="star", diameter_mm=1.0)  # type: ignore[arg-type]
 
 
 # ----------------------------------------------------------------------------- the fit
