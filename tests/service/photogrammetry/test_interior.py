@@ -12,6 +12,7 @@ JPEG (8 x 8 blocks coded independently) gives the same pixels as compressing the
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -413,6 +414,39 @@ def test_mark_learned_from_user_marks_finds_the_other_scans(
     )
     assert sorted(det) == sorted(SMALL), det.missing
     assert {d.kind for d in det.diagnostics} == {"learned"}
+    assert np.sqrt(np.mean(small_errors(det, P2) ** 2)) <= 0.3
+
+
+@dataclass(frozen=True)
+class FourDots:
+    """A composite mark: four dots of 0.35 mm at the corners of a 1.4 mm square (no shape the
+    detector knows); duck-typed for the renderer."""
+
+    diameter_mm: float = 2.4
+    kind: str = "four_dots"
+
+    def coverage(self, dx: Any, dy: Any) -> np.ndarray:
+        x, y = np.asarray(dx, dtype=float), np.asarray(dy, dtype=float)
+        out = np.zeros(np.broadcast(x, y).shape, dtype=bool)
+        for sx in (-0.7, 0.7):
+            for sy in (-0.7, 0.7):
+                out |= (x - sx) ** 2 + (y - sy) ** 2 <= 0.175**2
+        return out
+
+
+def test_composite_mark_is_taught_by_user_marks() -> None:
+    """Four dots around the centre: the template-free search locks onto one dot of every mark
+    (consistently, so the layout cannot tell; 0.7 mm = 23 px off), which is why a user's marks
+    can teach the detector: cut out there, the mark is found at its centre on another scan."""
+    reader, P = small_scan(0.03, FourDots(), "dark", seed=1)  # type: ignore[arg-type]
+    generic = detect_fiducials(reader, fiducials_mm=SMALL, pixel_size_mm=0.03, **SMALL_PRIORS)  # type: ignore[arg-type]
+    assert np.all(np.hypot(*small_errors(generic, P).T) > 20)
+    rng = np.random.default_rng(2)
+    user = {k: (P @ np.array([*v, 1.0]))[:2] + rng.normal(0, 0.4, 2) for k, v in SMALL.items()}
+    learned = learn_mark(reader, marks_px=user, pixel_size_mm=0.03)
+    other, P2 = small_scan(0.02, FourDots(), "dark", seed=3)  # type: ignore[arg-type]
+    det = detect_fiducials(other, fiducials_mm=SMALL, mark=learned, **SMALL_PRIORS)  # type: ignore[arg-type]
+    assert sorted(det) == sorted(SMALL), det.missing
     assert np.sqrt(np.mean(small_errors(det, P2) ** 2)) <= 0.3
 
 
