@@ -651,6 +651,9 @@ def _refine(
 ) -> tuple[FloatArray, FloatArray, float]:
     """Sub-pixel centre (full-resolution (col, row)), its covariance and symmetry score."""
     rho = 0.65 * diameter_px + 1.0
+    # The coarse step at least puts the mark ~20 px across: a large mark's candidate from a
+    # coarse pyramid level may be several percent of its size off.
+    k = max(k, int(diameter_px / 20))
     half = math.ceil(rho + 6 * k + 7)
     ci, ri = math.floor(xy[0]), math.floor(xy[1])
     r0, r1 = max(0, ri - half), min(cr.rows, ri + half + 1)
@@ -663,10 +666,16 @@ def _refine(
     if k >= 2:
         ph, pw = (patch.shape[0] // k) * k, (patch.shape[1] // k) * k
         dec = patch[:ph, :pw].reshape(ph // k, k, pw // k, k).mean(axis=(1, 3))
-        coarse = _symmetry_centre(dec, start / k, rho / k, max_shift=3.0, step=1.0)
+        coarse = _symmetry_centre(dec, start / k, rho / k, max_shift=4.0, step=1.0)
         start = coarse.xy * k
     max_shift = max(2.0, 1.5 * k, 0.2 * diameter_px)
-    fine = _symmetry_centre(patch, start, rho, max_shift=max_shift, step=max(1.0, rho / 28))
+    step = max(1.0, rho / 28)
+    if step > 1.5:
+        # A large mark is sampled sparsely: smoothed to about the sample spacing, its edges
+        # reach the samples, so that the criterion is smooth in the centre (a symmetric
+        # kernel keeps the centre of symmetry where it is).
+        patch = ndimage.gaussian_filter(patch, 0.5 * step, mode="nearest")
+    fine = _symmetry_centre(patch, start, rho, max_shift=max_shift, step=step)
     return fine.xy + origin, fine.cov, fine.symmetry
 
 
@@ -1230,7 +1239,10 @@ def _detect_rotation(
                 continue
             pz = sim.inverse().apply(layout[m : m + 1])[0]
             pxy = np.array([pz[0], -pz[1]])
-            half = (tolerance_mm + 0.7 * diameter2) / p_fit + 2 * k2 + 2
+            # The window holds the template (two diameters) at every position within the
+            # tolerance (given marks: as before, 0.7 diameters).
+            margin = 1.05 if plan.adaptive else 0.7
+            half = (tolerance_mm + margin * diameter2) / p_fit + 2 * k2 + 2
             r0, r1 = max(0, int(pxy[1] - half)), min(cr.rows, (math.ceil(pxy[1] + half)))
             c0, c1 = max(0, int(pxy[0] - half)), min(cr.cols, (math.ceil(pxy[0] + half)))
             if r1 - r0 < 4 * k2 or c1 - c0 < 4 * k2:

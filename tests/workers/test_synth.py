@@ -378,3 +378,30 @@ def test_cli_synth(tmp_path: Path) -> None:
     again = runner.invoke(app, [*args, "--scan-px", "300"])
     assert again.exit_code == 1
     assert "not an empty folder" in again.stderr
+
+
+def test_fiducial_mark_options() -> None:
+    """Other fiducial marks: the plan's film frame carries the shape, size and polarity; the
+    default stays the 1.2 mm dark dot (larger on coarse scans); bad values are named."""
+    plan = plan_block(
+        SynthOptions(
+            **FILM,  # type: ignore[arg-type]
+            fiducial_shape="cross_ring",
+            fiducial_size_mm=3.5,
+            fiducial_polarity="bright",
+        )
+    )
+    assert plan.film is not None
+    assert plan.film.mark == FiducialMark(kind="cross_ring", diameter_mm=3.5)
+    assert plan.film.polarity == "bright"
+    default = plan_block(SynthOptions(**FILM))  # type: ignore[arg-type]
+    assert default.film is not None
+    assert default.film.mark.kind == "dot"
+    assert default.film.mark.diameter_mm == pytest.approx(max(1.2, 6 * 240 / 600), abs=1e-3)
+    assert default.film.polarity == "dark"
+    with pytest.raises(ShapeMismatch, match="fiducial_shape"):
+        SynthOptions(fiducial_shape="star")
+    with pytest.raises(ShapeMismatch, match="fiducial_size_mm"):
+        SynthOptions(fiducial_size_mm=0.0)
+    with pytest.raises(ShapeMismatch, match="fiducial_polarity"):
+        SynthOptions(fiducial_polarity="grey")  # type: ignore[arg-type]
