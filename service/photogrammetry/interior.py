@@ -494,6 +494,8 @@ class _Correlator:
             spec_t = _fft.rfft2(t[::-1, ::-1], self.fshape)
             if cache is not None:
                 cache[ck] = (spec_t, tn)
+        if not tn > 0:  # a flat template correlates with nothing
+            return np.zeros((H - th + 1, W - tw + 1))
         corr = _fft.irfft2(self.spectrum * spec_t, self.fshape)
         corr = corr[th - 1 : H, tw - 1 : W]
         den = self._den.get((th, tw))
@@ -895,7 +897,9 @@ def _adaptive_plan(size_px: tuple[float, float], specs: tuple[MarkSpec, ...]) ->
     each correlated at the octave of a pyramid where it is 6-12 px across (a scale space of
     templates, Lindeberg 1994, "Scale-Space Theory in Computer Vision", ch. 13: the search
     at each size is at a resolution proportional to the size)."""
-    d_lo, d_hi = size_px
+    # Below 3 px a mark is a blob of a pixel or two: nothing to tell it from noise by shape.
+    d_lo = max(size_px[0], 3.0)
+    d_hi = max(size_px[1], d_lo)
     k = max(1, int(d_lo / _LEVEL_PX[0]))
     n = max(1, math.ceil(math.log(d_hi / d_lo) / math.log(_SIZE_RATIO)) + 1)
     sizes = np.geomspace(d_lo, d_hi, n) if n > 1 else np.array([d_lo])
@@ -906,7 +910,8 @@ def _adaptive_plan(size_px: tuple[float, float], specs: tuple[MarkSpec, ...]) ->
         for j, spec in enumerate(specs):
             tmpl = spec.template(spec.diameter_mm * k * f / d)
             tmpl = ndimage.gaussian_filter(tmpl, _SMOOTH_PX, mode="constant")
-            by_level.setdefault(f, []).append((j, tmpl, d))
+            if float(np.ptp(tmpl)) > 0:  # a bar thinner than the supersampling can vanish
+                by_level.setdefault(f, []).append((j, tmpl, d))
     levels = tuple(
         _Level(f, tuple(t), max(1.0, 0.5 * min(d for _, _, d in t) / (k * f)))
         for f, t in sorted(by_level.items())

@@ -365,6 +365,17 @@ def test_any_mark_without_a_template(
         assert diag[0].diameter_mm == pytest.approx(size_mm, rel=0.25)
 
 
+def test_coarse_scan_without_a_template() -> None:
+    """A 240 um scan (the synthetic block's 1000 px default; 2.4 mm dots of 10 px): the size
+    search starts at 3 px (smaller is noise), and templates too thin to draw are left out
+    (pytest turns their 0/0 correlation warning into an error)."""
+    mark = FiducialMark(kind="dot", diameter_mm=2.4)
+    reader, P = make_scan(0.24, mark=mark, seed=12, extent_mm=240.0)
+    det = detect_fiducials(reader, fiducials_mm=LMK)
+    assert sorted(det) == sorted(LMK), det.missing
+    assert np.sqrt(np.mean(errors_px(det, P) ** 2)) <= 0.3
+
+
 def test_old_one_mm_templates_miss_a_large_fine_mark_that_the_search_finds() -> None:
     """The user's case: 3 mm marks at 15 um. The 1 mm templates of the three old kinds find
     no mark; the size search finds all."""
