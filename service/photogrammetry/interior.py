@@ -446,6 +446,10 @@ def _layout(fiducials_mm: object) -> tuple[tuple[str, ...], FloatArray]:
 # ============================================================================ numerics
 
 
+#: Template spectra kept for the windows of one scan (bytes).
+_SPECTRUM_CACHE_BYTES = 32 << 20
+
+
 class _Correlator:
     """Zero-mean normalised cross-correlation of one image with many templates (Lewis 1995,
     "Fast normalized cross-correlation"; OpenCV's TM_CCOEFF_NORMED), 'valid' part.
@@ -481,8 +485,8 @@ class _Correlator:
     ) -> FloatArray:
         """``out[i, j]``: the template's top-left corner at ``image[i, j]``; flat windows
         (no variance) score 0. ``cache`` (with a ``key`` naming the template) keeps the
-        template's spectrum for windows of the same FFT size; the local variances are kept per
-        template size."""
+        template's spectrum for windows of the same FFT size; the local variances of the last
+        template size are kept."""
         th, tw = template.shape
         H, W = self.shape
         ck = (key, self.fshape)
@@ -492,8 +496,10 @@ class _Correlator:
             t = template - template.mean()
             tn = float(np.sqrt(np.sum(t * t)))
             spec_t = _fft.rfft2(t[::-1, ::-1], self.fshape)
-            if cache is not None:
+            used = int(cache.get("bytes", 0)) if cache is not None else 0
+            if cache is not None and used + spec_t.nbytes <= _SPECTRUM_CACHE_BYTES:
                 cache[ck] = (spec_t, tn)
+                cache["bytes"] = used + spec_t.nbytes
         if not tn > 0:  # a flat template correlates with nothing
             return np.zeros((H - th + 1, W - tw + 1))
         corr = _fft.irfft2(self.spectrum * spec_t, self.fshape)
@@ -505,7 +511,7 @@ class _Correlator:
             var = np.maximum(self._box(self.c2, th, tw) - s1 * s1 / n, 0.0)
             flat = var <= self.flat_var * n + 1e-300
             den = np.where(flat, np.inf, np.sqrt(np.where(flat, 1.0, var)))
-            self._den[(th, tw)] = den
+            self._den = {(th, tw): den}  # the last size only: templates come size by size
         out: FloatArray = np.clip(corr / (den * tn), -1.0, 1.0)
         return out
 
