@@ -102,6 +102,13 @@ def synth(
     mislabelled: int = typer.Option(
         0, help="Image measurements listed under a neighbouring control point's name."
     ),
+    fiducial_shape: str = typer.Option(
+        "dot", help="Film fiducial mark: dot, cross, ring_dot, ring, cross_ring or square."
+    ),
+    fiducial_size_mm: float | None = typer.Option(
+        None, help="Film fiducial mark diameter (mm); default 1.2, larger on coarse scans."
+    ),
+    fiducial_polarity: str = typer.Option("dark", help="Film fiducial marks: dark or bright."),
 ) -> None:
     """Render a synthetic aerial block with known truth (images, camera, points, truth/)."""
     from service.crs import CRSError
@@ -135,6 +142,9 @@ def synth(
             control_sigma_m=control_sigma_m,
             control_components=control_components,
             mislabelled=mislabelled,
+            fiducial_shape=fiducial_shape,
+            fiducial_size_mm=fiducial_size_mm,
+            fiducial_polarity=fiducial_polarity,
         )
     except (FileExistsError, CRSError, ValueError, TypeError) as exc:
         typer.echo(f"aerotri synth: {exc}", err=True)
