@@ -88,6 +88,10 @@ CRAWL_MIN_ITERATIONS = 10
 #: Relative cost decrease per step below which a slowly shrinking decrease means crawling on
 #: a plateau (above it the cost still falls fast, as far from the solution).
 CRAWL_PLATEAU = 1e-3
+#: Accepted steps in a row that must each be judged crawling before the run stops (one rate
+#: from a single irregular step, e.g. a short step after a rejected trial in a curved valley,
+#: is not enough: such a run went on to converge at iteration 30 of 100).
+CRAWL_CONFIRM = 3
 
 _SINGULAR = (
     "reduced camera system is singular: the datum is not fixed or a part of the block is not "
@@ -760,6 +764,7 @@ class _Solver:
         self.chosen: str = "choose"
         self.pause_at_plateau = False
         self.paused = False
+        self.cal_scale = np.ones((self.n_cam, 8))
 
     def reduced(
         self, lin: _Linear, lam: float
@@ -835,9 +840,11 @@ class _Solver:
         wq = self.d.cal_w.reshape(-1)
         Sqq[np.diag_indices_from(Sqq)] += wq**2
         bq += wq * lin.lq.reshape(-1)
+        # The calibration parameters are damped on the diagonal of their reduced block (points
+        # eliminated): :meth:`run` predicts the decrease with the same scale.
+        self.cal_scale = np.clip(np.diagonal(Sqq).copy(), 1e-6, 1e32).reshape(c, 8)
         if lam > 0:
-            dq = np.diagonal(Sqq).copy()
-            Sqq[np.diag_indices_from(Sqq)] += lam * np.clip(dq, 1e-6, 1e32)
+            Sqq[np.diag_indices_from(Sqq)] += lam * self.cal_scale.reshape(-1)
         off = ~self.cal_mask.reshape(-1)
         Seq[:, off] = 0.0
         Seq[self.fixed_mask, :] = 0.0
@@ -981,7 +988,16 @@ class _Solver:
           ``log(ftol cost / d) / log r`` more steps are needed to bring the relative decrease
           ``d`` below the function tolerance, and more than twice the iterations left means it
           will not converge (a parameter direction the block hardly determines, along which
-          the damped steps creep).
+          the damped steps creep); the verdict must hold at ``CRAWL_CONFIRM`` accepted steps
+          in a row.
+
+        The damping of the calibration parameters scales the diagonal of their reduced block
+        (:meth:`_border`), and the predicted decrease ``dx' g + lam dx' D dx`` (Madsen,
+        Nielsen and Tingleff 2004, sec. 3.2, with this ``D``) uses that same scale: predicted
+        with the unreduced diagonal instead, a calibration step seemed to fall short of its
+        prediction (gain ratio about 0.8 on a consumer block whose principal point goes with
+        the attitudes), the damping fell by only 0.8 per step instead of 1/3 and the steps
+        crept along the weak direction.
         """
         o = self.options
         lam = o.initial_damping
@@ -1000,6 +1016,7 @@ class _Solver:
         rejected = 0
         pred_first = 0.0
         decreases: list[float] = []
+        crawl_verdicts = 0  # accepted steps in a row judged crawling
         while it < o.max_iterations:
             it += 1
             G = _nullspace(st)[0] if self.inner else None
@@ -1035,9 +1052,8 @@ class _Solver:
                 gq = np.zeros((self.n_cam, 8))
                 np.add.at(gq, self.d.cam, lin.gq)
                 gq += self.d.cal_w * lin.lq
-                Dq = self.d.cal_w**2
-                np.add.at(Dq, self.d.cam, np.diagonal(lin.Uqq, axis1=1, axis2=2))
-                Dq = np.clip(Dq, 1e-6, 1e32)
+                # The damping that the bordered system was solved with (:meth:`_border`).
+                Dq = self.cal_scale
                 mask = self.cal_mask
                 pred += float(np.sum((dq_cam * gq)[mask]) + lam * np.sum((Dq * dq_cam**2)[mask]))
             actual = lin.cost - new_cost
@@ -1068,20 +1084,22 @@ class _Solver:
                     break
                 if o.early_stop and len(decreases) >= CRAWL_MIN_ITERATIONS:
                     rate = (decreases[-1] / max(decreases[-5], 1e-300)) ** 0.25
+                    need = 0.0
                     if rate > 0.5 and decreases[-1] < CRAWL_PLATEAU:
                         need = (
                             np.inf
                             if rate >= 1.0
                             else np.log(o.function_tolerance / decreases[-1]) / np.log(rate)
                         )
-                        if need > 2 * (o.max_iterations - it):
-                            self.failure = (
-                                f"crawling: after {it} iterations the cost decrease per step "
-                                f"shrinks only by a factor {rate:.2f} (relative decrease "
-                                f"{decreases[-1]:.1e}); about {need:.0f} more iterations would "
-                                f"be needed, {o.max_iterations - it} are left"
-                            )
-                            break
+                    crawl_verdicts = crawl_verdicts + 1 if need > 2 * (o.max_iterations - it) else 0
+                    if crawl_verdicts >= CRAWL_CONFIRM:
+                        self.failure = (
+                            f"crawling: after {it} iterations the cost decrease per step "
+                            f"shrinks only by a factor {rate:.2f} (relative decrease "
+                            f"{decreases[-1]:.1e}); about {need:.0f} more iterations would "
+                            f"be needed, {o.max_iterations - it} are left"
+                        )
+                        break
             else:
                 if rejected == 0:
                     pred_first = pred / max(lin.cost, 1e-300)

@@ -77,8 +77,9 @@ def test_strong_distortion_from_zero_with_priors_converges(seed: int) -> None:
     the principal point 70 um off; priors: f 3 % (0.9 mm), principal point 0.3 mm,
     distortion free. The flat block cannot determine f (its correlation with the mean flying
     height is 0.9999): it is held at its prior and named; the adjustment then converges in
-    at most 25 iterations (18 and 20 here, 3.5-4.5 s; 58 and 29 with f left free, whose crawl
-    along the flying height ends 1.4 % and 0.4 % off the truth), the radial distortion
+    at most 25 iterations (19 and 16 here, 1-2 s; 30 and 17 with f left free, whose crawl
+    along the flying height ends 1.4 % and 0.4 % off the truth; 58 and 29 before the damping
+    of the calibration was predicted with the scale it is solved with), the radial distortion
     within 0.25 px of the truth (0.13 and 0.08 px) up to 0.85 of the largest measured
     radius, the principal point within 3 sigma."""
     b, k1 = _consumer_block(seed)
@@ -359,3 +360,53 @@ def test_a_parameter_the_block_adds_little_to_is_held_at_its_prior() -> None:
     held = [c for c in r.calibration_exterior_correlations if c.element == "prior"]
     assert len(held) == 1
     assert held[0].correlation > 0.9  # the ratio of the sigmas
+
+
+@pytest.mark.parametrize("seed", [2, 6])
+def test_principal_point_along_the_attitudes_converges(seed: int) -> None:
+    """A small consumer block like the pipeline's (2 x 4 images of a 5.5 mm camera at 120 m
+    over 3 m of relief, 6 control points, 0.2 px noise): f held at its prior, the principal
+    point (30, -20 um off the start) with a prior of 1.5 % of the sensor, the distortion with
+    wide priors. The principal point goes with the attitudes and the positions (a weak
+    direction of the reduced system); the damping of the calibration must fall as the
+    predicted decrease says: converged in at most 16 iterations (14 here; before, the gain
+    ratio of the calibration steps was about 0.8 and seed 6 stopped crawling at iteration 10,
+    seed 2 took 19), the principal point within 3 sigma of the truth."""
+    b = simulate_block(
+        rng_seed=seed,
+        strips=2,
+        images_per_strip=4,
+        focal_mm=5.5,
+        format_mm=(4.6, 6.2),
+        pixel_mm=0.0069,
+        flying_height_m=120.0,
+        terrain_mean_m=0.0,
+        terrain_relief_m=3.0,
+        tilt_sigma_deg=1.0,
+        image_sigma_mm=0.0069 * 0.2,
+        control=6,
+        tie_points_per_image=300,
+        initial_points="intersect",
+        initial_position_sigma_m=0.5,
+        initial_angle_sigma_deg=0.5,
+        principal_point_mm=(0.03, -0.02),
+    )
+    fields = {f.name: getattr(b.problem, f.name) for f in dataclasses.fields(b.problem)}
+    fields.pop("calibration_prior")
+    fields.pop("calibration_start")
+    fields.update(
+        focal_mm=[5.5],
+        principal_point_mm=[[0.0, 0.0]],
+        calibration_prior_sigma=[[0.0, 0.093, 0.093, 0.25, 0.25, 0.25, 0.025, 0.025]],
+    )
+    r = adjust(
+        problem_from_arrays(**fields),
+        AdjustmentOptions(blunder_detection=False, self_calibration=ALL),
+    )
+    assert r.converged
+    assert r.iterations <= 16, r.iterations
+    assert r.calibration is not None
+    assert r.calibration_sigma is not None
+    err = r.calibration[0, 1:3] - np.array([0.03, -0.02])
+    assert np.all(np.abs(err) < 3 * r.calibration_sigma[0, 1:3]), (err, r.calibration_sigma)
+    assert 0.8 < r.sigma0 < 1.2
