@@ -515,14 +515,20 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     )
     run_pipeline(read_block(block), work, options)
     acc = _accuracy(block, work)
-    print(f"consumer adjusted: {acc}")
-    # Measured: check points 0.41 GSD in plan, 4.1 GSD in height, sigma0 0.97. The height is
-    # the focal length's (PITFALLS.md: self-calibrating f on a flat nadir block lets it drift
-    # with the flying height); the weighted EXIF priors of the adjustment are to hold it.
+    adjusted = json.loads((work / "stages" / "adjust.json").read_text())
+    print(f"consumer adjusted: {acc}, {adjusted['iterations']} iterations")
+    # Measured: check points 0.30 GSD in plan, 2.4 GSD in height, sigma0 1.00, 42-60
+    # iterations in the last adjustment (of 4, with its snooping rounds). f is held at its
+    # EXIF value (correlation 0.997 with the mean flying height, PITFALLS.md), 1 % off the
+    # truth: the projection centres are 9 GSD off in height, the check points (fitted to the
+    # control) not. The same tie points with the true interior orientation give 0.31 and
+    # 1.1 GSD, sigma0 1.00. Before the calibration damping was predicted with the scale it is
+    # solved with (service/photogrammetry/bundle/solver.py) the third adjustment stopped
+    # crawling along the principal point / attitudes.
     assert acc["oriented"] == acc["images"] == 8
-    assert acc["check_xy"] <= 1.0, acc
-    assert acc["check_z"] <= 6.0, acc
-    assert 0.7 < acc["sigma0"] < 1.4, acc
+    assert acc["check_xy"] <= 0.5, acc
+    assert acc["check_z"] <= 3.5, acc
+    assert 0.9 < acc["sigma0"] < 1.1, acc
 
 
 def test_weak_strip_end_is_joined(tmp_path: Path) -> None:
