@@ -27,8 +27,9 @@ from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from workers.block import BlockInputs
 from workers.options import PipelineOptions
 from workers.pipeline import StageContext
+from workers.stages.adjust import _refined_ios, calibration_setup, calibration_table
 from workers.stages.adjust import adjust as stage_adjust
-from workers.stages.adjust import calibration_setup, calibration_table
+from workers.stages.interior import interior_orientations
 from workers.store import StageStore
 
 
@@ -317,3 +318,33 @@ def test_stage_keeps_a_calibrated_camera_fixed(tmp_path: Path) -> None:
     assert meta["calibration"] is None
     assert meta["calibration_table"] == []
     assert meta["rms_image_residual_px"] > 0.3
+
+
+def test_control_measurements_through_the_refined_camera_about_its_principal_point(
+    tmp_path: Path,
+) -> None:
+    """The control measurements of an approximate camera go to ideal mm as the SfM stage took
+    its tie observations (service.photogrammetry.interior: ``pp + to_ideal(film - pp)`` with
+    the refined camera's principal point, not the approximate one that the interior stage
+    saved): the same mm for the same pixels. About the EXIF centre instead they were 0.5 px
+    off at the corner for a principal point 64 um off."""
+    ctx, _ = _stage_inputs(tmp_path, refined=True, approximate=True)
+    cam = ctx.inputs.cameras["exif"]
+    ref = dataclasses.replace(
+        cam,
+        focal_mm=30.1,
+        principal_point_mm=(0.05, -0.04),
+        radial_distortion=RadialCoefficients(k1=-0.9e-4),
+    )
+    sfm_io = InteriorOrientation.digital(
+        width=_W,
+        height=_H,
+        pixel_size_mm=_P,
+        principal_point_mm=ref.principal_point_mm,
+        distortion=distortion_from_calibration(calibration=ref, interpolation=None),
+    )
+    ios = interior_orientations(ctx)
+    _refined_ios(ctx, ios, {"exif": ref.to_dict()})
+    px = np.array([[0.0, 0.0], [_W / 2, _H / 2], [_W - 1.0, _H - 1.0], [100.0, 3900.0]])
+    for io in ios.values():
+        assert np.abs(io.pixel_to_ideal_mm(px) - sfm_io.pixel_to_ideal_mm(px)).max() < 1e-9

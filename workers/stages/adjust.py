@@ -198,7 +198,8 @@ def _refined_ios(
     ctx: StageContext, ios: dict[str, InteriorOrientation], refined: dict[str, Any] | None
 ) -> None:
     """Control measurements of images of a camera that the SfM refined: ideal mm through the
-    refined model, as that stage corrected the tie observations (in place)."""
+    refined model about the refined principal point, as that stage corrected the tie
+    observations (in place; the interior stage's orientation has the approximate one)."""
     if not refined:
         return
     meta = ctx.load("interior")[0]["images"]
@@ -206,8 +207,9 @@ def _refined_ios(
     for name in ios:
         cam = cam_of[name]
         if cam in refined and ctx.inputs.cameras[cam].is_approximate:
-            model = distortion_of(CameraCalibration.from_dict(refined[cam]), ctx)
-            ios[name] = InteriorOrientation.from_dict(meta[name]["interior"], distortion=model)
+            cal = CameraCalibration.from_dict(refined[cam])
+            saved = dict(meta[name]["interior"], principal_point_mm=list(cal.principal_point_mm))
+            ios[name] = InteriorOrientation.from_dict(saved, distortion=distortion_of(cal, ctx))
 
 
 def adjust(ctx: StageContext) -> None:
