@@ -517,7 +517,7 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     acc = _accuracy(block, work)
     adjusted = json.loads((work / "stages" / "adjust.json").read_text())
     print(f"consumer adjusted: {acc}, {adjusted['iterations']} iterations")
-    # Measured: check points 0.30 GSD in plan, 2.4 GSD in height, sigma0 1.00, 42-60
+    # Measured: check points 0.30 GSD in plan, 2.3 GSD in height, sigma0 1.00, 42-60
     # iterations in the last adjustment (of 4, with its snooping rounds). f is held at its
     # EXIF value (correlation 0.997 with the mean flying height, PITFALLS.md), 1 % off the
     # truth: the projection centres are 9 GSD off in height, the check points (fitted to the
