@@ -14,10 +14,12 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 
 from workers.block import read_block
+from workers.errors import StageFailed
 from workers.options import PipelineOptions
 from workers.pipeline import run_pipeline
 from workers.synth import write_block
@@ -107,3 +109,37 @@ def test_user_marks_of_one_image_teach_the_rest(ring_block: Path, tmp_path: Path
     for name in names[:-1]:
         assert images[name]["mark"]["learned_from"] == f"user marks of image '{taught}'"
         assert _rms(images[name], truth[name]) <= 0.3, name
+
+
+@pytest.mark.parametrize("scan_px", [600, 800, 1000])
+def test_coarse_scans_of_the_default_camera(scan_px: int, tmp_path: Path) -> None:
+    """Issue 10: film scans at 800 px lost 6 of 8 marks with the old fiducial detector. Every
+    mark of the default synthetic film camera (dark 1.2 mm dots) at 600, 800 and 1000 px
+    (400, 300, 240 um per pixel) is found, within 0.3 px RMS of where it was drawn (measured
+    on this machine: 0.02 px RMS, at most 0.05 px, on 2 x 4 blocks of seeds 0 and 1)."""
+    block = tmp_path / "block"
+    write_block(block, seed=5, strips=1, images_per_strip=2, camera="film", scan_px=scan_px)
+    images = _run(block, tmp_path / "work")
+    truth = _truth(block)
+    for name in sorted(truth):
+        assert _rms(images[name], truth[name]) <= 0.3, name
+        assert images[name]["fiducials"]["rejected"] == []
+
+
+def test_a_tiny_film_scan_fails_with_its_name(tmp_path: Path) -> None:
+    """Issue 10: on 64 x 48 px film images the detector emitted a RuntimeWarning (invalid
+    value in divide), an internal error under warnings-as-errors (as pytest runs here). A
+    scan too small to show its marks fails the stage with a StageFailed naming the image and
+    its size (no warning: pytest's ``filterwarnings = error``), as does one too small to hold a
+    film frame at all."""
+    block = tmp_path / "block"
+    write_block(block, seed=2, strips=1, images_per_strip=2, camera="film", scan_px=300)
+    first = sorted((block / "images").iterdir())[0]
+    scan = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    for size in ((64, 48), (12, 10)):
+        cv2.imwrite(str(first), cv2.resize(scan, size, interpolation=cv2.INTER_AREA))
+        work = tmp_path / f"work{size[0]}"
+        with pytest.raises(StageFailed) as info:
+            run_pipeline(read_block(block), work, PipelineOptions(), stop_after="interior")
+        assert info.value.stage == "interior"
+        assert f"image '{first.name}' ({size[0]} x {size[1]} px)" in str(info.value)

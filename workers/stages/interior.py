@@ -173,7 +173,13 @@ def interior(ctx: StageContext) -> None:
                 img = _read_gray(ctx, name)
                 cam_name = inputs.image_camera[name]
                 template = marks_of.get(cam_name)
-                detection = _detect(img, cam, o, template)
+                try:
+                    detection = _detect(img, cam, o, template)
+                except PhotogrammetryError as exc:  # e.g. a scan too small for a film frame
+                    raise StageFailed(
+                        f"image '{name}' ({w} x {h} px): fiducial detection: {exc}",
+                        stage="interior",
+                    ) from exc
                 if template is not None and all(
                     d.kind == "learned" for d in detection.diagnostics if d.found
                 ):
@@ -202,7 +208,8 @@ def interior(ctx: StageContext) -> None:
                     threshold_mm=threshold_mm,
                 )
             except PhotogrammetryError as exc:
-                raise StageFailed(f"image '{name}': {exc}", stage="interior") from exc
+                message = f"image '{name}' ({w} x {h} px): {exc}"
+                raise StageFailed(message, stage="interior") from exc
             for mark in fit.rejected:
                 ctx.warnings.append(f"image '{name}': fiducial {mark} rejected")
             ctx.warnings.extend(f"image '{name}': {w_}" for w_ in fit.warnings)
