@@ -386,3 +386,46 @@ def test_every_group_is_estimated_and_reported() -> None:
     assert out.variance.settled
     with pytest.raises(ShapeMismatch, match="fixed_groups"):
         adjust_with_variance_components(p, fixed_groups=("ties",))
+
+
+def test_film_block_of_three_strips_converges_in_every_rerun(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 10: a 3 x 5 film block at 1500 px (160 um scan pixel) was reported to end in
+    "no convergence in 100 iterations" in the adjust stage. The same geometry on plain arrays
+    (0.09 px noise as SIFT on sharp scans, 40 blunders of 20 sigma, points intersected from the
+    perturbed start): every Levenberg-Marquardt run of the variance-component reruns and of the
+    snooping rounds converges in at most 15 iterations (measured: 6-10 on seeds 0-3; the
+    pipeline's own 3 x 5 block: 5-8 per run), the blunders are found (but those of
+    two-ray points, which snooping cannot tell from their partner), sigma0 comes out 1."""
+    import service.photogrammetry.bundle.solver as solver_module
+
+    runs: list[tuple[int, bool]] = []
+    run = solver_module._Solver.run
+
+    def counted(self: object, st: object) -> object:
+        out = run(self, st)  # type: ignore[arg-type]
+        runs.append((out[2], out[3]))
+        return out
+
+    monkeypatch.setattr(solver_module._Solver, "run", counted)
+    pix = 0.16
+    block = simulate_block(
+        rng_seed=1,
+        strips=3,
+        images_per_strip=5,
+        pixel_mm=pix,
+        image_sigma_mm=0.09 * pix,
+        image_blunders=40,
+        image_blunder_sigmas=20.0,
+        initial_points="intersect",
+    )
+    out = adjust_with_variance_components(block.problem)
+    assert out.runs >= 3
+    assert runs
+    assert all(conv for _, conv in runs)
+    assert max(its for its, _ in runs) <= 15
+    found = {r.observation for r in out.result.rejections if r.kind == "image"}
+    # A blunder in a point of two rays cannot be told from its partner (which may go instead).
+    assert len(set(block.blunder_obs.tolist()) & found) >= 0.8 * block.blunder_obs.size
+    assert out.result.sigma0 == pytest.approx(1.0, abs=0.1)
