@@ -115,8 +115,12 @@ def honesty(name: str, block: Path, eo: dict[str, Any]) -> dict[str, float]:
         g: float(np.sqrt(np.mean([(e[k]["error"] / e[k]["sigma"]) ** 2 for k in ks])))
         for g, ks in GROUPS.items()
     }
+    rms = {k: float(np.sqrt(np.mean(v["error"] ** 2))) for k, v in e.items()}
+    sig = {k: float(np.sqrt(np.mean(v["sigma"] ** 2))) for k, v in e.items()}
     print(
-        f"\n{name}: RMS(error/sigma) position {out['position']:.2f}, attitude {out['attitude']:.2f}"
+        f"\n{name}: RMS(error/sigma) position {out['position']:.2f}, attitude "
+        f"{out['attitude']:.2f}; RMS error (RMS sigma) m, deg: "
+        + ", ".join(f"{k} {rms[k]:.4g} ({sig[k]:.3g})" for k in e)
     )
     return out
 
@@ -254,6 +258,34 @@ def test_mislabelled_measurement_is_named(api: Client, tmp_path: Path) -> None:
     assert 0.8 <= rep["sigma0"] <= 1.25, rep["sigma0"]
     h = honesty("mislabelled", block, eo)
     assert all(HONEST[0] <= v <= HONEST[1] for v in h.values()), h
+
+    # As clean: the same job re-run (from the stage cache) with the measurement deleted.
+    obs: list[dict[str, Any]] = []
+    cursor: str | None = None
+    while True:
+        page = api.call(
+            "GET",
+            f"/v1/projects/{pid}/observations",
+            params={"limit": 100, **({"cursor": cursor} if cursor else {})},
+        )
+        obs += page["items"]
+        cursor = page["next_cursor"]
+        if not cursor:
+            break
+    (o,) = [o for o in obs if o["image"] == bad["image"] and o["point"] == bad["listed_as"]]
+    api.call("DELETE", f"/v1/projects/{pid}/observations/{o['id']}", expect=(204,))
+    eo2, pts2, _ = results(api, run(api, pid))
+    gsd = truth["gsd_m"]
+    c1, c2 = pts["summary"]["check"], pts2["summary"]["check"]
+    r1, r2 = (float(np.sqrt(np.mean(centre_error(block, e) ** 2))) for e in (eo, eo2))
+    print(
+        f"mislabelled: check RMSE X Y Z {c1['rmse_X']:.3f} {c1['rmse_Y']:.3f} {c1['rmse_Z']:.3f}"
+        f" m, clean {c2['rmse_X']:.3f} {c2['rmse_Y']:.3f} {c2['rmse_Z']:.3f} m; centres RMS "
+        f"{r1 / gsd:.3f} GSD, clean {r2 / gsd:.3f} GSD"
+    )
+    for k in ("rmse_X", "rmse_Y", "rmse_Z"):
+        assert c1[k] <= 1.3 * c2[k] + 0.05 * gsd, (k, c1, c2)
+    assert r1 <= 1.3 * r2 + 0.05 * gsd, (r1, r2)
 
 
 @pytest.mark.parametrize("camera", ["digital", "consumer"])
