@@ -8,9 +8,7 @@ model are unchanged). The truth is the renderer's (truth/ in the block folder).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import shutil
 from pathlib import Path
@@ -23,21 +21,12 @@ from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import PipelineResult, run_pipeline
 from workers.synth import write_block
 
+from .test_pipeline import _rows, _write_rows
+
 pytestmark = pytest.mark.slow
 
 OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=4000))
 ELEMENTS = ("X", "Y", "Z", "omega", "phi", "kappa")
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    return list(csv.DictReader(io.StringIO(path.read_text())))
-
-
-def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _exterior(block: Path, work: Path) -> dict[str, float]:
