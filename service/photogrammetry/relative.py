@@ -730,7 +730,8 @@ def _solve(
 
 
 def _vee(S: FloatArray) -> FloatArray:
-    return np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]]) / 2.0
+    v: FloatArray = np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]]) / 2.0
+    return v
 
 
 def _rotation_only(pL: FloatArray, pR: FloatArray, Q: FloatArray, f: float) -> tuple[float, float]:

@@ -86,7 +86,8 @@ _NAMES_N = ("tx", "ty", "tz", "rotation x", "rotation y", "rotation z", "scale")
 
 def _vee(S: FloatArray) -> FloatArray:
     """Vector of a (near) skew-symmetric matrix, the inverse of :func:`.rotation.skew`."""
-    return 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+    v: FloatArray = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+    return v
 
 
 @dataclass(frozen=True, eq=False, init=False)

@@ -91,8 +91,8 @@ class Terrain:
         phase = P @ self.wave_vector.T + self.wave_phase
         h: FloatArray = np.sin(phase) @ self.wave_amplitude
         d2 = ((P[..., None, :] - self.hill_centre) ** 2).sum(axis=-1)
-        h = h + np.exp(-d2 / (2.0 * self.hill_width**2)) @ self.hill_amplitude
-        return h
+        hills: FloatArray = np.exp(-d2 / (2.0 * self.hill_width**2)) @ self.hill_amplitude
+        return h + hills
 
     def height(self, *, x: ArrayLike, y: ArrayLike) -> FloatArray:
         """Terrain height Z (m) at object coordinates ``x, y`` (broadcast together)."""
