@@ -318,10 +318,14 @@ class BundleResult:
         With self-calibration: per camera f, x0, y0 (mm), K1, K2, K3, P1, P2 (mm at the
         radius ``r0``: the conventional ``k1 = K1 / r0^2``, ``k2 = K2 / r0^4``,
         ``k3 = K3 / r0^6``, ``p1 = P1 / r0``, ``p2 = P2 / r0``), their covariance (c, 8, 8;
-        zero rows for parameters not estimated) and ``r0`` (mm).
+        zero rows for parameters not estimated; a parameter held by the rule with a prior
+        carries its prior variance) and ``r0`` (mm).
     calibration_initial, calibration_sigma, calibration_correlation
         With self-calibration: the start values (c, 8), the standard deviations (c, 8; 0 for
-        parameters not estimated) and each camera's correlation matrix (c, 8, 8).
+        parameters not estimated, the prior's for those held by the rule) and each camera's
+        correlation matrix (c, 8, 8) of the estimated parameters. The exterior orientation
+        and point covariances include the uncertainty of parameters held by the rule
+        (consider covariance, :func:`_consider`).
     calibration_estimated, calibration_held
         (c, 8) masks: parameters estimated in the final adjustment, and those held at their
         prior by the rule of :func:`adjust` (named in ``warnings``).
@@ -752,6 +756,7 @@ class _Solver:
         self.s = s
         self.d = d
         self.cal_mask = cal_mask  # (c, 8) parameters estimated
+        self.border_off: tuple[IntArray, FloatArray, FloatArray] | None = None
         self.calib = bool(cal_mask.any())
         self.n_cam = int(cal_mask.shape[0])
         self.options = options
@@ -850,6 +855,9 @@ class _Solver:
         if lam > 0:
             Sqq[np.diag_indices_from(Sqq)] += lam * self.cal_scale.reshape(-1)
         off = ~self.cal_mask.reshape(-1)
+        # The border of the parameters held out of the system, kept for the covariance of
+        # held parameters with a prior (:func:`_consider`).
+        self.border_off = (np.flatnonzero(off), Seq[:, off].copy(), Sqq[:, off].copy())
         Seq[:, off] = 0.0
         Seq[self.fixed_mask, :] = 0.0
         Sqq[off, :] = 0.0
@@ -1359,7 +1367,12 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             total_iterations += its
         if not converged:
             raise _no_convergence(problem, solver, st, lin, its)
-        stats = _statistics(problem, st, s, d, lin, solver, o, datum, fixed_arr.size, timings)
+        consider = np.where(
+            cal_held & np.isfinite(cal_prior_sig) & (cal_prior_sig > 0), cal_prior_sig, 0.0
+        )
+        stats = _statistics(
+            problem, st, s, d, lin, solver, o, datum, fixed_arr.size, timings, consider
+        )
         if solver.calib and o.hold_undetermined and stats.cal is not None:
             newly, notes = _undetermined(problem, stats.cal, cal_mask, cal_prior_sig, o)
             if newly.any():
@@ -1512,6 +1525,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             cal_mask,
             cal_held,
             held_notes,
+            consider,
         ),
     )
 
@@ -1641,6 +1655,35 @@ def _cofactor(
     return Q, Vinv
 
 
+def _consider(Q: FloatArray, solver: _Solver, k: int, sd: FloatArray) -> FloatArray:
+    """The cofactor matrix of the bordered reduced system with the uncertainty of parameters
+    held at their prior ("consider" parameters).
+
+    A held parameter ``h`` with prior standard deviation ``s_h`` is a constant of the model
+    whose value is only known to ``s_h``; an error ``dh`` in it moves the estimates by
+    ``de = -M_ee^-1 M_eh dh = G dh`` (the reduced normal equations ``M``; ``Q = M_ee^-1``),
+    so that ``Cov(e) = Q + G S G'``, ``Cov(e, h) = G S``, ``Cov(h) = S`` with ``S =
+    diag(s_h^2)`` (consider covariance: Bierman, "Factorization methods for discrete
+    sequential estimation", 1977, ch. VIII; Tapley, Schutz & Born, "Statistical orbit
+    determination", 2004, sec. 6.3). The eliminated points follow through ``W`` as for the
+    estimated parameters. ``sd (c, 8)`` in cofactor units (divided by sigma0), 0 where a
+    parameter is estimated or held exactly; ``Q`` has zero rows at held and fixed parameters.
+    """
+    if solver.border_off is None:
+        return Q
+    off_idx, seq_off, sqq_off = solver.border_off
+    h = np.flatnonzero(sd.reshape(-1) > 0)
+    if not h.size:
+        return Q
+    cols = np.searchsorted(off_idx, h)
+    if np.any(off_idx[np.minimum(cols, off_idx.size - 1)] != h):
+        return Q  # a considered parameter that the system did not hold out: nothing to add
+    Meh = np.vstack([seq_off[:, cols], sqq_off[:, cols]])
+    P = -(Q @ Meh)
+    P[6 * k + h, np.arange(h.size)] = 1.0
+    return np.ascontiguousarray(Q + (P * sd.reshape(-1)[h] ** 2) @ P.T)
+
+
 def _statistics(
     problem: BundleProblem,
     st: _State,
@@ -1652,8 +1695,14 @@ def _statistics(
     datum: str,
     n_fixed: int,
     timings: dict[str, float],
+    consider_sd: FloatArray | None = None,
 ) -> _Stats:
-    """sigma0, redundancy, residuals, covariances and normalised residuals at the solution."""
+    """sigma0, redundancy, residuals, covariances and normalised residuals at the solution.
+
+    ``consider_sd (c, 8)``: the prior standard deviations of calibration parameters held at
+    their prior by the hold rule (0 elsewhere); the reported covariances carry their
+    uncertainty (:func:`_consider`), the tests (redundancy numbers, the hold rule) do not.
+    """
     t0 = time.perf_counter()
     k, n = problem.n_images, problem.n_points
     calib = solver.calib
@@ -1697,16 +1746,20 @@ def _statistics(
     ridx = _reduced_index(k, d.cam, calib)
     Wr = np.ascontiguousarray(np.concatenate([lin.W, lin.Wq], axis=1)) if calib else lin.W
     Qpp = _kernels.point_covariances(Wr, Vinv, Q, s.ptr, s.oi, ridx)
+    Qr, Qppr = Q, Qpp  # reported: with the uncertainty of held parameters
+    if calib and consider_sd is not None and np.any(consider_sd > 0):
+        Qr = _consider(Q, solver, k, consider_sd / max(sigma0, 1e-12))
+        Qppr = _kernels.point_covariances(Wr, Vinv, Qr, s.ptr, s.oi, ridx)
     if o.compute_covariance:
         idx = np.arange(k)[:, None] * 6 + np.arange(6)[None, :]
-        out.cov_e = sigma0**2 * Q[idx[:, :, None], idx[:, None, :]]
+        out.cov_e = sigma0**2 * Qr[idx[:, :, None], idx[:, None, :]]
         cov_p = np.zeros((n, 3, 3))
-        cov_p[active_points] = sigma0**2 * Qpp[active_points]
+        cov_p[active_points] = sigma0**2 * Qppr[active_points]
         out.cov_p = cov_p
-        out.qcc = Q
+        out.qcc = Qr
     if calib:
         ci = 6 * k + 8 * np.arange(solver.n_cam)[:, None] + np.arange(8)[None, :]
-        out.cov_q = sigma0**2 * Q[ci[:, :, None], ci[:, None, :]]
+        out.cov_q = sigma0**2 * Qr[ci[:, :, None], ci[:, None, :]]
         out.cal = _calibration_stats(
             Q, sigma0, k, d.cam, solver.cal_mask, problem, _cal_scale(st, d)
         )
@@ -2041,14 +2094,18 @@ def _calibration_fields(
     mask: NDArray[np.bool_],
     held: NDArray[np.bool_],
     held_notes: list[CalibrationCorrelation],
+    consider_sd: FloatArray,
 ) -> _CalibrationFields:
     if not calib:
         return {}
     cs = stats.cal
     c = mask.shape[0]
+    sd = cs.sd if cs is not None else np.zeros((c, 8))
+    # A parameter held at its prior is known to its prior's sigma (:func:`_consider`).
+    sd = np.where(consider_sd > 0, consider_sd, sd)
     return {
         "calibration_initial": readonly(initial),
-        "calibration_sigma": readonly(cs.sd if cs is not None else np.zeros((c, 8))),
+        "calibration_sigma": readonly(sd),
         "calibration_correlation": readonly(cs.corr if cs is not None else np.zeros((c, 8, 8))),
         "calibration_estimated": mask.copy(),
         "calibration_held": held.copy(),

@@ -112,7 +112,7 @@ def test_strong_distortion_from_zero_with_priors_converges(seed: int) -> None:
     err = _radial_px(r.calibration[0], r0, radii) - k1 * radii**3 / PIXEL
     assert np.abs(err).max() < 0.25, err
     assert np.all(np.abs(r.calibration[0, 1:3]) < 3 * r.calibration_sigma[0, 1:3])
-    assert r.calibration_sigma[0, 0] == 0.0
+    assert r.calibration_sigma[0, 0] == 0.9  # held: known to its prior's sigma
     # The priors on x0, y0 count as observations.
     plain = adjust(
         dataclasses.replace(p, calibration_prior_sigma=np.full((1, 8), np.inf)),
@@ -125,6 +125,63 @@ def test_strong_distortion_from_zero_with_priors_converges(seed: int) -> None:
         f"seed {seed}: {r.iterations} its {elapsed:.2f} s, max err {np.abs(err).max():.3f} px,"
         f" free: {plain.iterations} its, f {plain.calibration[0, 0]:.3f}"
     )
+
+
+def test_a_held_focal_length_carries_its_prior_into_the_exterior_sigmas() -> None:
+    """f held at a prior 1 % (one prior sigma, 0.3 mm) off the truth on the flat consumer
+    block: every projection centre's height is off by about the flying height times the
+    relative error of f (300 m x 1 % = 3 m: the image scale f / H is what the block
+    determines), and the reported sigma of Z must say so (consider covariance,
+    ``solver._consider``). Closed form: sigma_Z^2 = sigma_Z,est^2 + (H s_f / f)^2 with H the
+    height above the mean ground, within 15 %; error / sigma of Z within 0.7-1.4 (the
+    error is one prior sigma by construction). Without the held parameter's uncertainty the
+    reported sigma is the estimation's alone, some 10-30 cm: error / sigma over 10."""
+    b, k1 = _consumer_block(5)
+    s_f = 0.3
+    p = _distorted(
+        b,
+        k1,
+        focal_mm=[30.0 + s_f],  # the prior and the start
+        calibration_prior_sigma=[[s_f, 0.3, 0.3] + [np.inf] * 5],
+    )
+    r = adjust(p, AdjustmentOptions(blunder_detection=False, self_calibration=ALL))
+    assert r.calibration_held is not None
+    assert r.calibration_held[0, 0], r.warnings
+    assert r.calibration_sigma is not None
+    assert r.calibration_sigma[0, 0] == s_f
+    assert r.covariance_calibration is not None
+    assert np.sqrt(r.covariance_calibration[0, 0, 0]) == pytest.approx(s_f, rel=1e-6)
+    assert r.covariance_exterior is not None
+    sd = np.sqrt(np.diagonal(r.covariance_exterior, axis1=1, axis2=2))
+    height = b.true_position[:, 2] - b.true_points[:, 2].mean()
+    err_z = r.position[:, 2] - b.true_position[:, 2]
+    # The estimation alone: the same block with f exactly known (held by the caller).
+    exact = adjust(
+        dataclasses.replace(p, calibration_prior_sigma=np.array([[0.0, 0.3, 0.3] + [np.inf] * 5])),
+        AdjustmentOptions(blunder_detection=False, self_calibration=ALL),
+    )
+    assert exact.covariance_exterior is not None
+    sd_est = np.sqrt(np.diagonal(exact.covariance_exterior, axis1=1, axis2=2))
+    expected = np.sqrt(sd_est[:, 2] ** 2 + (height * s_f / (30.0 + s_f)) ** 2)
+    print(
+        f"Z error {np.sqrt(np.mean(err_z**2)):.2f} m, sigma {np.sqrt(np.mean(sd[:, 2] ** 2)):.2f}"
+        f" m (closed form {np.sqrt(np.mean(expected**2)):.2f} m, f exact "
+        f"{np.sqrt(np.mean(sd_est[:, 2] ** 2)):.3f} m)"
+    )
+    np.testing.assert_allclose(sd[:, 2], expected, rtol=0.15)
+    ratio = float(np.sqrt(np.mean((err_z / sd[:, 2]) ** 2)))
+    assert 0.7 <= ratio <= 1.4, ratio
+    assert float(np.sqrt(np.mean((err_z / sd_est[:, 2]) ** 2))) > 5  # the trap this avoids
+    # The planimetric centres and the attitudes barely depend on f: their sigmas grow little.
+    assert np.all(sd[:, :2] <= 1.5 * sd_est[:, :2] + 0.02)
+    # The ground points stay tied to the control whatever f: their sigmas stay honest.
+    assert r.covariance_points is not None
+    tie = np.flatnonzero(np.asarray(p.point_role) == 0)
+    err_p = r.points[tie] - b.true_points[tie]
+    sd_p = np.sqrt(np.diagonal(r.covariance_points[tie], axis1=1, axis2=2))
+    ratio_p = np.sqrt(np.mean((err_p / sd_p) ** 2, axis=0))
+    print(f"tie points: RMS error / sigma X Y Z {ratio_p.round(2)}")
+    assert np.all((ratio_p >= 0.6) & (ratio_p <= 1.5)), ratio_p
 
 
 def test_focal_length_is_estimated_where_relief_determines_it() -> None:
