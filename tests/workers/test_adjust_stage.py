@@ -27,9 +27,9 @@ from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from workers.block import BlockInputs
 from workers.options import PipelineOptions
 from workers.pipeline import StageContext
-from workers.stages.adjust import _refined_ios, calibration_setup, calibration_table
 from workers.stages.adjust import adjust as stage_adjust
-from workers.stages.interior import interior_orientations
+from workers.stages.adjust import calibration_setup, calibration_table
+from workers.stages.interior import interior_orientations, sfm_camera, sfm_interior_orientations
 from workers.store import StageStore
 
 
@@ -343,8 +343,24 @@ def test_control_measurements_through_the_refined_camera_about_its_principal_poi
         principal_point_mm=ref.principal_point_mm,
         distortion=distortion_from_calibration(calibration=ref, interpolation=None),
     )
-    ios = interior_orientations(ctx)
-    _refined_ios(ctx, ios, {"exif": ref.to_dict()})
+    ios = sfm_interior_orientations(ctx, {"exif": ref.to_dict()})
+    assert sfm_camera(ctx, next(iter(ios)), {"exif": ref.to_dict()}) == ref
     px = np.array([[0.0, 0.0], [_W / 2, _H / 2], [_W - 1.0, _H - 1.0], [100.0, 3900.0]])
     for io in ios.values():
         assert np.abs(io.pixel_to_ideal_mm(px) - sfm_io.pixel_to_ideal_mm(px)).max() < 1e-9
+
+
+def test_a_calibrated_camera_keeps_its_interior_orientation_after_the_sfm(
+    tmp_path: Path,
+) -> None:
+    """A refined model of a camera with a protocol is not used: the protocol rules."""
+    ctx, _ = _stage_inputs(tmp_path, refined=True, approximate=False)
+    cam = ctx.inputs.cameras["exif"]
+    ref = dataclasses.replace(cam, principal_point_mm=(0.05, -0.04))
+    name = next(iter(ctx.inputs.image_camera))
+    assert sfm_camera(ctx, name, {"exif": ref.to_dict()}) is cam
+    px = np.array([[0.0, 0.0], [_W - 1.0, _H - 1.0]])
+    plain = interior_orientations(ctx)
+    after = sfm_interior_orientations(ctx, {"exif": ref.to_dict()})
+    for n, io in after.items():
+        assert np.array_equal(io.pixel_to_ideal_mm(px), plain[n].pixel_to_ideal_mm(px))

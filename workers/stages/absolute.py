@@ -47,7 +47,7 @@ from service.photogrammetry.rotation import rotation_from_cam_from_world
 
 from ..errors import InputError, StageFailed
 from ..pipeline import StageContext
-from .interior import interior_orientations
+from .interior import sfm_camera, sfm_interior_orientations
 
 #: Uncertainty of the SfM poses seen in the image (px), added to each measurement's sigma.
 MODEL_PX = 1.0
@@ -81,9 +81,10 @@ def absolute(ctx: StageContext) -> None:
     names: list[str] = meta["images"]
     index = {n: i for i, n in enumerate(names)}
     C, R = model_poses(arr)
-    f = np.array([inputs.camera_of(n).focal_mm for n in names])
-    pp = np.array([inputs.camera_of(n).principal_point_mm for n in names])
-    ios = interior_orientations(ctx)
+    refined = meta.get("refined_cameras")
+    f = np.array([sfm_camera(ctx, n, refined).focal_mm for n in names])
+    pp = np.array([sfm_camera(ctx, n, refined).principal_point_mm for n in names])
+    ios = sfm_interior_orientations(ctx, refined)
     interior_meta = ctx.load("interior")[0]["images"]
     mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in names}
     # GSD in model units: the median depth of the tie points times pixel / focal length.

@@ -37,7 +37,6 @@ from service.photogrammetry.bundle.solver import (
 )
 from service.photogrammetry.bundle.variance import adjust_with_variance_components
 from service.photogrammetry.calibration import CameraCalibration
-from service.photogrammetry.interior import InteriorOrientation
 from service.photogrammetry.rotation import (
     angles_from_matrix,
     from_radians,
@@ -46,7 +45,7 @@ from service.photogrammetry.rotation import (
 )
 
 from ..pipeline import StageContext
-from .interior import distortion_of, interior_orientations
+from .interior import sfm_interior_orientations
 
 #: Prior sigmas of an approximate camera's self-calibration (CameraCalibration.approximate):
 #: f 3 % (an EXIF focal length is nominal), principal point 1.5 % of the sensor's long side,
@@ -194,24 +193,6 @@ def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
     return np.stack(angles_from_matrix(M @ R), axis=-1)
 
 
-def _refined_ios(
-    ctx: StageContext, ios: dict[str, InteriorOrientation], refined: dict[str, Any] | None
-) -> None:
-    """Control measurements of images of a camera that the SfM refined: ideal mm through the
-    refined model about the refined principal point, as that stage corrected the tie
-    observations (in place; the interior stage's orientation has the approximate one)."""
-    if not refined:
-        return
-    meta = ctx.load("interior")[0]["images"]
-    cam_of = ctx.inputs.image_camera
-    for name in ios:
-        cam = cam_of[name]
-        if cam in refined and ctx.inputs.cameras[cam].is_approximate:
-            cal = CameraCalibration.from_dict(refined[cam])
-            saved = dict(meta[name]["interior"], principal_point_mm=list(cal.principal_point_mm))
-            ios[name] = InteriorOrientation.from_dict(saved, distortion=distortion_of(cal, ctx))
-
-
 def adjust(ctx: StageContext) -> None:
     inputs = ctx.inputs
     opts = ctx.options.adjustment
@@ -263,8 +244,7 @@ def adjust(ctx: StageContext) -> None:
     obs_mm = [sfm["obs_mm"]]
     obs_s = [np.broadcast_to(tie_sigma, (len(names),))[sfm["obs_image"]]]
     pidx = {p.name: n_tie + a for a, p in enumerate(measured)}
-    ios = interior_orientations(ctx)
-    _refined_ios(ctx, ios, sfm_meta.get("refined_cameras"))
+    ios = sfm_interior_orientations(ctx, sfm_meta.get("refined_cameras"))
     for o in abs_meta["control_observations"]:
         i = index[o["image"]]
         obs_i.append(np.array([i]))

@@ -62,6 +62,36 @@ def interior_orientations(ctx: StageContext) -> dict[str, InteriorOrientation]:
     }
 
 
+def sfm_camera(ctx: StageContext, image: str, refined: dict[str, Any] | None) -> CameraCalibration:
+    """The camera an image's SfM pose refers to: for a camera with approximate fields (no
+    protocol) that the SfM stage refined, the refined camera (its ``refined_cameras``); for
+    every other camera, its calibration."""
+    name = ctx.inputs.image_camera[image]
+    cam = ctx.inputs.cameras[name]
+    if refined and name in refined and cam.is_approximate:
+        return CameraCalibration.from_dict(refined[name])
+    return cam
+
+
+def sfm_interior_orientations(
+    ctx: StageContext, refined: dict[str, Any] | None
+) -> dict[str, InteriorOrientation]:
+    """:func:`interior_orientations` for the stages after the SfM: images of a camera that the
+    SfM refined measure in ideal mm through the refined model about the refined principal
+    point, as that stage corrected the tie observations (one rule for the absolute and the
+    adjust stages)."""
+    ios = interior_orientations(ctx)
+    if not refined:
+        return ios
+    meta = ctx.load("interior")[0]["images"]
+    for name in ios:
+        cal = sfm_camera(ctx, name, refined)
+        if cal is not ctx.inputs.camera_of(name):
+            saved = dict(meta[name]["interior"], principal_point_mm=list(cal.principal_point_mm))
+            ios[name] = InteriorOrientation.from_dict(saved, distortion=distortion_of(cal, ctx))
+    return ios
+
+
 def _read_gray(ctx: StageContext, name: str) -> np.ndarray:
     img = cv2.imread(str(ctx.inputs.image_dir / name), cv2.IMREAD_GRAYSCALE)
     if img is None:
