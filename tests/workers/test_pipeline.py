@@ -517,17 +517,19 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     acc = _accuracy(block, work)
     adjusted = json.loads((work / "stages" / "adjust.json").read_text())
     print(f"consumer adjusted: {acc}, {adjusted['iterations']} iterations")
-    # Measured: check points 0.30 GSD in plan, 2.3 GSD in height, sigma0 1.00, 42-60
-    # iterations in the last adjustment (of 4, with its snooping rounds). f is held at its
-    # EXIF value (correlation 0.997 with the mean flying height, PITFALLS.md), 1 % off the
-    # truth: the projection centres are 9 GSD off in height, the check points (fitted to the
-    # control) not. The same tie points with the true interior orientation give 0.31 and
-    # 1.1 GSD, sigma0 1.00. Before the calibration damping was predicted with the scale it is
-    # solved with (service/photogrammetry/bundle/solver.py) the third adjustment stopped
-    # crawling along the principal point / attitudes.
+    # Measured: check points 0.19 GSD in plan, 0.97 GSD in height (seed 12 of the same
+    # block: 0.29, 1.14); the same tie points with the true interior orientation gave 0.31 and
+    # 1.1 GSD. (2.3 GSD in height before the absolute stage intersected the control through
+    # the refined camera, workers/stages/interior.sfm_camera.) f is held at its EXIF value
+    # (correlation 0.997 with the mean flying height, PITFALLS.md), 1 % off the truth: the
+    # projection centres are 8 GSD off in height, the check points (fitted to the control)
+    # not; the reported sigmas carry the held f's prior (3 %, solver._consider), so the
+    # centres' error / sigma is 0.66 (0.44) instead of 11 when f counted as exact. Holding
+    # the K and P corrections at zero changes the check points by under 0.05 GSD.
     assert acc["oriented"] == acc["images"] == 8
     assert acc["check_xy"] <= 0.5, acc
-    assert acc["check_z"] <= 3.5, acc
+    assert acc["check_z"] <= 1.6, acc
+    assert 0.3 <= acc["eo_error_over_sigma"] <= 1.4, acc  # not optimistic
     assert 0.9 < acc["sigma0"] < 1.1, acc
 
 
