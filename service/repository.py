@@ -423,6 +423,10 @@ def delete_camera(s: Session, project_id: str, camera_id: str) -> None:
 # ----------------------------------------------------------------------------- images
 
 
+#: Tries of an upload whose new EXIF cameras another request made at the same moment.
+_EXIF_CAMERA_ATTEMPTS = 3
+
+
 def add_images(
     s: Session, storage: Storage, project_id: str, camera_id: str | None, uploads: list[Upload]
 ) -> list[Image]:
@@ -479,12 +483,13 @@ def add_images(
     rows: list[Image] = []
     committed: list[str] = []
     try:
-        for u, info, c in zip(uploads, infos, cams, strict=True):
-            image_id = new_id()
+        ids = [new_id() for _ in uploads]
+        for u, info, image_id in zip(uploads, infos, ids, strict=True):
             rel = storage.image_rel(project_id, image_id, info.suffix)
             storage.commit(u, rel)
             committed.append(rel)
-            rows.append(
+        for attempt in range(_EXIF_CAMERA_ATTEMPTS):
+            rows = [
                 Image(
                     id=image_id,
                     project_id=project_id,
@@ -497,11 +502,37 @@ def add_images(
                     path=rel,
                     created_at=utcnow(),
                 )
-            )
-        s.add_all(new_cameras)
-        s.flush()
-        s.add_all(rows)
-        _commit(s, "an image or camera of that name was added concurrently")
+                for u, info, c, image_id, rel in zip(
+                    uploads, infos, cams, ids, committed, strict=True
+                )
+            ]
+            try:
+                s.add_all(new_cameras)
+                s.flush()
+                s.add_all(rows)
+                _commit(s, "an image or camera of that name was added concurrently")
+                break
+            except (IntegrityError, Conflict):
+                s.rollback()
+                # Another request made the camera of the same EXIF identity at the same
+                # moment: take the one it made (the rules of _cameras_from_exif) and try
+                # again. A clash of image names stays a conflict.
+                if cam is not None or not new_cameras or attempt + 1 == _EXIF_CAMERA_ATTEMPTS:
+                    raise Conflict(
+                        "an image or camera of that name was added concurrently"
+                    ) from None
+                taken = set(
+                    s.scalars(
+                        select(Image.name).where(
+                            Image.project_id == project_id, Image.name.in_(seen)
+                        )
+                    )
+                )
+                if taken:
+                    raise Conflict(
+                        f"image(s) already in the project: {', '.join(sorted(taken))}"
+                    ) from None
+                cams, new_cameras = _cameras_from_exif(s, project_id, uploads, infos)
     except BaseException:
         for rel in committed:
             storage.delete(rel)

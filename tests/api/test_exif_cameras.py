@@ -272,3 +272,65 @@ def test_openapi_documents_exif_cameras(env: Env) -> None:
     form = upload["requestBody"]["content"]["multipart/form-data"]["schema"]
     assert form["required"] == ["files"]
     assert "EXIF" in form["properties"]["camera_id"]["description"]
+
+
+def test_two_uploads_of_a_new_exif_camera_at_the_same_moment_share_it(
+    env: Env, monkeypatch: Any
+) -> None:
+    """Two requests that both find no camera for the same EXIF identity: the second one to
+    commit clashes on the camera's name, takes the camera the first one made and succeeds
+    (was 409 "added concurrently"). The race is made deterministic: the first request's
+    camera plan is made, then the other upload runs to its end, then the first commits."""
+    from service import repository
+
+    pid = _project(env)
+    original = repository._cameras_from_exif
+    calls = {"n": 0}
+    other: dict[str, Any] = {}
+
+    def racing(*args: Any, **kw: Any) -> Any:
+        plan = original(*args, **kw)
+        calls["n"] += 1
+        if calls["n"] == 1:  # the other request, start to end, inside this one's window
+            other["r"] = _upload(env, pid, [("B.jpg", exif_jpeg(serial="R1", seed=2))])
+        return plan
+
+    monkeypatch.setattr(repository, "_cameras_from_exif", racing)
+    r = _upload(env, pid, [("A.jpg", exif_jpeg(serial="R1", seed=1))])
+    assert other["r"].status_code == 201, other["r"].text
+    assert r.status_code == 201, r.text
+    assert calls["n"] == 3  # A's plan, B's plan, A's second plan after the clash
+    (cam,) = _cameras(env, pid)
+    assert r.json()["items"][0]["camera_id"] == cam["id"]
+    assert other["r"].json()["items"][0]["camera_id"] == cam["id"]
+    names = {i["name"] for i in env.get(f"/v1/projects/{pid}/images").json()["items"]}
+    assert names == {"A.jpg", "B.jpg"}
+
+
+def test_an_image_name_taken_at_the_same_moment_is_still_a_conflict(
+    env: Env, monkeypatch: Any
+) -> None:
+    """The retry is for the camera only: the same image name uploaded by another request in
+    the window is 409 naming it, and the loser leaves no file or camera behind."""
+    from service import repository
+
+    pid = _project(env)
+    original = repository._cameras_from_exif
+    other: dict[str, Any] = {}
+
+    def racing(*args: Any, **kw: Any) -> Any:
+        plan = original(*args, **kw)
+        if not other:
+            other["r"] = None  # the other request's own plan does not race again
+            other["r"] = _upload(env, pid, [("A.jpg", exif_jpeg(serial="R2", seed=2))])
+        return plan
+
+    monkeypatch.setattr(repository, "_cameras_from_exif", racing)
+    before = {p for p in env.data_dir.rglob("*") if p.is_file()}
+    r = _upload(env, pid, [("A.jpg", exif_jpeg(serial="R2", seed=1))])
+    assert other["r"].status_code == 201, other["r"].text
+    assert_problem(r, 409, "A.jpg")
+    assert len(_cameras(env, pid)) == 1
+    after = {p for p in env.data_dir.rglob("*") if p.is_file()}
+    stored = [p for p in after - before if "images" in p.parts]
+    assert len(stored) == 1, stored  # B's upload only
