@@ -96,6 +96,11 @@ CRAWL_CONFIRM = 3
 #: along a weak direction: rates 1.25-1.8 on blocks with planimetric control that then
 #: converged), not a crawl.
 CRAWL_GROWING = 1.2
+#: A run judged crawling whose remaining cost decrease (the geometric series of the last
+#: decrease at the measured rate) is below this squared times sigma0^2 is converged, not
+#: failed: the parameters are then within this many of their standard deviations of the
+#: minimum, in every direction (see :meth:`_Solver.run`).
+CRAWL_STATISTICAL_TOLERANCE = 0.1
 
 _SINGULAR = (
     "reduced camera system is singular: the datum is not fixed or a part of the block is not "
@@ -773,6 +778,7 @@ class _Solver:
         self.chosen: str = "choose"
         self.pause_at_plateau = False
         self.paused = False
+        self.statistical_stop: str | None = None
         self.cal_scale = np.ones((self.n_cam, 8))
 
     def reduced(
@@ -982,6 +988,26 @@ class _Solver:
         self.chosen = "banded" if self.band_width <= max(60, n // 6) else "sparse_lu"
         return self.solve(data, rhs, G)
 
+    def redundancy(self) -> int:
+        """Observation equations minus unknowns of this system (as :func:`_statistics`)."""
+        d, s = self.d, self.s
+        n_eq = 2 * len(s.order) + int(np.isfinite(d.ctrl_sig).sum())
+        n_eq += 3 * len(d.gnss_idx) + 3 * len(d.imu_idx) + int(np.count_nonzero(d.cal_w))
+        n_unk = 6 * self.k - len(self.fixed) + 3 * len(np.unique(s.op))
+        n_unk += int(self.cal_mask.sum()) - (7 if self.inner else 0)
+        return n_eq - n_unk
+
+    def _at_minimum(self, last_decrease: float, rate: float, cost: float) -> bool:
+        """Whether a run shrinking its cost decrease by ``rate`` per step is within
+        ``CRAWL_STATISTICAL_TOLERANCE`` sigma of the minimum (:meth:`run`)."""
+        if not 0.0 < rate < 1.0 or last_decrease < 0:
+            return False
+        redundancy = self.redundancy()
+        if redundancy <= 0:
+            return False
+        remaining = last_decrease * rate / (1.0 - rate)
+        return remaining <= CRAWL_STATISTICAL_TOLERANCE**2 * cost / redundancy
+
     def run(self, st: _State) -> tuple[_State, _Linear, int, bool]:
         """Levenberg-Marquardt from ``st``; the last state, its linearisation, the iteration
         count and whether it converged.
@@ -1003,7 +1029,15 @@ class _Solver:
           will not converge (a parameter direction the block hardly determines, along which
           the damped steps creep); the verdict must hold at ``CRAWL_CONFIRM`` accepted steps
           in a row. Not with a robust loss, whose iteratively reweighted steps converge
-          linearly by design (Holland & Welsch 1977).
+          linearly by design (Holland & Welsch 1977). A crawl that is already statistically at
+          the minimum converges instead: near it the cost is ``F(x) = F* + (x - x*)' N (x -
+          x*)`` with the normal matrix ``N``, and the estimate's covariance is ``sigma0^2
+          N^-1``, so ``(F(x) - F*) / sigma0^2`` is the squared Mahalanobis distance to the
+          minimum in the estimate's own uncertainty, the largest over all linear functions of
+          the parameters of (their distance / their sigma)^2 (Cauchy-Schwarz). With the
+          decrease shrinking by ``r`` per step, ``F(x) - F* ~ d_abs r / (1 - r)``; below
+          ``CRAWL_STATISTICAL_TOLERANCE^2 sigma0^2`` (0.1 sigma) the run has converged for
+          every purpose of the statistics (sigma0 from the current cost and the redundancy).
 
         The damping of the calibration parameters scales the diagonal of their reduced block
         (:meth:`_border`), and the predicted decrease ``dx' g + lam dx' D dx`` (Madsen,
@@ -1111,6 +1145,16 @@ class _Solver:
                             else np.log(o.function_tolerance / decreases[-1]) / np.log(rate)
                         )
                     crawl_verdicts = crawl_verdicts + 1 if need > 2 * (o.max_iterations - it) else 0
+                    if crawl_verdicts >= CRAWL_CONFIRM and self._at_minimum(
+                        old_cost - lin.cost, rate, lin.cost
+                    ):
+                        converged = True
+                        self.statistical_stop = (
+                            f"converged within {CRAWL_STATISTICAL_TOLERANCE} sigma of the "
+                            f"minimum after {it} iterations (cost decrease shrinking by "
+                            f"{rate:.2f} per step)"
+                        )
+                        break
                     if crawl_verdicts >= CRAWL_CONFIRM:
                         self.failure = (
                             f"crawling: after {it} iterations the cost decrease per step "
@@ -1367,6 +1411,8 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             total_iterations += its
         if not converged:
             raise _no_convergence(problem, solver, st, lin, its)
+        if solver.statistical_stop and solver.statistical_stop not in warnings:
+            warnings.append(f"adjustment {solver.statistical_stop}")
         consider = np.where(
             cal_held & np.isfinite(cal_prior_sig) & (cal_prior_sig > 0), cal_prior_sig, 0.0
         )

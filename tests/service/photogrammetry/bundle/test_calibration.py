@@ -365,6 +365,41 @@ def test_crawl_along_an_undetermined_focal_length_is_named() -> None:
     assert "Z0 of" in weakest, weakest
 
 
+def test_a_crawl_statistically_at_the_minimum_converges(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The crawl of the test above, judged by the statistical stop (solver._Solver.run): its
+    remaining cost decrease at the crawl verdict is 9.5 sigma0^2 (about 3 sigma from the
+    minimum), so at the default 0.1 sigma it still fails (above); with the tolerance opened
+    to 3.5 sigma the same run converges at the verdict, says so in the warnings, and every
+    parameter is within 3.5 of its sigma of the minimum that 100 iterations reach (the
+    Mahalanobis bound holds for every linear function: f and each Z0 checked)."""
+    from service.photogrammetry.bundle import solver as solver_module
+
+    b, k1 = _consumer_block(1)
+    p = _distorted(b, k1, focal_mm=[30.3])
+    o = AdjustmentOptions(
+        blunder_detection=False, self_calibration=ALL, hold_undetermined=False, max_iterations=30
+    )
+    full = adjust(p, dataclasses.replace(o, max_iterations=100))
+    monkeypatch.setattr(solver_module, "CRAWL_STATISTICAL_TOLERANCE", 3.5)
+    r = adjust(p, o)
+    assert r.converged
+    assert r.iterations < full.iterations
+    assert any("sigma of the minimum" in w for w in r.warnings), r.warnings
+    assert r.calibration is not None
+    assert full.calibration is not None
+    assert r.covariance_calibration is not None
+    assert r.covariance_exterior is not None
+    s_f = np.sqrt(r.covariance_calibration[0, 0, 0])
+    assert abs(r.calibration[0, 0] - full.calibration[0, 0]) <= 3.5 * s_f
+    s_z = np.sqrt(r.covariance_exterior[:, 2, 2])
+    assert np.all(np.abs(r.position[:, 2] - full.position[:, 2]) <= 3.5 * s_z)
+    print(
+        f"stopped at {r.iterations} (full {full.iterations}): f {r.calibration[0, 0]:.3f} vs "
+        f"{full.calibration[0, 0]:.3f} (sigma {s_f:.3f}), Z0 max "
+        f"{np.max(np.abs(r.position[:, 2] - full.position[:, 2]) / s_z):.2f} sigma"
+    )
+
+
 def test_a_point_behind_an_image_is_named() -> None:
     """An image started looking up (omega 1 rad off) puts its points behind it: the error
     names the image and a point."""
