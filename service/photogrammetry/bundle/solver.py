@@ -24,7 +24,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, TypedDict, TypeVar
@@ -706,17 +706,17 @@ def _nullspace(st: _State) -> tuple[FloatArray, FloatArray]:
     return G.reshape(6 * k, 7), H.reshape(6 * k, 7)
 
 
-def _check_datum(problem: BundleProblem, d: _Data, ctrl_points: FloatArray) -> None:
-    """Raise when control and GNSS together do not fix the 7 similarity parameters."""
-    rows = []
-    pts = [(ctrl_points[i], d.ctrl_sig[i]) for i in range(len(d.ctrl_idx))]
-    pts += [(problem.gnss_xyz[g], d.gnss_sig[g]) for g in range(len(d.gnss_idx))]
+def _datum_rank(pts: Sequence[tuple[FloatArray, FloatArray]]) -> int:
+    """How many of the 7 similarity parameters (shift, rotation, scale) the given points fix:
+    the rank of the stacked ``d(point)/d(tx, ty, tz, rx, ry, rz, s) = [I, -[x]x, x]`` rows of
+    their given components (finite sigma), ``x`` about their centre (the linearised spatial
+    similarity, e.g. Luhmann et al., Close-Range Photogrammetry, 2014, sec. 4.4.3)."""
     if not pts:
-        return
+        return 0
+    rows = []
     centre = np.mean([p for p, _ in pts], axis=0)
     for p, sig in pts:
         x = p - centre
-        # d(point)/d(tx, ty, tz, rx, ry, rz, s): [I, -[x]x, x]
         Jp = np.zeros((3, 7))
         Jp[:, :3] = np.eye(3)
         Jp[:, 3:6] = -np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]])
@@ -728,7 +728,16 @@ def _check_datum(problem: BundleProblem, d: _Data, ctrl_points: FloatArray) -> N
     sv: FloatArray = (
         np.linalg.svd(A / max(np.abs(A).max(), 1.0), compute_uv=False) if len(A) else np.zeros(0)
     )
-    rank = int(np.sum(sv > 1e-9 * (sv[0] if len(sv) else 1.0)))
+    return int(np.sum(sv > 1e-9 * (sv[0] if len(sv) else 1.0)))
+
+
+def _check_datum(problem: BundleProblem, d: _Data, ctrl_points: FloatArray) -> None:
+    """Raise when control and GNSS together do not fix the 7 similarity parameters."""
+    pts = [(ctrl_points[i], d.ctrl_sig[i]) for i in range(len(d.ctrl_idx))]
+    pts += [(problem.gnss_xyz[g], d.gnss_sig[g]) for g in range(len(d.gnss_idx))]
+    if not pts:
+        return
+    rank = _datum_rank(pts)
     if rank < 7:
         n_full = int(np.sum(np.all(np.isfinite(d.ctrl_sig), axis=1)))
         raise DegenerateConfiguration(
@@ -1145,8 +1154,15 @@ class _Solver:
 # The public entry point.
 
 
-def _check_geometry(problem: BundleProblem, used: IntArray) -> None:
-    """Named errors for images with too few observations and blocks that fall apart."""
+def _check_geometry(problem: BundleProblem, used: IntArray, ctrl_sig: FloatArray) -> list[str]:
+    """Named errors for images with too few observations and blocks that fall apart.
+
+    A block that falls into parts that share no points is accepted when every part has a
+    datum of its own: its control points (``ctrl_sig``: the sigmas of the control still used,
+    inf where not given) and GNSS centres fix all 7 similarity parameters
+    (:func:`_datum_rank`); the control then ties the parts together in the object frame.
+    Returns a note naming the parts for the warnings (empty for a connected block).
+    """
     k, n = problem.n_images, problem.n_points
     oi, op = problem.obs_image[used], problem.obs_point[used]
     counts = np.bincount(oi, minlength=k)
@@ -1159,14 +1175,36 @@ def _check_geometry(problem: BundleProblem, used: IntArray) -> None:
     _, comp_all = scipy.sparse.csgraph.connected_components(graph, directed=False)
     comp = comp_all[:k]
     labels = np.unique(comp)
-    if labels.size > 1:
-        groups = [[problem.image_names[i] for i in np.flatnonzero(comp == c)] for c in labels]
+    if labels.size <= 1:
+        return []
+    groups = [[problem.image_names[i] for i in np.flatnonzero(comp == c)] for c in labels]
+
+    def shown(g: list[str]) -> str:
+        return "[" + ", ".join(g[:5]) + (", ..." if len(g) > 5 else "") + "]"
+
+    ctrl = np.flatnonzero(np.isfinite(ctrl_sig).any(axis=1))
+    gnss_comp = comp[problem.gnss_image] if problem.gnss_image.size else np.zeros(0, np.int64)
+    ranks = []
+    for c in labels:
+        pts = [(problem.control_xyz[j], ctrl_sig[j]) for j in ctrl if comp_all[k + j] == c]
+        pts += [
+            (problem.gnss_xyz[g], problem.gnss_sigma_m[g]) for g in np.flatnonzero(gnss_comp == c)
+        ]
+        ranks.append(_datum_rank(pts))
+    if min(ranks) < 7:
         described = "; ".join(
-            "[" + ", ".join(g[:5]) + (", ..." if len(g) > 5 else "") + "]" for g in groups
+            shown(g) + ("" if r == 7 else f" (control and GNSS fix {r} of its 7 datum parameters)")
+            for g, r in zip(groups, ranks, strict=True)
         )
         raise DegenerateConfiguration(
-            f"the block falls into {labels.size} parts that share no points: {described}"
+            f"the block falls into {labels.size} parts that share no points: {described}; "
+            "each part needs a datum of its own (3 control points not on a line) or common "
+            "points with the others"
         )
+    return [
+        f"the block falls into {labels.size} parts that share no points, each fixed by its "
+        f"own control: {'; '.join(shown(g) for g in groups)}"
+    ]
 
 
 def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> BundleResult:
@@ -1276,7 +1314,9 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     prechecked = False
     while True:
         used = np.flatnonzero(used_mask)
-        _check_geometry(problem, used)
+        for note in _check_geometry(problem, used, ctrl_sig_all):
+            if note not in warnings:
+                warnings.append(note)
         t0 = time.perf_counter()
         s = _structure(problem.obs_image, problem.obs_point, n, k, used, o.num_threads)
         timings["structure"] = timings.get("structure", 0.0) + time.perf_counter() - t0

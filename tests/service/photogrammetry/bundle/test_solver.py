@@ -213,17 +213,56 @@ def test_image_with_too_few_observations_is_named() -> None:
         adjust(bad, NO_SNOOP)
 
 
-def test_two_blocks_without_common_points_are_named() -> None:
-    p = simulate_block(rng_seed=8, strips=1, images_per_strip=6, control=8).problem
-    # Drop every observation linking images 0-2 with images 3-5.
+def _split_block(seed: int) -> tuple[SyntheticBlock, object, np.ndarray]:
+    """A 1 x 6 strip with every observation linking images 0-2 with images 3-5 dropped
+    (the shared tie points wholly, the shared control points' in the right half), 8 random
+    control points; returns the block, the split problem
+    and the control points that the right half still observes."""
+    block = simulate_block(rng_seed=seed, strips=1, images_per_strip=6, control=8)
+    p = block.problem
     left = np.isin(p.obs_image, [0, 1, 2])
-    pts_left = np.unique(p.obs_point[left])
-    pts_right = np.unique(p.obs_point[~left])
-    shared = np.intersect1d(pts_left, pts_right)
-    keep = np.flatnonzero(~(np.isin(p.obs_point, shared) & ~left))
-    bad = _subset(p, keep)
-    with pytest.raises(DegenerateConfiguration, match="2 parts"):
+    shared = np.intersect1d(np.unique(p.obs_point[left]), np.unique(p.obs_point[~left]))
+    tie = p.point_role[p.obs_point] == PointRole.TIE
+    drop = np.isin(p.obs_point, shared) & (~left | tie)
+    split = _subset(p, np.flatnonzero(~drop))
+    ctrl = np.flatnonzero(p.point_role == PointRole.CONTROL)
+    right = np.intersect1d(ctrl, split.obs_point[~np.isin(split.obs_image, [0, 1, 2])])
+    return block, split, right
+
+
+def test_two_blocks_without_common_points_are_named() -> None:
+    """A part without control of its own is refused and named with its datum defect."""
+    _block, split, right = _split_block(8)
+    assert right.size >= 1
+    # The right half's control becomes tie points: it has no datum of its own.
+    role = split.point_role.copy()
+    role[right] = PointRole.TIE
+    bad = _with(split, point_role=role)
+    with pytest.raises(DegenerateConfiguration, match=r"2 parts.*fix 0 of its 7 datum"):
         adjust(bad, NO_SNOOP)
+
+
+def test_parts_each_with_control_of_their_own_are_adjusted_together() -> None:
+    """Two halves of a strip that share no point, each with >= 3 control points not on a
+    line: one adjustment, named in the warnings, the projection centres as good as those of
+    the connected strip (within 2x and 0.5 m at 1500 m flying height, 2 cm control)."""
+    block, split, right = _split_block(8)
+    assert right.size >= 3
+    r = adjust(split, NO_SNOOP)
+    assert r.converged
+    assert any(
+        "2 parts that share no points, each fixed by its own control" in w for w in r.warnings
+    )
+    err = np.linalg.norm(r.position - block.true_position, axis=1)
+    full = adjust(block.problem, NO_SNOOP)
+    err_full = np.linalg.norm(full.position - block.true_position, axis=1)
+    assert err.max() < max(2 * err_full.max(), 0.5), (err, err_full)
+    assert 0.8 < r.sigma0 < 1.25
+    # Two control points left in the right half: 7 parameters not fixed there, refused.
+    role = split.point_role.copy()
+    role[right[2:]] = PointRole.TIE
+    with pytest.raises(DegenerateConfiguration, match="fix 6 of its 7 datum"):
+        adjust(_with(split, point_role=role), NO_SNOOP)
 
 
 def test_converges_from_a_poor_start() -> None:
