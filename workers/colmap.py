@@ -537,7 +537,13 @@ class Reconstruction:
         COLMAP tracks can hold two observations of one point in the same image (PITFALLS.md);
         they are kept and flagged here.
     other_models : tuple of tuple of str
-        Image names of every other model pycolmap built (not used further).
+        Image names of every other model pycolmap built that holds images not in this one.
+    parts : tuple of Reconstruction
+        Those other models (without the images of this one, checked as this one: images with
+        too few 3D points deregistered, single-image points deleted), each in its own
+        arbitrary frame, for a join through control by a later stage; only those left with
+        at least 2 images, largest first. Their ``parts``, ``other_models`` and
+        ``unregistered`` are empty.
     unregistered : mapping name -> str
         Every image of the database that is not in the model, with the reason.
     deregistered : mapping name -> int
@@ -572,6 +578,7 @@ class Reconstruction:
     seconds: float = 0.0
     warnings: tuple[str, ...] = field(default=())
     joined: Mapping[str, str] = field(default_factory=dict)
+    parts: tuple[Reconstruction, ...] = field(default=())
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -1666,9 +1673,48 @@ def reconstruct(
     warnings = list(result.warnings)
     if n_single:
         warnings.append(f"{n_single} points left with one image after deregistration deleted")
+    parts = _separate_parts(recs[1:], registered, database_path, state, output_dir, opts, t0)
     return dataclasses.replace(
-        result, warnings=tuple(warnings), seconds=time.perf_counter() - t0, joined=joined
+        result,
+        warnings=tuple(warnings),
+        seconds=time.perf_counter() - t0,
+        joined=joined,
+        parts=parts,
     )
+
+
+def _separate_parts(
+    other_recs: Sequence[pycolmap.Reconstruction],
+    registered: set[str],
+    database_path: Path,
+    state: _DbState,
+    output_dir: Path,
+    opts: MapperOptions,
+    t0: float,
+) -> tuple[Reconstruction, ...]:
+    """The other models without the kept model's images, checked and converted
+    (:attr:`Reconstruction.parts`); each saved to ``output_dir / "part<k>"``."""
+    parts: list[Reconstruction] = []
+    for stale in output_dir.glob("part*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    for other in other_recs:
+        for iid in list(other.reg_image_ids()):
+            if str(other.image(iid).name) in registered:
+                other.deregister_frame(int(other.image(iid).frame_id))
+        _drop_weak_images(other, int(opts.min_points_per_image))
+        _drop_single_image_points(other)
+        if other.num_reg_images() < 2 or other.num_points3D() == 0:
+            continue
+        part_dir = output_dir / f"part{len(parts) + 1}"
+        if part_dir.exists():
+            shutil.rmtree(part_dir)
+        part_dir.mkdir(parents=True)
+        try:
+            other.write_binary(part_dir)
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise MappingError(f"cannot write the model to {part_dir}: {exc}") from exc
+        parts.append(_convert(database_path, other, state, (), {}, {}, part_dir, t0))
+    return tuple(parts)
 
 
 def _join_weak_parts(

@@ -291,6 +291,10 @@ class SynthOptions:
         in the flight that lowers the forward overlap between them and the rest of strip 0 to
         ``strip_end_overlap`` (:func:`simulate_block`). Needs a number of control points
         (``control=8``), not a perimeter layout.
+    strip_end_control : int
+        That many more control points seen only by images of the strip end (at least 2):
+        with a small ``strip_end_overlap`` (e.g. 0.02, too little to match) the end is a
+        separate model that only its own control can place (:func:`simulate_block`).
     fiducial_shape, fiducial_size_mm, fiducial_polarity
         Film only: the fiducial marks' kind (dot, cross, ring_dot, ring, cross_ring, square),
         diameter (mm; default 1.2 mm, larger on coarse scans so that a mark stays >= 6 px
@@ -330,6 +334,7 @@ class SynthOptions:
     # a weak strip end (module and class text)
     strip_end_images: int = 0
     strip_end_overlap: float = 0.45
+    strip_end_control: int = 0
     # Fiducial marks of film scans.
     fiducial_shape: str = "dot"
     fiducial_size_mm: float | None = None
@@ -551,6 +556,7 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         control_blunder_m=float(o.wrong_control_m),
         strip_end_images=int(o.strip_end_images),
         strip_end_overlap=float(o.strip_end_overlap) if o.strip_end_images else None,
+        strip_end_control=int(o.strip_end_control),
     )
     k = int(block.true_position.shape[0])
     scan_rng = np.random.default_rng(np.random.SeedSequence([int(o.seed), 5, 1]))

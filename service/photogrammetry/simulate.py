@@ -529,6 +529,7 @@ def simulate_block(
     control_blunder_m: float = 1.0,
     strip_end_images: int = 0,
     strip_end_overlap: float | None = None,
+    strip_end_control: int = 0,
 ) -> SyntheticBlock:
     """A seeded synthetic aerial block with known truth (see the module docstring).
 
@@ -601,6 +602,10 @@ def simulate_block(
         the forward overlap between the last of them and the next image of strip 0 is
         ``strip_end_overlap`` instead of ``forward_overlap`` (below ``forward_overlap``; below
         half of it no point is seen from both sides of the gap and a third image).
+    strip_end_control : int
+        That many more control points (after the others) at random positions seen by at
+        least 2 images of the strip end and by no other image: control of its own, for a
+        strip end that shares too little with the block to be joined by tie points.
 
     Returns
     -------
@@ -747,6 +752,38 @@ def simulate_block(
     if int(check_points) < 0:
         raise ShapeMismatch(f"check_points: must be >= 0, got {check_points}")
     X_chk, cand_chk, sel_chk = random_sites(int(check_points))
+    if int(strip_end_control) < 0:
+        raise ShapeMismatch(f"strip_end_control: must be >= 0, got {strip_end_control}")
+    if int(strip_end_control):
+        if not n_end:
+            raise ShapeMismatch("strip_end_control: needs strip_end_images")
+        end = lay.grid[0, :n_end]
+        x_end = lay.position[end, 0]
+        y_end = lay.position[end, 1]
+        xs_: list[FloatArray] = []
+        for _ in range(50):
+            XY = crng.uniform(
+                [x_end.min() - lay.bound[0], y_end.min() - lay.bound[1]],
+                [x_end.max() + lay.bound[0], y_end.max() + lay.bound[1]],
+                (200, 2),
+            )
+            Xc = np.column_stack([XY, terrain.height(x=XY[:, 0], y=XY[:, 1])])
+            cand, seen = _visible(lay, Xc, R_true, f, pp)
+            in_end = np.isin(cand, end) & seen
+            good = (in_end.sum(axis=1) >= 2) & ~(seen & ~np.isin(cand, end)).any(axis=1)
+            xs_.append(Xc[good])
+            if sum(len(x) for x in xs_) >= int(strip_end_control):
+                break
+        X_end = np.concatenate(xs_)[: int(strip_end_control)]
+        if len(X_end) < int(strip_end_control):
+            raise TooFewPoints(
+                f"strip_end_control: could not place {strip_end_control} points seen by 2 "
+                "images of the strip end and no other"
+            )
+        cand_end, sel_end = _visible(lay, X_end, R_true, f, pp)
+        X_ctl = np.concatenate([X_ctl, X_end])
+        cand_ctl = np.concatenate([cand_ctl, cand_end])  # one candidate width per layout
+        sel_ctl = np.concatenate([sel_ctl, sel_end])
 
     n_tie, n_ctl, n_chk = X_tie.shape[0], X_ctl.shape[0], X_chk.shape[0]
     X_true = np.concatenate([X_tie, X_ctl, X_chk])

@@ -518,6 +518,19 @@ def test_model_orients_the_strip(scene: Scene, model) -> None:
     assert set(rec.unregistered) == {*scene.group, scene.stray}
     assert "overlaps nothing" in rec.unregistered[scene.stray]
     assert all("separate model" in rec.unregistered[n] for n in scene.group)
+    # The separate model kept in its own frame (for a join through control, workers.stages).
+    (part,) = rec.parts
+    assert part.image_names == tuple(scene.group)
+    assert part.parts == ()
+    assert part.other_models == ()
+    assert len(part.xyz) >= 30
+    assert (part.model_dir / "images.bin").exists()
+    est_p = np.array([part.images[n].centre for n in part.image_names])
+    true_p = np.array([scene.truth[n][1] for n in part.image_names])
+    # Its own frame and scale: the centres' distances in proportion to the true ones.
+    d_est = np.linalg.norm(est_p[:, None] - est_p[None], axis=2)[np.triu_indices(3, 1)]
+    d_true = np.linalg.norm(true_p[:, None] - true_p[None], axis=2)[np.triu_indices(3, 1)]
+    np.testing.assert_allclose(d_est / d_est.sum(), d_true / d_true.sum(), atol=0.01)
     for name in rec.image_names:
         img = rec.images[name]
         assert img.camera == CAMERA  # fixed: unchanged by the mapping

@@ -23,14 +23,29 @@ With fewer than 3 usable control points, or control that cannot fix the datum (e
 heights), and GNSS positions of 3 or more oriented images, the same robust similarity maps
 the model's projection centres onto the GNSS positions instead.
 
-Output keys read by adjust: ``excluded_control``, ``dropped_observations``,
-``control_observations``, ``points_initial``, ``frame_centre``, ``control_given_local`` (the
-given coordinates in the adjustment frame; a component not given holds the model's value, so
-it is finite, and its sigma in adjust is infinite).
+5. Separate models of the SfM (``parts`` of the sfm stage: images that share no usable tie
+   points with the block, each model in its own arbitrary frame) are each put into the
+   adjustment frame by their own control (:func:`_place_part`): the control points measured in
+   at least 2 of its images are intersected in its frame as in step 1, the same robust
+   similarity maps them onto their given coordinates and the datum is judged as in step 3; at
+   least 3 control points that fix the datum are needed. A placed part is named ("joined to the
+   block through control points ...") and adjusted with the block (its tie points separate
+   points, the control tying it to the frame); a part its control cannot place is named with
+   the reason and left out.
+
+Output keys read by adjust: ``images`` (the block's and the joined parts' images, in the order
+of the arrays), ``excluded_control``, ``dropped_observations``, ``control_observations``,
+``points_initial``, ``frame_centre``, ``control_given_local`` (the given coordinates in the
+adjustment frame; a component not given holds the model's value, so it is finite, and its
+sigma in adjust is infinite); arrays ``C``, ``R``, ``points`` (tie points) and the tie
+observations ``obs_image``, ``obs_point``, ``obs_mm`` (the sfm stage's, the parts' appended
+with their image and point indices shifted).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -76,7 +91,6 @@ def _angle(rad: float) -> str:
 
 def absolute(ctx: StageContext) -> None:
     inputs = ctx.inputs
-    opts = ctx.options
     meta, arr = ctx.load("sfm")
     names: list[str] = meta["images"]
     index = {n: i for i, n in enumerate(names)}
@@ -86,7 +100,7 @@ def absolute(ctx: StageContext) -> None:
     pp = np.array([sfm_camera(ctx, n, refined).principal_point_mm for n in names])
     ios = sfm_interior_orientations(ctx, refined)
     interior_meta = ctx.load("interior")[0]["images"]
-    mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in names}
+    mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in interior_meta}
     # GSD in model units: the median depth of the tie points times pixel / focal length.
     oi, op = arr["obs_image"], arr["obs_point"]
     px_f = np.array([mm_px[n] for n in names]) / f
@@ -101,114 +115,26 @@ def absolute(ctx: StageContext) -> None:
         if o.image in index:
             by_point.setdefault(o.point, []).append(o)
     _same_spot(ctx, by_point)
-    dropped: list[dict[str, Any]] = []
-    ray_tests: dict[str, dict[str, Any]] = {}
-    model_xyz: dict[str, list[float]] = {}
-    model_sigma: dict[str, float] = {}
-    used_obs: list[dict[str, Any]] = []
-    for p in inputs.points:
-        obs = by_point.get(p.name, [])
-        label = f"{p.role} point '{p.name}'"
-        if len({o.image for o in obs}) < 2:
-            ctx.warnings.append(
-                f"{label} is measured in {len(obs)} oriented image(s): "
-                "outside the block or not measured; left out"
-            )
-            continue
-        xy = np.vstack([ios[o.image].pixel_to_ideal_mm([[o.col, o.row]]) for o in obs])
-        ii = np.array([index[o.image] for o in obs])
-        px = np.array([mm_px[o.image] for o in obs])
-        sig = np.hypot([o.sigma_px for o in obs], MODEL_PX) * px
-        try:
-            cons = intersect_consensus(
-                image_mm=xy,
-                image_index=ii,
-                position=C,
-                rotation=R,
-                focal_mm=f,
-                principal_point_mm=pp,
-                sigma_mm=sig,
-            )
-        except PhotogrammetryError as exc:
-            ctx.warnings.append(f"{label}: {exc}; left out")
-            continue
-        imgs = [o.image for o in obs]
-        if cons.status in ("no_consensus", "ambiguous"):
-            detail = (
-                "its 2 rays (images "
-                + ", ".join(f"'{i}'" for i in imgs)
-                + ") disagree: no test can say which measurement is wrong"
-                if len(obs) == 2
-                else (
-                    f"its {len(obs)} rays (images {', '.join(repr(i) for i in imgs)}) have no "
-                    "consensus"
-                    + (
-                        ": equally large sets agree ("
-                        + "; ".join(
-                            "+".join(repr(imgs[j]) for j in cand) for cand in cons.candidates
-                        )
-                        + "), the data cannot tell which measurement is wrong"
-                        if cons.status == "ambiguous"
-                        else ": no two of them agree"
-                    )
-                )
-            )
-            ctx.warnings.append(f"{label}: {detail}; left out (check its measurements)")
-            ray_tests[p.name] = {"status": cons.status, "images": imgs}
-            continue
-        inliers = cons.inliers.copy()
-        res_px = cons.residual_mm / px
-        for j in np.flatnonzero(~inliers):
-            if res_px[j] <= opts.control_observation_tolerance_px:
-                inliers[j] = True
-        for j in np.flatnonzero(~inliers):
-            dropped.append(
-                {
-                    "image": imgs[j],
-                    "point": p.name,
-                    "residual_px": float(res_px[j]),
-                    "statistic": float(cons.statistic[j]),
-                    "rays_agreeing": int(cons.inliers.sum()),
-                }
-            )
-            ctx.warnings.append(
-                f"measurement of '{p.name}' in image '{imgs[j]}' dropped: {res_px[j]:.1f} px "
-                f"from the intersection of its {int(cons.inliers.sum())} agreeing rays "
-                f"(images {', '.join(repr(imgs[k]) for k in np.flatnonzero(cons.inliers))}); "
-                "a measurement of another target?"
-            )
-        keep = np.flatnonzero(inliers)
-        point, cov = cons.point, cons.covariance
-        if point is None or cov is None or not np.array_equal(inliers, cons.inliers):
-            # rays within the floor taken back: the intersection of all kept rays
-            try:
-                res = intersect(
-                    image_mm=xy[keep],
-                    point_index=np.zeros(keep.size, dtype=np.int64),
-                    image_index=ii[keep],
-                    position=C,
-                    rotation=R,
-                    focal_mm=f,
-                    principal_point_mm=pp,
-                    weights=1.0 / sig[keep] ** 2,
-                )
-            except PhotogrammetryError as exc:
-                ctx.warnings.append(f"{label}: {exc}; left out")
-                continue
-            point, cov = res.points[0], res.cofactor[0]
-        ray_tests[p.name] = {
-            "status": cons.status,
-            "images": imgs,
-            "used": [imgs[j] for j in keep],
-            "residual_px": [float(v) for v in res_px],
-        }
-        model_xyz[p.name] = point.tolist()
-        model_sigma[p.name] = float(np.sqrt(np.trace(cov) / 3.0 + gsd_model**2))
-        used_obs += [
-            {"image": o.image, "point": o.point, "col": o.col, "row": o.row, "sigma_px": o.sigma_px}
-            for j, o in enumerate(obs)
-            if inliers[j]
-        ]
+    in_parts = {n for part in meta.get("parts", []) for n in part["images"]}
+    rays = _intersect_points(
+        ctx,
+        by_point,
+        index,
+        (C, R, f, pp),
+        ios,
+        mm_px,
+        gsd_model,
+        missing=lambda name: (
+            not any(o.image in in_parts for o in inputs.observations if o.point == name)
+        ),
+    )
+    dropped, ray_tests, model_xyz, model_sigma, used_obs = (
+        rays.dropped,
+        rays.ray_tests,
+        rays.model_xyz,
+        rays.model_sigma,
+        rays.used_obs,
+    )
 
     # 2. The datum: control, or GNSS positions of the projection centres.
     control = [p for p in inputs.points if p.role == "control" and p.name in model_xyz]
@@ -358,9 +284,41 @@ def absolute(ctx: StageContext) -> None:
     if not use_gnss:
         for p, row in zip(control, local, strict=True):
             given_local[p.name] = row.tolist()
+    # 5. The separate models of the SfM, each placed by its own control.
+    all_names = list(names)
+    C_all, R_all, pts_all = [C_local], [R_local], [pts_local]
+    obs_image, obs_point, obs_mm = [arr["obs_image"]], [arr["obs_point"]], [arr["obs_mm"]]
+    for k, part in enumerate(meta.get("parts", []), start=1):
+        placed = _place_part(
+            ctx,
+            part["images"],
+            {key[len(f"part{k}_") :]: v for key, v in arr.items() if key.startswith(f"part{k}_")},
+            frame,
+            ios,
+            mm_px,
+            refined,
+        )
+        if placed is None:
+            continue
+        obs_image.append(placed.obs_image + len(all_names))
+        obs_point.append(placed.obs_point + sum(len(x) for x in pts_all))
+        obs_mm.append(placed.obs_mm)
+        all_names += placed.names
+        C_all.append(placed.C)
+        R_all.append(placed.R)
+        pts_all.append(placed.points)
+        excluded += placed.excluded
+        dropped += placed.rays.dropped
+        used_obs += placed.rays.used_obs
+        for name, test in placed.rays.ray_tests.items():
+            ray_tests.setdefault(name, test)
+        for name, row in placed.ctrl_model.items():
+            ctrl_model.setdefault(name, row)
+        for name, row in placed.given_local.items():
+            given_local.setdefault(name, row)
     # Check points (and control left out above) in the adjustment frame; a missing
     # component from the model point.
-    others = [p for p in inputs.points if p.name in model_xyz and p.name not in given_local]
+    others = [p for p in inputs.points if p.name in ctrl_model and p.name not in given_local]
     if others:
         xyz = np.array([[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in others], dtype=float)
         model_crs = frame.from_local(enu=np.array([ctrl_model[p.name] for p in others]))
@@ -390,9 +348,316 @@ def absolute(ctx: StageContext) -> None:
             "ray_tests": ray_tests,
             "points_initial": ctrl_model,
             "control_given_local": given_local,
+            "images": all_names,
         },
-        {"C": C_local, "R": R_local, "points": pts_local},
+        {
+            "C": np.vstack(C_all),
+            "R": np.concatenate(R_all),
+            "points": np.vstack(pts_all),
+            "obs_image": np.concatenate(obs_image).astype(np.int64),
+            "obs_point": np.concatenate(obs_point).astype(np.int64),
+            "obs_mm": np.vstack(obs_mm),
+        },
     )
+
+
+@dataclass
+class _Placed:
+    """A separate model of the SfM in the adjustment frame (:func:`_place_part`)."""
+
+    names: list[str]
+    C: np.ndarray
+    R: np.ndarray
+    points: np.ndarray
+    obs_image: np.ndarray
+    obs_point: np.ndarray
+    obs_mm: np.ndarray
+    rays: _Rays
+    ctrl_model: dict[str, list[float]]
+    given_local: dict[str, list[float]]
+    excluded: list[dict[str, Any]]
+
+
+def _place_part(
+    ctx: StageContext,
+    names: list[str],
+    arr: dict[str, Any],
+    frame: LocalFrame,
+    ios: dict[str, Any],
+    mm_px: dict[str, float],
+    refined: dict[str, Any] | None,
+) -> _Placed | None:
+    """A separate model (its own arbitrary frame, no usable tie points with the block) put
+    into the adjustment frame by its own control, as the block in steps 1-3: the control
+    points measured in at least 2 of its images intersected in its frame, the robust
+    similarity to their given coordinates, the datum judged; at least 3 control points that
+    fix the datum (:func:`~service.photogrammetry.control.control_geometry_defect`,
+    :func:`~service.photogrammetry.control.assess_datum`). Returns None, with the part named
+    and the reason in the warnings, when its control cannot place it."""
+    inputs = ctx.inputs
+    index = {n: i for i, n in enumerate(names)}
+    C, R = model_poses(arr)
+    f = np.array([sfm_camera(ctx, n, refined).focal_mm for n in names])
+    pp = np.array([sfm_camera(ctx, n, refined).principal_point_mm for n in names])
+    oi, op = arr["obs_image"], arr["obs_point"]
+    gsd_model = 1.0
+    if len(oi):
+        depth = np.einsum("kji,kj->ki", R[oi], arr["points"][op] - C[oi])[:, 2]
+        px_f = np.array([mm_px[n] for n in names]) / f
+        gsd_model = float(np.median(np.abs(depth) * px_f[oi]))
+    label = f"a separate model of {len(names)} images ({', '.join(names)})"
+    by_point: dict[str, list[Any]] = {}
+    for o in inputs.observations:
+        if o.image in index:
+            by_point.setdefault(o.point, []).append(o)
+    _same_spot(ctx, by_point)
+    rays = _intersect_points(
+        ctx, by_point, index, (C, R, f, pp), ios, mm_px, gsd_model, missing=lambda name: False
+    )
+    control = [p for p in inputs.points if p.role == "control" and p.name in rays.model_xyz]
+    listed = ", ".join(p.name for p in control) or "none"
+
+    def left_out(why: str) -> None:
+        ctx.warnings.append(f"{label} was left out: {why}")
+
+    if len(control) < 3:
+        left_out(
+            f"{len(control)} control point(s) measured in at least 2 of its images "
+            f"({listed}), 3 needed to place it"
+        )
+        return None
+    ts = np.array([_target_sigma(p) for p in control]).reshape(-1, 3)
+    given = np.array(
+        [[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in control], dtype=float
+    ).reshape(-1, 3)
+    defect = control_geometry_defect(target=given, target_sigma=ts)
+    if defect is not None:
+        left_out(f"its control ({listed}) cannot place it: {defect}")
+        return None
+    src = np.array([rays.model_xyz[p.name] for p in control])
+    src_sigma = np.array([rays.model_sigma[p.name] for p in control])
+    up = R[:, :, 2].mean(axis=0)
+    z0 = float(frame.from_local(enu=np.zeros((1, 3)))[0, 2])
+
+    def local_of(z_fill: np.ndarray) -> np.ndarray:
+        xyz = given.copy()
+        xyz[:, 2] = np.where(np.isfinite(xyz[:, 2]), xyz[:, 2], z_fill)
+        return frame.to_local(xyz=xyz)
+
+    try:
+        local = local_of(np.full(len(given), z0))
+        rob = fit_similarity_robust(
+            source=src, target=local, target_sigma=ts, source_sigma=src_sigma, up=up
+        )
+        if not np.all(np.isfinite(given[:, 2])):
+            local = local_of(frame.from_local(enu=rob.fit.apply(src))[:, 2])
+            rob = fit_similarity_robust(
+                source=src, target=local, target_sigma=ts, source_sigma=src_sigma, up=up
+            )
+    except PhotogrammetryError as exc:
+        left_out(f"no similarity from its control ({listed}): {exc}")
+        return None
+    fit, kept = rob.fit, rob.kept
+    s, Rs, T = fit.scale, fit.rotation, fit.translation
+    C_local = T + s * C @ Rs.T
+    pts_local = T + s * arr["points"] @ Rs.T
+    step = max(1, len(pts_local) // 2000)
+    given_sig = ts[kept][np.isfinite(ts[kept])]
+    assessment = assess_datum(
+        fit=fit,
+        target=np.where(np.isfinite(ts), local, np.nan)[kept],
+        target_sigma=ts[kept],
+        extent=np.vstack([C_local, pts_local[::step]]),
+        tolerance_m=max(3.0 * float(np.median(given_sig)), 3.0 * gsd_model * s),
+    )
+    used = [p.name for p, u in zip(control, kept, strict=True) if u]
+    if assessment.undetermined:
+        left_out(f"its control ({', '.join(used)}) cannot place it: {assessment.reason}")
+        return None
+    excluded: list[dict[str, Any]] = []
+    for e in (int(x) for x in rob.excluded):
+        d = rob.residual[e]
+        dist = float(np.linalg.norm(np.nan_to_num(d)))
+        excluded.append(
+            {
+                "point": control[e].name,
+                "gnss": False,
+                "loo_residual_m": dist,
+                "residual_m": [None if not np.isfinite(v) else float(v) for v in d],
+                "sigma_m": float(np.sqrt(np.nansum(rob.sigma_residual[e] ** 2))),
+                "statistic": float(rob.statistic[e]),
+                "p_value": float(rob.p_value[e]),
+            }
+        )
+        ctx.warnings.append(
+            f"control point '{control[e].name}' excluded from the placing of {label}: its "
+            f"given coordinates are {dist:.2f} m from where the others put it"
+        )
+    for w in assessment.weak:
+        size = _angle(w.sigma) if w.kind == "rotation" else f"{1e6 * w.sigma:.0f} ppm"
+        ctx.warnings.append(
+            f"weak placing of {label} by its control: {w.name} has a standard deviation of "
+            f"{size} (moves its edge by {w.effect_m:.2f} m); control that would fix it: "
+            f"{w.advice}"
+        )
+    res = np.where(np.isfinite(ts[kept]), local[kept] - fit.apply(src[kept]), np.nan)
+    rms = float(np.sqrt(np.nanmean(res**2)))
+    ctx.warnings.append(
+        f"{label} joined to the block through control points {', '.join(used)} "
+        f"(similarity residuals {rms:.3f} m RMS)"
+    )
+    return _Placed(
+        names=list(names),
+        C=C_local,
+        R=np.einsum("ij,kjl->kil", Rs, R),
+        points=pts_local,
+        obs_image=np.asarray(oi, dtype=np.int64),
+        obs_point=np.asarray(op, dtype=np.int64),
+        obs_mm=np.asarray(arr["obs_mm"]),
+        rays=rays,
+        ctrl_model={n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in rays.model_xyz.items()},
+        given_local={p.name: row.tolist() for p, row in zip(control, local, strict=True)},
+        excluded=excluded,
+    )
+
+
+@dataclass
+class _Rays:
+    """The control and check points intersected in one model (:func:`_intersect_points`)."""
+
+    dropped: list[dict[str, Any]]
+    ray_tests: dict[str, dict[str, Any]]
+    model_xyz: dict[str, list[float]]
+    model_sigma: dict[str, float]
+    used_obs: list[dict[str, Any]]
+
+
+def _intersect_points(
+    ctx: StageContext,
+    by_point: dict[str, list[Any]],
+    index: dict[str, int],
+    model: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    ios: dict[str, Any],
+    mm_px: dict[str, float],
+    gsd_model: float,
+    missing: Callable[[str], bool] = lambda name: True,
+) -> _Rays:
+    """Step 1 of the module docstring in one model (projection centres ``C``, rotations
+    ``R``, focal lengths and principal points of the images ``index``, model units);
+    ``missing(name)`` says whether a point measured in fewer than 2 of its images is named
+    as left out."""
+    C, R, f, pp = model
+    dropped: list[dict[str, Any]] = []
+    ray_tests: dict[str, dict[str, Any]] = {}
+    model_xyz: dict[str, list[float]] = {}
+    model_sigma: dict[str, float] = {}
+    used_obs: list[dict[str, Any]] = []
+    for p in ctx.inputs.points:
+        obs = by_point.get(p.name, [])
+        label = f"{p.role} point '{p.name}'"
+        if len({o.image for o in obs}) < 2:
+            if not missing(p.name):
+                continue
+            ctx.warnings.append(
+                f"{label} is measured in {len(obs)} oriented image(s): "
+                "outside the block or not measured; left out"
+            )
+            continue
+        xy = np.vstack([ios[o.image].pixel_to_ideal_mm([[o.col, o.row]]) for o in obs])
+        ii = np.array([index[o.image] for o in obs])
+        px = np.array([mm_px[o.image] for o in obs])
+        sig = np.hypot([o.sigma_px for o in obs], MODEL_PX) * px
+        try:
+            cons = intersect_consensus(
+                image_mm=xy,
+                image_index=ii,
+                position=C,
+                rotation=R,
+                focal_mm=f,
+                principal_point_mm=pp,
+                sigma_mm=sig,
+            )
+        except PhotogrammetryError as exc:
+            ctx.warnings.append(f"{label}: {exc}; left out")
+            continue
+        imgs = [o.image for o in obs]
+        if cons.status in ("no_consensus", "ambiguous"):
+            detail = (
+                "its 2 rays (images "
+                + ", ".join(f"'{i}'" for i in imgs)
+                + ") disagree: no test can say which measurement is wrong"
+                if len(obs) == 2
+                else (
+                    f"its {len(obs)} rays (images {', '.join(repr(i) for i in imgs)}) have no "
+                    "consensus"
+                    + (
+                        ": equally large sets agree ("
+                        + "; ".join(
+                            "+".join(repr(imgs[j]) for j in cand) for cand in cons.candidates
+                        )
+                        + "), the data cannot tell which measurement is wrong"
+                        if cons.status == "ambiguous"
+                        else ": no two of them agree"
+                    )
+                )
+            )
+            ctx.warnings.append(f"{label}: {detail}; left out (check its measurements)")
+            ray_tests[p.name] = {"status": cons.status, "images": imgs}
+            continue
+        inliers = cons.inliers.copy()
+        res_px = cons.residual_mm / px
+        for j in np.flatnonzero(~inliers):
+            if res_px[j] <= ctx.options.control_observation_tolerance_px:
+                inliers[j] = True
+        for j in np.flatnonzero(~inliers):
+            dropped.append(
+                {
+                    "image": imgs[j],
+                    "point": p.name,
+                    "residual_px": float(res_px[j]),
+                    "statistic": float(cons.statistic[j]),
+                    "rays_agreeing": int(cons.inliers.sum()),
+                }
+            )
+            ctx.warnings.append(
+                f"measurement of '{p.name}' in image '{imgs[j]}' dropped: {res_px[j]:.1f} px "
+                f"from the intersection of its {int(cons.inliers.sum())} agreeing rays "
+                f"(images {', '.join(repr(imgs[k]) for k in np.flatnonzero(cons.inliers))}); "
+                "a measurement of another target?"
+            )
+        keep = np.flatnonzero(inliers)
+        point, cov = cons.point, cons.covariance
+        if point is None or cov is None or not np.array_equal(inliers, cons.inliers):
+            # rays within the floor taken back: the intersection of all kept rays
+            try:
+                res = intersect(
+                    image_mm=xy[keep],
+                    point_index=np.zeros(keep.size, dtype=np.int64),
+                    image_index=ii[keep],
+                    position=C,
+                    rotation=R,
+                    focal_mm=f,
+                    principal_point_mm=pp,
+                    weights=1.0 / sig[keep] ** 2,
+                )
+            except PhotogrammetryError as exc:
+                ctx.warnings.append(f"{label}: {exc}; left out")
+                continue
+            point, cov = res.points[0], res.cofactor[0]
+        ray_tests[p.name] = {
+            "status": cons.status,
+            "images": imgs,
+            "used": [imgs[j] for j in keep],
+            "residual_px": [float(v) for v in res_px],
+        }
+        model_xyz[p.name] = point.tolist()
+        model_sigma[p.name] = float(np.sqrt(np.trace(cov) / 3.0 + gsd_model**2))
+        used_obs += [
+            {"image": o.image, "point": o.point, "col": o.col, "row": o.row, "sigma_px": o.sigma_px}
+            for j, o in enumerate(obs)
+            if inliers[j]
+        ]
+    return _Rays(dropped, ray_tests, model_xyz, model_sigma, used_obs)
 
 
 def _same_spot(ctx: StageContext, by_point: dict[str, list[Any]]) -> None:

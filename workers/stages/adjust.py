@@ -198,11 +198,14 @@ def adjust(ctx: StageContext) -> None:
     opts = ctx.options.adjustment
     sfm_meta, sfm = ctx.load("sfm")
     abs_meta, ab = ctx.load("absolute")
-    names: list[str] = sfm_meta["images"]
+    # The images and tie points of the block and of the separate models that absolute joined
+    # through control (its output; the SfM's main model in an older one).
+    names: list[str] = abs_meta.get("images", sfm_meta["images"])
+    tie = ab if "obs_image" in ab else sfm
     index = {n: i for i, n in enumerate(names)}
     interior_meta = ctx.load("interior")[0]["images"]
     mm_px = np.array([float(interior_meta[n]["mm_per_px"]) for n in names])
-    n_tie = sfm["points"].shape[0]
+    n_tie = ab["points"].shape[0]
 
     excluded = {e["point"] for e in abs_meta["excluded_control"] if not e.get("gnss")}
     bad_gnss = {e["point"] for e in abs_meta["excluded_control"] if e.get("gnss")}
@@ -239,10 +242,10 @@ def adjust(ctx: StageContext) -> None:
     )
     # Observations: tie points, then the tested control/check measurements.
     tie_sigma = opts.image_sigma_um / 1000.0 if opts.image_sigma_um else 0.5 * mm_px
-    obs_i = [sfm["obs_image"]]
-    obs_p = [sfm["obs_point"]]
-    obs_mm = [sfm["obs_mm"]]
-    obs_s = [np.broadcast_to(tie_sigma, (len(names),))[sfm["obs_image"]]]
+    obs_i = [tie["obs_image"]]
+    obs_p = [tie["obs_point"]]
+    obs_mm = [tie["obs_mm"]]
+    obs_s = [np.broadcast_to(tie_sigma, (len(names),))[tie["obs_image"]]]
     pidx = {p.name: n_tie + a for a, p in enumerate(measured)}
     ios = sfm_interior_orientations(ctx, sfm_meta.get("refined_cameras"))
     for o in abs_meta["control_observations"]:

@@ -21,6 +21,12 @@ f in mm at the given pixel size, principal point, Brown K1, K2 and, for OPENCV, 
 as ``meta["refined_cameras"][camera name]`` (``CameraCalibration.to_dict()``, still marked
 approximate), and the tie observations of its images are given in ideal mm of that refined
 camera (its distortion removed), so that the adjustment can start there.
+
+Output of the sfm stage: meta ``images`` and arrays ``R_cw``, ``t``, ``points``,
+``obs_image``, ``obs_point``, ``obs_mm`` of the kept model; every other model COLMAP built that
+shares no usable tie points with it (:attr:`workers.colmap.Reconstruction.parts`: a strip end
+whose only link is too weak to match) as meta ``parts[k - 1]["images"]`` and the same arrays
+prefixed ``part<k>_`` (its own arbitrary frame), for the absolute stage to place by control.
 """
 
 from __future__ import annotations
@@ -278,12 +284,15 @@ def sfm(ctx: StageContext) -> None:
             f"image '{name}' joined to the block by a second mapping with lower thresholds "
             f"({where})"
         )
+    in_parts = {n for part in rec.parts for n in part.image_names}
     for name, reason in rec.unregistered.items():
-        ctx.warnings.append(f"image '{name}' not oriented: {reason}")
+        if name not in in_parts:
+            ctx.warnings.append(f"image '{name}' not oriented: {reason}")
     for other in rec.other_models:
-        ctx.warnings.append(
-            f"a separate model of {len(other)} images was left out: {', '.join(other)}"
-        )
+        if not in_parts & set(other):
+            ctx.warnings.append(
+                f"a separate model of {len(other)} images was left out: {', '.join(other)}"
+            )
     names = list(rec.image_names)
     if len(names) < 2:
         raise StageFailed(
@@ -293,7 +302,47 @@ def sfm(ctx: StageContext) -> None:
         )
     ctx.warnings.extend(rec.warnings)
     virt = ctx.load("features")[0]["virtual"]
-    # Observations of the tie points in ideal image mm (the virtual pixels mapped back).
+    refined = _refined_cameras(ctx, rec, names, approximate)
+    arrays, n_out = _model_arrays(rec, virt, refined, approximate)
+    if n_out:
+        ctx.warnings.append(f"{n_out} repeated or single-image tie observations left out")
+    for cam_name, (_cal, _io, note) in refined.items():
+        ctx.warnings.append(f"camera '{cam_name}' (no protocol) refined by COLMAP: {note}")
+    # The separate models, each in its own frame: for a join through control (absolute).
+    parts = []
+    for k, part in enumerate(rec.parts, start=1):
+        part_arrays, _ = _model_arrays(part, virt, refined, approximate)
+        arrays.update({f"part{k}_{key}": v for key, v in part_arrays.items()})
+        parts.append({"images": list(part.image_names)})
+        ctx.warnings.append(
+            f"a separate model of {len(part.image_names)} images "
+            f"({', '.join(part.image_names)}) shares no usable tie points with the block: "
+            "kept in its own frame for a join through control"
+        )
+    ctx.save(
+        {
+            "images": names,
+            "refined_cameras": {c: v[0].to_dict() for c, v in refined.items()},
+            "refined_camera_model": APPROXIMATE_MODEL if refined else None,
+            "joined": dict(rec.joined),
+            "mean_reprojection_error_px": rec.mean_reprojection_error,
+            "parts": parts,
+        },
+        arrays,
+    )
+
+
+def _model_arrays(
+    rec: colmap.Reconstruction,
+    virt: dict[str, dict[str, float]],
+    refined: dict[str, tuple[CameraCalibration, InteriorOrientation, str]],
+    approximate: dict[str, str],
+) -> tuple[dict[str, np.ndarray], int]:
+    """The sfm stage's arrays of one model (``R_cw``, ``t``, ``points``, ``obs_image``,
+    ``obs_point``, ``obs_mm``: tie observations in ideal image mm, the virtual pixels mapped
+    back, or through the refined camera for a camera without a protocol), and the number of
+    repeated or single-image observations left out."""
+    names = list(rec.image_names)
     p = np.array([virt[n]["p"] for n in names])
     w = np.array([virt[n]["w"] for n in names])
     h = np.array([virt[n]["h"] for n in names])
@@ -305,40 +354,25 @@ def sfm(ctx: StageContext) -> None:
     keep[first] = True
     n_img = np.bincount(tp[keep], minlength=len(rec.xyz))
     keep &= n_img[tp] >= 2
-    if (~keep).any():
-        ctx.warnings.append(
-            f"{int((~keep).sum())} repeated or single-image tie observations left out"
-        )
     tp, ti, tk = tp[keep], ti[keep], tk[keep]
     xy = np.zeros((len(ti), 2))
     for k, name in enumerate(names):
         sel = ti == k
         xy[sel] = rec.images[name].keypoints[tk[sel]]
     obs_mm = np.column_stack([(xy[:, 0] - w[ti] / 2) * p[ti], (h[ti] / 2 - xy[:, 1]) * p[ti]])
-    refined = _refined_cameras(ctx, rec, names, approximate)
     for k, name in enumerate(names):
-        if name in approximate:
+        if name in approximate and approximate[name] in refined:
             sel = ti == k
             obs_mm[sel] = refined[approximate[name]][1].pixel_to_ideal_mm(xy[sel])
-    for cam_name, (_cal, _io, note) in refined.items():
-        ctx.warnings.append(f"camera '{cam_name}' (no protocol) refined by COLMAP: {note}")
-    ctx.save(
-        {
-            "images": names,
-            "refined_cameras": {c: v[0].to_dict() for c, v in refined.items()},
-            "refined_camera_model": APPROXIMATE_MODEL if refined else None,
-            "joined": dict(rec.joined),
-            "mean_reprojection_error_px": rec.mean_reprojection_error,
-        },
-        {
-            "R_cw": np.asarray([rec.images[n].R_cw for n in names]),
-            "t": np.asarray([rec.images[n].t for n in names]),
-            "points": np.asarray(rec.xyz),
-            "obs_image": np.asarray(ti, dtype=np.int64),
-            "obs_point": np.asarray(tp, dtype=np.int64),
-            "obs_mm": obs_mm,
-        },
-    )
+    arrays = {
+        "R_cw": np.asarray([rec.images[n].R_cw for n in names]),
+        "t": np.asarray([rec.images[n].t for n in names]),
+        "points": np.asarray(rec.xyz),
+        "obs_image": np.asarray(ti, dtype=np.int64),
+        "obs_point": np.asarray(tp, dtype=np.int64),
+        "obs_mm": obs_mm,
+    }
+    return arrays, int((~keep).sum())
 
 
 def _refined_cameras(
