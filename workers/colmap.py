@@ -1655,10 +1655,7 @@ def reconstruct(
             f"{len(registered)} image(s) left in the model; "
             + "; ".join(f"{n}: {r}" for n, r in sorted(unregistered.items())[:20])
         )
-    try:
-        rec.write_binary(model_dir)
-    except (RuntimeError, ValueError, OSError) as exc:
-        raise MappingError(f"cannot write the model to {model_dir}: {exc}") from exc
+    _write_model(rec, model_dir)
     result = _convert(
         database_path,
         rec,
@@ -1709,12 +1706,17 @@ def _separate_parts(
         if part_dir.exists():
             shutil.rmtree(part_dir)
         part_dir.mkdir(parents=True)
-        try:
-            other.write_binary(part_dir)
-        except (RuntimeError, ValueError, OSError) as exc:
-            raise MappingError(f"cannot write the model to {part_dir}: {exc}") from exc
+        _write_model(other, part_dir)
         parts.append(_convert(database_path, other, state, (), {}, {}, part_dir, t0))
     return tuple(parts)
+
+
+def _write_model(rec: pycolmap.Reconstruction, path: Path) -> None:
+    """Write a model in COLMAP's binary format; a named error if it cannot be written."""
+    try:
+        rec.write_binary(path)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise MappingError(f"cannot write the model to {path}: {exc}") from exc
 
 
 def _join_weak_parts(
@@ -1772,10 +1774,7 @@ def _join_weak_parts(
         if d.exists():
             shutil.rmtree(d)
         d.mkdir(parents=True)
-    try:
-        rec.write_binary(seed_dir)
-    except (RuntimeError, ValueError, OSError) as exc:
-        raise MappingError(f"cannot write the model to {seed_dir}: {exc}") from exc
+    _write_model(rec, seed_dir)
     o = _pipeline_options(
         dataclasses.replace(
             opts,

@@ -1069,7 +1069,9 @@ def _write(
             "observation_sigma_px": sigma_px,
             "image_dn": float(opts.image_noise_dn),
             "blur_px": float(opts.blur_px),
-            "control_sigma_m": _CONTROL_SIGMA_M,
+            "control_sigma_m": (
+                _CONTROL_SIGMA_M if opts.control_sigma_m is None else float(opts.control_sigma_m)
+            ),
         },
         "observations": {"written": int(inside.sum()), "outside_image": int((~inside).sum())},
         "wrong_control": wrong,

@@ -89,6 +89,19 @@ def _angle(rad: float) -> str:
     return f"{deg:.2f} deg" if deg >= 1.0 else f"{1000 * deg:.0f} mdeg"
 
 
+def _weak_messages(assessment: Any, lead: str, whose: str) -> list[str]:
+    """One warning per weak datum direction of a control assessment (its sigma, the shift
+    it allows at the edge, the control that would fix it)."""
+    out = []
+    for w in assessment.weak:
+        size = _angle(w.sigma) if w.kind == "rotation" else f"{1e6 * w.sigma:.0f} ppm"
+        out.append(
+            f"{lead}: {w.name} has a standard deviation of {size} (moves {whose} edge by "
+            f"{w.effect_m:.2f} m); control that would fix it: {w.advice}"
+        )
+    return out
+
+
 def absolute(ctx: StageContext) -> None:
     inputs = ctx.inputs
     meta, arr = ctx.load("sfm")
@@ -271,13 +284,7 @@ def absolute(ctx: StageContext) -> None:
             stage="absolute",
             code="weak_control",
         )
-    for w in assessment.weak:
-        size = _angle(w.sigma) if w.kind == "rotation" else f"{1e6 * w.sigma:.0f} ppm"
-        ctx.warnings.append(
-            f"weak datum from the {what}: {w.name} has a standard deviation of {size} "
-            f"(moves the block's edge by {w.effect_m:.2f} m); control that would fix it: "
-            f"{w.advice}"
-        )
+    ctx.warnings.extend(_weak_messages(assessment, f"weak datum from the {what}", "the block's"))
     R_local = np.einsum("ij,kjl->kil", Rs, R)
     ctrl_model = {n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in model_xyz.items()}
     given_local: dict[str, list[float]] = {}
@@ -493,13 +500,9 @@ def _place_part(
             f"control point '{control[e].name}' excluded from the placing of {label}: its "
             f"given coordinates are {dist:.2f} m from where the others put it"
         )
-    for w in assessment.weak:
-        size = _angle(w.sigma) if w.kind == "rotation" else f"{1e6 * w.sigma:.0f} ppm"
-        ctx.warnings.append(
-            f"weak placing of {label} by its control: {w.name} has a standard deviation of "
-            f"{size} (moves its edge by {w.effect_m:.2f} m); control that would fix it: "
-            f"{w.advice}"
-        )
+    ctx.warnings.extend(
+        _weak_messages(assessment, f"weak placing of {label} by its control", "its")
+    )
     res = np.where(np.isfinite(ts[kept]), local[kept] - fit.apply(src[kept]), np.nan)
     rms = float(np.sqrt(np.nanmean(res**2)))
     ctx.warnings.append(
