@@ -73,7 +73,14 @@ def _accuracy(block: Path, workdir: Path) -> dict[str, float]:
         for c in cols
     ]
     chk = rep["summary"]["check"]
+    groups = {c["group"]: c for c in rep.get("variance_components", [])}
+    cm = groups.get("control_measurements", {})
+    noise = float(truth["noise"]["observation_px"])
     return {
+        "all_groups_estimated": bool(groups) and all(c["applied"] for c in groups.values()),
+        "control_sigma_over_noise": (
+            float(cm["sigma"]) / noise if cm.get("applied") and noise > 0 else float("nan")
+        ),
         "oriented": rep["oriented_images"],
         "images": rep["images"],
         "check_xy": max(chk["rmse_X"], chk["rmse_Y"]) / gsd,
@@ -88,8 +95,15 @@ def _accuracy(block: Path, workdir: Path) -> dict[str, float]:
 def _assert_precision_honest(acc: dict[str, float]) -> None:
     """The reported sigmas fit the errors against the truth: with the tie sigma fixed at half
     a pixel (SIFT is good to ~0.15 px here) the median ratio over X..kappa was 2.4-5.6 and
-    sigma0 0.28; a few images share one datum error, so the ratio scatters about 1."""
-    assert 0.8 < acc["sigma0"] < 1.25, acc
+    sigma0 0.28; a few images share one datum error, so the ratio scatters about 1.
+
+    With every group's variance component estimated and applied, sigma0 is 1 by
+    construction and tests nothing; the estimate that can be checked against the truth is
+    the control measurements' sigma, against the noise the renderer put on them."""
+    if acc["all_groups_estimated"]:
+        assert 0.6 < acc["control_sigma_over_noise"] < 1.8, acc
+    else:
+        assert 0.8 < acc["sigma0"] < 1.25, acc
     assert acc["eo_error_over_sigma"] < 2.0, acc
 
 
@@ -530,7 +544,7 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     assert acc["check_xy"] <= 0.5, acc
     assert acc["check_z"] <= 1.6, acc
     assert 0.3 <= acc["eo_error_over_sigma"] <= 1.4, acc  # not optimistic
-    assert 0.9 < acc["sigma0"] < 1.1, acc
+    _assert_precision_honest(acc)
 
 
 def test_weak_strip_end_is_joined(tmp_path: Path) -> None:
