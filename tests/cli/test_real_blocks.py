@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -319,8 +320,9 @@ def test_camera_from_exif_without_a_protocol(api: Client, tmp_path: Path, camera
 @pytest.mark.parametrize("components", ["xy", "xyz"])
 def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) -> None:
     """Handheld-GPS control (2 m) nearly on a line: with unknown heights the job refuses in
-    seconds, saying which control is missing; with heights the rotation about the line is
-    named as weak with its sigma (or the job refuses in absolute, saying why)."""
+    seconds, saying which control is missing; with heights the job succeeds, names the
+    rotation about the line as weak with its sigma, and reports attitude sigmas about the line
+    of that size, honest against the truth."""
     block = tmp_path / "line"
     synth(
         block,
@@ -343,18 +345,32 @@ def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) 
         assert "height control" in job["error"]["message"], job["error"]
         assert seconds < 30
         return
-    # The weak rotation and its sigma are in the warnings, of a succeeded job's report or of a
-    # failed job's partial report.
+    # The job succeeds (the adjustment once stopped as "crawling" along the weak rotation)
+    # and names the weak rotation with its sigma in the warnings.
+    assert job["status"] == "succeeded", (job["error"], rep.get("warnings"))
     weak = [
         w for w in rep["warnings"] if w.startswith("weak datum") and "rotation about the line" in w
     ]
     assert weak, rep["warnings"]
-    assert "standard deviation of" in weak[0]
-    if job["status"] != "succeeded":
-        assert job["status"] == "failed", job
-        assert rep["status"] == "failed"
-        if job["error"]["stage"] == "absolute":
-            assert job["error"]["code"] == "weak_control", job["error"]
-        else:  # the adjustment did not converge: it names the weak directions
-            assert job["error"]["stage"] == "adjust", job["error"]
-            assert "weakest directions" in job["error"]["message"], job["error"]
+    m = re.search(r"azimuth ([-\d.]+) deg.*standard deviation of ([\d.]+) deg", weak[0])
+    assert m, weak[0]
+    azimuth, warned_sigma = float(m[1]), float(m[2])
+    # The adjustment's reported attitude sigmas about the line are large (degrees, as the
+    # warning's, not the millidegrees of a block with control spread over it) and honest: the
+    # block's error about the line is one draw of its datum, within 3 of its sigmas. About
+    # the line: omega about grid east, phi about grid north; the line at ``azimuth`` from
+    # north has the direction (sin, cos) in (east, north).
+    eo = api.call("GET", f"/v1/jobs/{job['id']}/results/exterior-orientation")
+    e = eo_errors(block, eo)
+    a = np.radians(azimuth)
+    err = np.sin(a) * e["omega"]["error"] + np.cos(a) * e["phi"]["error"]
+    sig = np.hypot(np.sin(a) * e["omega"]["sigma"], np.cos(a) * e["phi"]["sigma"])
+    z = float(np.sqrt(np.mean((err / sig) ** 2)))
+    print(
+        f"about the line (azimuth {azimuth:.1f} deg): warned sigma {warned_sigma:.2f} deg, "
+        f"reported RMS sigma {np.sqrt(np.mean(sig**2)):.2f} deg, RMS error "
+        f"{np.sqrt(np.mean(err**2)):.3f} deg, RMS(error/sigma) {z:.2f}"
+    )
+    assert np.all(sig > 0.25 * warned_sigma), (sig, warned_sigma)
+    assert np.all(sig < 4.0 * warned_sigma), (sig, warned_sigma)
+    assert z < 3.0, (err, sig)
