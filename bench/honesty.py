@@ -113,6 +113,13 @@ def measure(block: Path, adj: dict[str, Any]) -> dict[str, Any]:
     comps = {c["group"]: c for c in adj.get("variance_components", [])}
     return {
         "z2": {k: (e[k]["error"] / e[k]["sigma"]) ** 2 for k in ELEMENTS},
+        "rms": {
+            k: (
+                float(np.sqrt(np.mean(e[k]["error"] ** 2))),
+                float(np.sqrt(np.mean(e[k]["sigma"] ** 2))),
+            )
+            for k in ELEMENTS
+        },
         "centre_rms_m": float(
             np.sqrt(np.mean(sum(e[k]["error"] ** 2 for k in GROUPS["position"])))
         ),
@@ -179,6 +186,8 @@ def main() -> None:
                     f"{case} seed {seed}: {fmt(r)} | sigma0 {m['sigma0']:.3f} factors "
                     + " ".join(f"{g[:12]} {f:.2f}" for g, f in m["factors"].items())
                     + f" | centres {row['centre_rms_gsd']:.3f} GSD ({m['seconds']:.0f} s)"
+                    + "\n    RMS error (RMS sigma), m and deg: "
+                    + ", ".join(f"{k} {a:.3g} ({b:.3g})" for k, (a, b) in m["rms"].items())
                 )
                 if case == "wrong":
                     (w,) = truth["wrong_control"]

@@ -139,10 +139,14 @@ def check_accuracy(pts: dict[str, Any], gsd: float, plan: float = 1.0, height: f
 
 
 # The loose band of RMS(error / reported sigma) per group that cases 1-3 are asserted in. The
-# issue's goal is 0.7-1.4; measured (position, attitude): film cross_ring 0.60, 0.72; wrong
-# control 1.85, 1.85 (the same block without the point 1.89, 1.88; corrected 1.26, 1.35);
-# mislabelled 1.17, 1.33. Outside the goal: the film block's sigmas are pessimistic, those of
-# the digital block with 5 control points optimistic.
+# issue's goal 0.7-1.4 is for the ratio pooled over many blocks: on one block of 6-8 images the
+# errors share the block's datum (a few effective samples), and one block's ratio is a draw of
+# a wide distribution. Measured here (position, attitude): film cross_ring 0.60, 0.72; wrong
+# control 1.85, 1.85 (without the point 1.89, 1.88; corrected 1.26, 1.35); mislabelled 1.17,
+# 1.33. bench/honesty.py (the pipeline on seeds 100-114, no REST): one block's ratio 0.23-1.9,
+# pooled within the goal: film 2x3 (6 seeds) 0.70, 0.99; digital 2x4 (15 seeds) 0.81, 1.00;
+# digital with a control point 4 m off (5 seeds) 0.73, 0.98 (per element Z and omega lowest,
+# film 0.57 and 0.56, kappa highest, 1.3-1.5).
 HONEST = (0.4, 2.0)
 
 
