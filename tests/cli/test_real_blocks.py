@@ -144,9 +144,9 @@ def check_accuracy(pts: dict[str, Any], gsd: float, plan: float = 1.0, height: f
 # a wide distribution. Measured here (position, attitude): film cross_ring 0.60, 0.72; wrong
 # control 1.85, 1.85 (without the point 1.89, 1.88; corrected 1.26, 1.35); mislabelled 1.17,
 # 1.33. bench/honesty.py (the pipeline on seeds 100-114, no REST): one block's ratio 0.23-1.9,
-# pooled within the goal: film 2x3 (6 seeds) 0.70, 0.99; digital 2x4 (15 seeds) 0.81, 1.00;
-# digital with a control point 4 m off (5 seeds) 0.73, 0.98 (per element Z and omega lowest,
-# film 0.57 and 0.56, kappa highest, 1.3-1.5).
+# pooled within the goal: film 2x3 (15 seeds) 0.94, 1.12; digital 2x4 (15 seeds) 0.81, 1.00;
+# digital with a control point 4 m off (5 seeds) 0.73, 0.98 (per element: Z lowest, 0.76-0.80;
+# kappa highest, 1.34 digital, 1.47 film).
 HONEST = (0.4, 2.0)
 
 
