@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -138,10 +139,14 @@ def check_accuracy(pts: dict[str, Any], gsd: float, plan: float = 1.0, height: f
 
 
 # The loose band of RMS(error / reported sigma) per group that cases 1-3 are asserted in. The
-# issue's goal is 0.7-1.4; measured (position, attitude): film cross_ring 0.60, 0.72; wrong
-# control 1.85, 1.85 (the same block without the point 1.89, 1.88; corrected 1.26, 1.35);
-# mislabelled 1.17, 1.33. Outside the goal: the film block's sigmas are pessimistic, those of
-# the digital block with 5 control points optimistic.
+# issue's goal 0.7-1.4 is for the ratio pooled over many blocks: on one block of 6-8 images the
+# errors share the block's datum (a few effective samples), and one block's ratio is a draw of
+# a wide distribution. Measured here (position, attitude): film cross_ring 0.60, 0.72; wrong
+# control 1.85, 1.85 (without the point 1.89, 1.88; corrected 1.26, 1.35); mislabelled 1.17,
+# 1.33. bench/honesty.py (the pipeline on seeds 100-114, no REST): one block's ratio 0.23-1.9,
+# pooled within the goal: film 2x3 (15 seeds) 0.94, 1.12; digital 2x4 (15 seeds) 0.81, 1.00;
+# digital with a control point 4 m off (5 seeds) 0.73, 0.98 (per element: Z lowest, 0.76-0.80;
+# kappa highest, 1.34 digital, 1.47 film).
 HONEST = (0.4, 2.0)
 
 
@@ -319,8 +324,9 @@ def test_camera_from_exif_without_a_protocol(api: Client, tmp_path: Path, camera
 @pytest.mark.parametrize("components", ["xy", "xyz"])
 def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) -> None:
     """Handheld-GPS control (2 m) nearly on a line: with unknown heights the job refuses in
-    seconds, saying which control is missing; with heights the rotation about the line is
-    named as weak with its sigma (or the job refuses in absolute, saying why)."""
+    seconds, saying which control is missing; with heights the job succeeds, names the
+    rotation about the line as weak with its sigma, and reports attitude sigmas about the line
+    of that size, honest against the truth."""
     block = tmp_path / "line"
     synth(
         block,
@@ -343,18 +349,32 @@ def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) 
         assert "height control" in job["error"]["message"], job["error"]
         assert seconds < 30
         return
-    # The weak rotation and its sigma are in the warnings, of a succeeded job's report or of a
-    # failed job's partial report.
+    # The job succeeds (the adjustment once stopped as "crawling" along the weak rotation)
+    # and names the weak rotation with its sigma in the warnings.
+    assert job["status"] == "succeeded", (job["error"], rep.get("warnings"))
     weak = [
         w for w in rep["warnings"] if w.startswith("weak datum") and "rotation about the line" in w
     ]
     assert weak, rep["warnings"]
-    assert "standard deviation of" in weak[0]
-    if job["status"] != "succeeded":
-        assert job["status"] == "failed", job
-        assert rep["status"] == "failed"
-        if job["error"]["stage"] == "absolute":
-            assert job["error"]["code"] == "weak_control", job["error"]
-        else:  # the adjustment did not converge: it names the weak directions
-            assert job["error"]["stage"] == "adjust", job["error"]
-            assert "weakest directions" in job["error"]["message"], job["error"]
+    m = re.search(r"azimuth ([-\d.]+) deg.*standard deviation of ([\d.]+) deg", weak[0])
+    assert m, weak[0]
+    azimuth, warned_sigma = float(m[1]), float(m[2])
+    # The adjustment's reported attitude sigmas about the line are large (degrees, as the
+    # warning's, not the millidegrees of a block with control spread over it) and honest: the
+    # block's error about the line is one draw of its datum, within 3 of its sigmas. About
+    # the line: omega about grid east, phi about grid north; the line at ``azimuth`` from
+    # north has the direction (sin, cos) in (east, north).
+    eo = api.call("GET", f"/v1/jobs/{job['id']}/results/exterior-orientation")
+    e = eo_errors(block, eo)
+    a = np.radians(azimuth)
+    err = np.sin(a) * e["omega"]["error"] + np.cos(a) * e["phi"]["error"]
+    sig = np.hypot(np.sin(a) * e["omega"]["sigma"], np.cos(a) * e["phi"]["sigma"])
+    z = float(np.sqrt(np.mean((err / sig) ** 2)))
+    print(
+        f"about the line (azimuth {azimuth:.1f} deg): warned sigma {warned_sigma:.2f} deg, "
+        f"reported RMS sigma {np.sqrt(np.mean(sig**2)):.2f} deg, RMS error "
+        f"{np.sqrt(np.mean(err**2)):.3f} deg, RMS(error/sigma) {z:.2f}"
+    )
+    assert np.all(sig > 0.25 * warned_sigma), (sig, warned_sigma)
+    assert np.all(sig < 4.0 * warned_sigma), (sig, warned_sigma)
+    assert z < 3.0, (err, sig)
