@@ -26,6 +26,7 @@ import pytest
 
 from cli.submit import Client, upload_block
 from tests.postgres import pg_database
+from tests.synth_cache import FILM_2X4, SynthCache
 
 pytestmark = pytest.mark.slow
 
@@ -101,13 +102,22 @@ def _worker_pids(data: Path) -> list[int]:
     return out
 
 
-@pytest.fixture(scope="module")
-def film_block(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from workers.synth import write_block
+def create_key(data: Path, env: dict[str, str] | None = None, name: str = "test") -> str:
+    """A new API key of the service whose data folder is ``data`` (``aerotri keys create``
+    in a subprocess, with ``env`` on top of this process's environment)."""
+    return subprocess.run(
+        [sys.executable, "-m", "cli.main", "keys", "create", name, "--data-dir", str(data)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+    ).stdout.strip()
 
-    block = tmp_path_factory.mktemp("block") / "block"
-    write_block(block, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000)
-    return block
+
+@pytest.fixture(scope="module")
+def film_block(synth_blocks: SynthCache) -> Path:
+    """The 2 x 4 film block of test_pipeline (rendered once per session; only read here)."""
+    return synth_blocks.block(**FILM_2X4)
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
@@ -122,22 +132,7 @@ def service(
         if request.param == "postgresql":
             admin = request.getfixturevalue("pg_admin")
             env["AEROTRI_DATABASE_URL"] = stack.enter_context(pg_database(admin, "aerotri_serve"))
-        key = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "cli.main",
-                "keys",
-                "create",
-                "test",
-                "--data-dir",
-                str(root / "data"),
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-            env={**os.environ, **env},
-        ).stdout.strip()
+        key = create_key(root / "data", env)
         server = Server(root / "data", root / "serve.log", env)
         server.start()
         client = Client(server.url, key)

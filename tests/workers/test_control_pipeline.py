@@ -1,7 +1,8 @@
 """Control as surveyors have it, end to end on a small synthetic digital block (slow: pycolmap).
 
 One SfM run; the variants change only points.csv and observations.csv (from ``aerotri synth``
-blocks of the same seed with other control options) and re-run absolute, adjust and report.
+blocks of the same seed with other control options, whose images are not rendered:
+tests/synth_cache.py) and re-run absolute, adjust and report.
 """
 
 from __future__ import annotations
@@ -12,12 +13,12 @@ from pathlib import Path
 
 import pytest
 
+from tests.synth_cache import SynthCache
 from tests.workers.test_pipeline import _accuracy, _write_gnss
 from workers.block import read_block
 from workers.errors import InputError
 from workers.options import MatchingOptions, PipelineOptions
 from workers.pipeline import run_pipeline
-from workers.synth import write_block
 
 pytestmark = pytest.mark.slow
 
@@ -26,18 +27,19 @@ BASE = dict(seed=7, strips=2, images_per_strip=4, camera="digital", scan_px=900)
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    block = tmp_path_factory.mktemp("ctl") / "block"
-    write_block(block, **BASE)  # type: ignore[arg-type]
+def base(tmp_path_factory: pytest.TempPathFactory, synth_blocks: SynthCache) -> tuple[Path, Path]:
+    block = synth_blocks.block(**BASE)
     work = tmp_path_factory.mktemp("ctl_run")
     run_pipeline(read_block(block), work, OPTIONS)
     return block, work
 
 
-def _variant(base: tuple[Path, Path], tmp: Path, **control: object) -> tuple[Path, Path, dict]:
-    """The base block with the control of a synth block of other control options."""
-    src = tmp / "variant_src"
-    write_block(src, **BASE, **control, targets=False)  # type: ignore[arg-type]
+def _variant(
+    base: tuple[Path, Path], tmp: Path, synth_blocks: SynthCache, **control: object
+) -> tuple[Path, Path, dict]:
+    """The base block with the control of a synth block of other control options (its
+    tables: the images are the base block's)."""
+    src = synth_blocks.tables(**BASE, **control, targets=False)
     block = tmp / "block"
     shutil.copytree(base[0], block)
     for name in ("points.csv", "observations.csv"):
@@ -51,11 +53,13 @@ def _variant(base: tuple[Path, Path], tmp: Path, **control: object) -> tuple[Pat
     return block, work, truth
 
 
-def test_mislabelled_measurement_is_named(base: tuple[Path, Path], tmp_path: Path) -> None:
+def test_mislabelled_measurement_is_named(
+    base: tuple[Path, Path], tmp_path: Path, synth_blocks: SynthCache
+) -> None:
     """A measurement listed under a neighbouring point's name (its point then has 3 rays, 2
     good: the case of the report) is dropped and named, no good ray dropped, and the block is
     as good as with the clean control (the base run, same tie points)."""
-    block, work, truth = _variant(base, tmp_path, mislabelled=1)
+    block, work, truth = _variant(base, tmp_path, synth_blocks, mislabelled=1)
     (bad,) = truth["mislabelled"]
     result = run_pipeline(read_block(block), work, OPTIONS)
     warnings = result.report["warnings"]
@@ -77,12 +81,14 @@ def test_mislabelled_measurement_is_named(base: tuple[Path, Path], tmp_path: Pat
 
 
 def test_handheld_gps_control_is_used_with_its_sigma(
-    base: tuple[Path, Path], tmp_path: Path
+    base: tuple[Path, Path], tmp_path: Path, synth_blocks: SynthCache
 ) -> None:
     """Handheld-GPS control: 2 m noise and sigma, heights at a third of the points (the
     rest components 'xy', no Z in points.csv): no point excluded by a fixed tolerance, the
     similarity converges, the results carry null for a height not given."""
-    block, work, _ = _variant(base, tmp_path, control_sigma_m=2.0, control_components="xy,xy,xyz")
+    block, work, _ = _variant(
+        base, tmp_path, synth_blocks, control_sigma_m=2.0, control_components="xy,xy,xyz"
+    )
     assert any(p.Z is None for p in read_block(block).points)
     result = run_pipeline(read_block(block), work, OPTIONS)
     absm = json.loads((work / "stages" / "absolute.json").read_text())
@@ -100,12 +106,17 @@ def test_handheld_gps_control_is_used_with_its_sigma(
 
 
 def test_nearly_collinear_control_without_heights_names_the_weak_rotation(
-    base: tuple[Path, Path], tmp_path: Path
+    base: tuple[Path, Path], tmp_path: Path, synth_blocks: SynthCache
 ) -> None:
     """Control nearly on a line, 2 m handheld GPS, heights at every third point: the job
     names the rotation about the line with its sigma, or refuses with the reason."""
     block, work, _ = _variant(
-        base, tmp_path, control="line", control_sigma_m=2.0, control_components="xy,xy,xyz"
+        base,
+        tmp_path,
+        synth_blocks,
+        control="line",
+        control_sigma_m=2.0,
+        control_components="xy,xy,xyz",
     )
     try:
         result = run_pipeline(read_block(block), work, OPTIONS)
@@ -124,12 +135,14 @@ def test_nearly_collinear_control_without_heights_names_the_weak_rotation(
 
 
 def test_control_without_heights_refuses_or_uses_gnss(
-    base: tuple[Path, Path], tmp_path: Path
+    base: tuple[Path, Path], tmp_path: Path, synth_blocks: SynthCache
 ) -> None:
     """Planimetric control only (a gcp_list.txt of zero heights): the job refuses in the
     absolute stage with the reason; with GNSS positions of the images it uses them instead
     and says so."""
-    block, work, _ = _variant(base, tmp_path, control_sigma_m=2.0, control_components="xy")
+    block, work, _ = _variant(
+        base, tmp_path, synth_blocks, control_sigma_m=2.0, control_components="xy"
+    )
     with pytest.raises(InputError, match="no control point has a height") as info:
         run_pipeline(read_block(block), work, OPTIONS)
     assert info.value.stage == "absolute"

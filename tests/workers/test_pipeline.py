@@ -25,7 +25,9 @@ from numpy.testing import assert_allclose
 
 from service.photogrammetry.calibration import CameraCalibration
 from service.photogrammetry.distortion import distortion_from_calibration
+from tests.synth_cache import FILM_2X4, SynthCache
 from workers.block import read_block
+from workers.cache import StageCache
 from workers.errors import InputError
 from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import STAGES, run_pipeline
@@ -102,16 +104,19 @@ def _assert_accurate(acc: dict[str, float]) -> None:
 
 
 @pytest.fixture(scope="module")
-def film_block(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("film") / "block"
-    write_block(out, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000)
-    return out
+def film_block(synth_blocks: SynthCache) -> Path:
+    """The 2 x 4 film block (shared with other modules: the tests copy it to change it)."""
+    return synth_blocks.block(**FILM_2X4)
 
 
 @pytest.fixture(scope="module")
-def film_run(film_block: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def film_run(
+    film_block: Path, tmp_path_factory: pytest.TempPathFactory, stage_cache: StageCache
+) -> Path:
+    """The whole pipeline on it; its features, matches and SfM model go to the session's
+    stage cache (test_variance_pipeline runs the same images with the same options)."""
     work = tmp_path_factory.mktemp("film_run")
-    run_pipeline(read_block(film_block), work, OPTIONS)
+    run_pipeline(read_block(film_block), work, OPTIONS, cache=stage_cache)
     return work
 
 

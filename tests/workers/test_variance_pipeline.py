@@ -4,6 +4,10 @@ A 2 x 4 film block rendered by ``aerotri synth`` (scan 1000 px, control and chec
 measurements with 0.2 px noise) is run once; the variants change only the control file or
 the stated sigmas and resume from stage 'ingest' (the images, features, matches and the SfM
 model are unchanged). The truth is the renderer's (truth/ in the block folder).
+
+The images are test_pipeline's film block's (the measurement noise does not change them:
+tests/synth_cache.py), and so are the pipeline options: the first run takes its features,
+matches and SfM model from the session's stage cache when test_pipeline ran before.
 """
 
 from __future__ import annotations
@@ -16,10 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.synth_cache import FILM_2X4, SynthCache
 from workers.block import read_block
+from workers.cache import StageCache
 from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import PipelineResult, run_pipeline
-from workers.synth import write_block
 
 from .test_pipeline import _rows, _write_rows
 
@@ -47,18 +52,25 @@ def _exterior(block: Path, work: Path) -> dict[str, float]:
 
 
 @pytest.fixture(scope="module")
-def block(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def block(tmp_path_factory: pytest.TempPathFactory, synth_blocks: SynthCache) -> Path:
+    """``write_block(**FILM_2X4, noise_px=0.2)``: the shared film block's images with the
+    tables (points, observations, truth) of noise_px 0.2."""
     out = tmp_path_factory.mktemp("var") / "block"
-    write_block(
-        out, seed=3, strips=2, images_per_strip=4, camera="film", scan_px=1000, noise_px=0.2
-    )
+    shutil.copytree(synth_blocks.block(**FILM_2X4), out)
+    tables = synth_blocks.tables(**FILM_2X4, noise_px=0.2)
+    for name in ("points.csv", "observations.csv"):
+        shutil.copy(tables / name, out / name)
+    shutil.rmtree(out / "truth")
+    shutil.copytree(tables / "truth", out / "truth")
     return out
 
 
 @pytest.fixture(scope="module")
-def clean_run(block: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def clean_run(
+    block: Path, tmp_path_factory: pytest.TempPathFactory, stage_cache: StageCache
+) -> Path:
     work = tmp_path_factory.mktemp("var_run")
-    run_pipeline(read_block(block), work, OPTIONS)
+    run_pipeline(read_block(block), work, OPTIONS, cache=stage_cache)
     return work
 
 
