@@ -102,6 +102,16 @@ def synth(
     mislabelled: int = typer.Option(
         0, help="Image measurements listed under a neighbouring control point's name."
     ),
+    strip_end_images: int = typer.Option(
+        0,
+        help="A strip end joined to the rest by one pair: strip 0 alone flies its first N"
+        " images and the next (0: none; needs a number of control points, e.g. --control 8).",
+    ),
+    strip_end_overlap: float = typer.Option(
+        0.45,
+        help="Forward overlap between the strip end's images and the rest of strip 0"
+        " (with --strip-end-images).",
+    ),
     fiducial_shape: str = typer.Option(
         "dot", help="Film fiducial mark: dot, cross, ring_dot, ring, cross_ring or square."
     ),
@@ -142,6 +152,8 @@ def synth(
             control_sigma_m=control_sigma_m,
             control_components=control_components,
             mislabelled=mislabelled,
+            strip_end_images=strip_end_images,
+            strip_end_overlap=strip_end_overlap,
             fiducial_shape=fiducial_shape,
             fiducial_size_mm=fiducial_size_mm,
             fiducial_polarity=fiducial_polarity,

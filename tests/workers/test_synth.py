@@ -380,6 +380,43 @@ def test_cli_synth(tmp_path: Path) -> None:
     assert "not an empty folder" in again.stderr
 
 
+def test_cli_synth_strip_end_flags(tmp_path: Path) -> None:
+    """``--strip-end-images 3 --strip-end-overlap 0.42``: the weak strip end of
+    SynthOptions (the same flight as plan_block's); a layout it cannot have is named."""
+    runner = CliRunner()
+    out = tmp_path / "blk"
+    args = ["synth", str(out), "--camera", "digital", "--images-per-strip", "6", "--scan-px"]
+    extra = ["--strip-end-images", "3", "--strip-end-overlap", "0.42", "--control", "8"]
+    result = runner.invoke(app, [*args, "300", "--seed", "1", *extra])
+    assert result.exit_code == 0, result.output
+    assert len(list((out / "images").iterdir())) == 8
+    info = json.loads((out / "truth" / "block.json").read_text())
+    assert [i["strip"] for i in info["images"]] == [0] * 6 + [1] * 2
+    plan = plan_block(
+        SynthOptions(
+            camera="digital",
+            images_per_strip=6,
+            scan_px=300,
+            seed=1,
+            strip_end_images=3,
+            strip_end_overlap=0.42,
+            control=8,
+        )
+    )
+    centres, _ = plan.exterior_crs()
+    rows = list(csv.DictReader((out / "truth" / "exterior.csv").read_text().splitlines()))
+    assert [r["image"] for r in rows] == list(plan.image_names)
+    got = np.array([[float(r[c]) for c in "XYZ"] for r in rows])
+    np.testing.assert_allclose(got, centres, atol=1e-3)
+    step = np.hypot(*np.diff(got[:6, :2], axis=0).T)  # along strip 0
+    # the gap: 42 % forward overlap across it instead of 60 %
+    assert step[2] / step[1] == pytest.approx((1 - 0.42) / 0.4, rel=0.05)
+    bad = runner.invoke(app, ["synth", str(tmp_path / "bad"), "--strip-end-images", "2"])
+    assert bad.exit_code == 1
+    assert "strip_end_images" in bad.stderr
+    assert not (tmp_path / "bad").exists()
+
+
 def test_handheld_control_mislabelled_measurement_and_a_line(tmp_path: Path) -> None:
     """``--control-sigma-m 2 --control-components xy,xy,xyz --mislabelled 1 --control line``:
     the given coordinates are off by about their stated 2 m, "xy" points have no Z, the
@@ -494,3 +531,29 @@ def test_fiducial_mark_options() -> None:
         SynthOptions(fiducial_size_mm=0.0)
     with pytest.raises(ShapeMismatch, match="fiducial_polarity"):
         SynthOptions(fiducial_polarity="grey")  # type: ignore[arg-type]
+
+
+def test_session_synth_cache_tables_and_shared_images(tmp_path: Path) -> None:
+    """tests/synth_cache.py: a block is written once per options; its tables without the
+    rendering are the rendered block's; the measurement noise and the control options
+    (wrong control, mislabelled) leave the images as they are (test_variance_pipeline and
+    test_real_blocks share images and SfM models on that)."""
+    from tests.synth_cache import SynthCache
+
+    cache = SynthCache(tmp_path / "cache")
+    opts: dict[str, Any] = {"camera": "digital", "strips": 2, "images_per_strip": 3}
+    opts |= {"scan_px": 300, "seed": 4}
+    a = cache.block(**opts)
+    assert cache.block(**opts) == a
+    assert len(cache.made) == 1
+    t = cache.tables(**opts)
+    for name in ("points.csv", "observations.csv", "truth/exterior.csv", "truth/points.csv"):
+        assert (t / name).read_bytes() == (a / name).read_bytes(), name
+    blank = cv2.imread(str(t / "images" / "S00_000.jpg"), cv2.IMREAD_GRAYSCALE)
+    assert blank.shape == (200, 300)
+    assert blank.max() < 10  # not rendered (JPEG ringing aside)
+    images = {p.name: p.read_bytes() for p in (a / "images").iterdir()}
+    for other in ({"noise_px": 0.2}, {"wrong_control": 1}, {"mislabelled": 1}):
+        b = cache.block(**opts, **other)
+        assert {p.name: p.read_bytes() for p in (b / "images").iterdir()} == images, other
+    assert len(cache.made) == 5
