@@ -7,15 +7,18 @@ and everything asserted comes from the results endpoints: every image oriented o
 wrong measurement or point named, the check points at the level of a clean block, sigma0 near 1,
 and the reported exterior orientation sigmas honest against truth/exterior.csv.
 
-One server serves the module; each block is small (2 x 3 or 2 x 4 images, 700-800 px)."""
+One server serves the module; each block is small (2 x 3 or 2 x 4 images, 700-800 px). The
+wrong-control and the mislabelled blocks have the same images (seed 22): the server's stage
+cache gives the second its features, matches and SfM model.
+
+Also: a strip end joined to the block by one pair only (``--strip-end-images``), and a
+narrow-angle camera (``--camera narrow``)."""
 
 from __future__ import annotations
 
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,7 +30,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from cli.submit import Client, upload_block
-from tests.cli.test_serve import Server, _rows, _wait, _worker_pids
+from tests.cli.test_serve import Server, _rows, _wait, _worker_pids, create_key
 
 pytestmark = pytest.mark.slow
 
@@ -44,21 +47,7 @@ def synth(out: Path, *args: str) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Client]:
     root = tmp_path_factory.mktemp("real-blocks")
-    key = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cli.main",
-            "keys",
-            "create",
-            "test",
-            "--data-dir",
-            str(root / "data"),
-        ],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
+    key = create_key(root / "data")
     server = Server(root / "data", root / "serve.log", {})
     server.start()
     client = Client(server.url, key)
@@ -239,11 +228,13 @@ def test_control_point_off_by_three_gsd_with_a_centimetre_sigma(
 
 
 def test_mislabelled_measurement_is_named(api: Client, tmp_path: Path) -> None:
+    # The images of the wrong-control block (seed 22: the control options do not change them),
+    # so that the first job takes its features, matches and SfM model from the stage cache.
     block = tmp_path / "mislabelled"
     truth = synth(
         block,
         "--camera", "digital", "--strips", "2", "--images-per-strip", "4", "--scan-px", "800",
-        "--seed", "23", "--mislabelled", "1",
+        "--seed", "22", "--mislabelled", "1",
     )  # fmt: skip
     (bad,) = truth["mislabelled"]
     pid, ids = upload_block(api, block, "digital, a mislabelled measurement")
@@ -358,3 +349,59 @@ def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) 
         else:  # the adjustment did not converge: it names the weak directions
             assert job["error"]["stage"] == "adjust", job["error"]
             assert "weakest directions" in job["error"]["message"], job["error"]
+
+
+def test_strip_end_joined_by_one_pair(api: Client, tmp_path: Path) -> None:
+    """Three images at a strip end joined to the block by one pair (a gap in the flight: 42 %
+    forward overlap instead of 60 %, no other strip there; test_pipeline's weak strip end):
+    every image oriented or named in the warnings with the reason; the check points at the
+    level of the other cases."""
+    block = tmp_path / "strip_end"
+    truth = synth(
+        block,
+        "--camera", "digital", "--strips", "2", "--images-per-strip", "6", "--scan-px", "800",
+        "--seed", "1", "--strip-end-images", "3", "--strip-end-overlap", "0.42",
+        "--control", "8",
+    )  # fmt: skip
+    pid, ids = upload_block(api, block, "digital, a strip end joined by one pair")
+    eo, pts, rep = results(api, run(api, pid))
+    names = {p.name for p in (block / "images").iterdir()}
+    assert len(names) == len(ids) == 8
+    oriented = {e["image"] for e in eo["items"]}
+    missing = names - oriented
+    print(
+        f"\nstrip end: {len(oriented)} of {len(names)} images oriented; check "
+        f"{pts['summary']['check']}; warnings {rep['warnings']}"
+    )
+    assert rep["oriented_images"] == len(oriented)
+    for n in sorted(missing):
+        why = [w for w in rep["warnings"] if f"'{n}'" in w and "not oriented" in w]
+        assert why, (n, rep["warnings"])
+    assert len(missing) <= 3  # at most the strip end
+    check_accuracy(pts, truth["gsd_m"])
+    assert 0.8 <= rep["sigma0"] <= 1.25, rep["sigma0"]
+
+
+def test_narrow_angle_camera(api: Client, tmp_path: Path) -> None:
+    """A calibrated 100 mm lens on a 48 x 36 mm sensor (base/height 0.19): every image
+    oriented, the check points at the GSD level; the honesty of the reported exterior
+    orientation sigmas printed. In height the GSD level of a normal-angle block (1.5 GSD at
+    base/height 0.4) scales with height/base (the normal case of a stereo pair: sigma_Z =
+    (H / B) * (H / c) * sigma_x', sigma_X = (H / c) * sigma_x'): 1.5 * 0.4 / 0.19 = 3.2 GSD,
+    asserted 3 GSD (measured 2.0 GSD on this 2 x 3 block at 800 px, 0.37 GSD in plan)."""
+    block = tmp_path / "narrow"
+    truth = synth(
+        block,
+        "--camera", "narrow", "--strips", "2", "--images-per-strip", "3", "--scan-px", "800",
+        "--seed", "27",
+    )  # fmt: skip
+    pid, ids = upload_block(api, block, "narrow-angle digital camera")
+    eo, pts, rep = results(api, run(api, pid))
+    print(
+        f"\nnarrow: check {pts['summary']['check']}, sigma0 {rep['sigma0']:.3f}, GSD "
+        f"{truth['gsd_m']:.3f} m, warnings {rep['warnings']}"
+    )
+    assert len(eo["items"]) == len(ids) == 6
+    assert rep["oriented_images"] == 6
+    honesty("narrow", block, eo)  # printed, not asserted
+    check_accuracy(pts, truth["gsd_m"], height=3.0)
