@@ -513,7 +513,15 @@ def _control_test_rows(tests: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
             "result": (
                 "not testable"
                 if not t.get("testable", True)
-                else ("fails: used as a tie point" if t.get("failed") else "passes")
+                else (
+                    (
+                        f"fails: its {t['components_left_out']} left out, the rest kept"
+                        if t.get("components_left_out")
+                        else "fails: used as a tie point"
+                    )
+                    if t.get("failed")
+                    else "passes"
+                )
             ),
         }
         for t in tests

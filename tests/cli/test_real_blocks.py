@@ -214,7 +214,10 @@ def test_control_point_off_by_three_gsd_with_a_centimetre_sigma(
     )
     assert named or tests.get(name, {}).get("failed"), rep["warnings"]
     (p,) = [p for p in pts["items"] if p["name"] == name]
-    assert p["used_as_control"] is False, p
+    # Turned into a tie point, or (when some of its components pass on their own) only its
+    # failing components left out.
+    partly = [w for w in named if "left out (each failing on its own)" in w]
+    assert p["used_as_control"] is bool(partly), (p, named)
     others = [t for n, t in tests.items() if n != name]
     assert not any(t["failed"] for t in others), others
     check_accuracy(pts, gsd)

@@ -139,9 +139,10 @@ def test_wrong_control_point_is_named_and_turned_into_a_tie_point(
 ) -> None:
     """One control point (sigma 2 cm) moved 3 GSD (7 m) in easting. The absolute stage's
     fixed leave-one-out tolerance is opened (100 m) so that the adjustment must find it:
-    named in the warnings, not used as control, and the exterior orientation as good as
-    the clean run's (within 1.3 times; measured centres 0.236 against 0.259 GSD, angles
-    13.0 against 14.5 mdeg)."""
+    named in the warnings, its easting left out (it fails on its own) while its northing and
+    height stay control (no easting residual in points.csv), and the exterior orientation as
+    good as the clean run's (within 1.3 times; measured centres 0.236 against 0.259 GSD,
+    angles 13.0 against 14.5 mdeg when the whole point became a tie point)."""
     b, w = _variant(block, clean_run, tmp_path)
     gsd = float(json.loads((block / "truth" / "block.json").read_text())["gsd_m"])
     rows = _rows(b / "points.csv")
@@ -150,12 +151,18 @@ def test_wrong_control_point_is_named_and_turned_into_a_tie_point(
     _write_rows(b / "points.csv", rows)
     result = _run(b, w, dataclasses.replace(OPTIONS, control_tolerance_m=100.0))
     named = [w_ for w_ in result.report["warnings"] if f"'{victim['name']}'" in w_]
-    assert any("tie point" in w_ for w_ in named), result.report["warnings"]
+    assert any("X left out" in w_ and "YZ kept" in w_ for w_ in named), result.report["warnings"]
     pts = {r["name"]: r for r in _rows(w / "results" / "points.csv")}
-    assert pts[victim["name"]]["used_as_control"] == "False"
+    assert pts[victim["name"]]["used_as_control"] == "True"
+    assert pts[victim["name"]]["dX"] == ""
+    assert pts[victim["name"]]["dY"] != ""
     tests = {t["point"]: t for t in result.report["control_point_tests"]}
     assert tests[victim["name"]]["failed"]
     assert not any(t["failed"] for n, t in tests.items() if n != victim["name"])
     wrong, clean = _exterior(b, w), _exterior(block, clean_run)
     assert wrong["centre"] < 1.3 * clean["centre"], (wrong, clean)
     assert wrong["angle"] < 1.3 * clean["angle"], (wrong, clean)
+    print(
+        f"wrong easting: centres {wrong['centre']:.3f} GSD (clean {clean['centre']:.3f}), "
+        f"angles {wrong['angle']:.4f} deg (clean {clean['angle']:.4f})"
+    )

@@ -413,6 +413,13 @@ def adjust(ctx: StageContext) -> None:
                 "images": int(np.sum(problem.obs_point == j)),
             }
         )
+        left_out = block.partial_control.get(p.name, "")
+        point_row: dict[str, Any] = points[-1]
+        if left_out and point_row["residual"] is not None:
+            # A component that failed the control point test is not control: no residual.
+            for comp in left_out:
+                point_row["residual"][f"d{comp}"] = None
+            point_row["components_left_out"] = left_out
     rejections = [
         {
             "kind": r.kind,
@@ -451,8 +458,12 @@ def adjust(ctx: StageContext) -> None:
             "adjustment_runs": block.runs,
             "variance_factors": factors,
             "variance_components": components,
-            "control_point_tests": [t.as_dict() for t in block.control_tests],
+            "control_point_tests": [
+                {**t.as_dict(), "components_left_out": block.partial_control.get(t.name)}
+                for t in block.control_tests
+            ],
             "control_turned_into_tie_points": list(block.demoted),
+            "control_components_left_out": dict(block.partial_control),
             "adjustment_timings": result.timings,
             "calibration": None if result.calibration is None else result.calibration.tolist(),
             "calibration_cameras": cam_names,

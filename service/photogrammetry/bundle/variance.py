@@ -53,7 +53,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import ndtr
+from scipy.special import ndtr, ndtri
 from scipy.stats import chi2
 
 from .._validate import FloatArray, readonly
@@ -635,6 +635,25 @@ def control_point_tests(
     return tuple(out)
 
 
+def component_failures(
+    t: ControlPointTest, *, n_tests: int, alpha: float = 0.001
+) -> NDArray[np.bool_]:
+    """The given components of a failed control point that fail on their own.
+
+    Each component's difference from the block without the point, over its predicted
+    standard deviation, ``|d_a| / sigma_a``, is standard normal when that component is right
+    (the marginal of the point's test: Förstner & Wrobel, "Photogrammetric computer vision",
+    2016, sec. 4.6, one-dimensional tests); two-sided at ``alpha`` divided among the
+    ``n_tests`` points' given components (Bonferroni), never below 3.29 (Baarda's
+    ``alpha_0 = 0.001``). A point 2 m off in easting only keeps its northing and height.
+    """
+    given = np.isfinite(t.difference) & np.isfinite(t.sigma_difference)
+    crit = max(3.29, float(-ndtri(alpha / (2 * max(int(n_tests), 1) * max(t.dof, 1)))))
+    z = np.where(given, np.abs(t.difference) / np.where(given, t.sigma_difference, 1.0), 0.0)
+    out: NDArray[np.bool_] = given & (z > crit)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # The bundle block with its variance components and control tests.
 
@@ -657,9 +676,14 @@ class BlockAdjustment:
     variance : VarianceEstimate
     control_tests : tuple of ControlPointTest
         The tests of the last test round (every control point then in the block), and of
-        the points turned into tie points, from the round that failed them.
+        the points turned into tie points or left partly out, from the round that failed
+        them.
     demoted : tuple of str
         Control points turned into tie points, in order.
+    partial_control : dict of str to str
+        Control points of which only the failing components were left out (each failing
+        on its own, the others passing), with those components (e.g. ``"X"``); they stay
+        control with the rest.
     runs : int
         Bundle adjustments run (each warm-started from the one before).
     warnings : tuple of str
@@ -675,6 +699,7 @@ class BlockAdjustment:
     demoted: tuple[str, ...]
     runs: int
     warnings: tuple[str, ...]
+    partial_control: Mapping[str, str] = dataclasses.field(default_factory=dict)
 
     def summary(self) -> list[dict[str, object]]:
         """One JSON-ready row per group: group, unit, apriori_sigma (the group's median;
@@ -792,6 +817,7 @@ def _scaled(
     control_measurement: NDArray[np.bool_],
     role: NDArray[np.int64],
     warm: BundleResult | None,
+    left_out: NDArray[np.bool_] | None = None,
 ) -> BundleProblem:
     fo = np.where(
         control_measurement,
@@ -799,6 +825,8 @@ def _scaled(
         factors.get("tie_measurements", 1.0),
     )
     csig = np.where((role == PointRole.CONTROL)[:, None], base.control_sigma_m, np.inf)
+    if left_out is not None:
+        csig = np.where(left_out, np.inf, csig)
     changes: dict[str, object] = {
         "obs_sigma_mm": readonly(base.obs_sigma_mm * fo[:, None]),
         "point_role": role,
@@ -904,10 +932,13 @@ def adjust_with_variance_components(
     demoted: list[str] = []
     notes: list[str] = []
     tested_once = [False]
+    # Components of control points left out because they alone failed (demote()).
+    left_out = np.zeros((problem.n_points, 3), dtype=bool)
+    partial: dict[str, str] = {}
 
     def run(factors: Mapping[str, float], opts: AdjustmentOptions) -> BundleResult:
         warm = state["warm"]
-        prob = _scaled(problem, factors, cm, role, warm)  # type: ignore[arg-type]
+        prob = _scaled(problem, factors, cm, role, warm, left_out)  # type: ignore[arg-type]
         res = adjust(prob, opts)
         state["warm"], state["prob"] = res, prob
         state["runs"] = int(state["runs"]) + 1  # type: ignore[call-overload]
@@ -933,20 +964,39 @@ def adjust_with_variance_components(
                 out[g] = out[g] * float(np.clip(e.factor, 1 / MAX_STEP, MAX_STEP))
         return out
 
-    def demote(t: ControlPointTest) -> None:
-        demoted.append(t.name)
-        failed_tests.append(t)
+    def demote(t: ControlPointTest, n_tests: int) -> bool:
+        """Take a failed point's control out: only its failing components when the others
+        pass on their own (True: the point stays control with those), else all of it (a tie
+        point)."""
+        failed_tests[:] = [x for x in failed_tests if x.name != t.name] + [t]
         d = ", ".join(
             f"d{c} {t.difference[a]:+.3f} m (sigma {t.sigma_difference[a]:.3f})"
             for a, c in enumerate("XYZ")
             if np.isfinite(t.difference[a])
         )
-        notes.append(
+        head = (
             f"control point '{t.name}' does not fit the block: given minus its intersection "
             f"from the block without it {d}; chi-square {t.statistic:.1f} > "
-            f"{t.critical_value:.1f} ({t.dof} components): used as a tie point, its image "
-            "measurements kept"
+            f"{t.critical_value:.1f} ({t.dof} components)"
         )
+        bad = component_failures(t, n_tests=n_tests, alpha=o.alpha)
+        given = np.isfinite(t.difference)
+        if t.name not in partial and bad.any() and (given & ~bad).any():
+            left_out[t.point] |= bad
+            role[t.point] = PointRole.CONTROL
+            out = "".join(c for a, c in enumerate("XYZ") if bad[a])
+            kept = "".join(c for a, c in enumerate("XYZ") if given[a] and not bad[a])
+            partial[t.name] = out
+            notes.append(
+                f"{head}: its {out} left out (each failing on its own), {kept} kept as control"
+            )
+            return True
+        role[t.point] = PointRole.TIE
+        left_out[t.point] = False
+        partial.pop(t.name, None)
+        demoted.append(t.name)
+        notes.append(f"{head}: used as a tie point, its image measurements kept")
+        return False
 
     def control_round(factors: Mapping[str, float]) -> tuple[BundleResult, dict[str, float]]:
         """Step 2 (docstring): test, turn the worst failing point into a tie point, again."""
@@ -984,12 +1034,13 @@ def adjust_with_variance_components(
             if not cand:
                 return res, f
             worst = cand[0]
-            if len(demoted) + 1 > (n_tested - 1) // 2:
+            if len(demoted) + len(partial) + 1 > (n_tested - 1) // 2:
                 if any(t.failed for t in cand):
                     names = ", ".join(f"'{t.name}'" for t in cand if t.failed)
                     notes.append(
                         f"control points {names} fail the control point test but are kept: "
-                        f"{len(demoted)} of {n_tested} already turned into tie points, and "
+                        f"{len(demoted) + len(partial)} of {n_tested} already turned into tie "
+                        "points or left partly out, and "
                         "more failures point at the control's stated sigmas (or its CRS), "
                         "not at single points"
                     )
@@ -1012,7 +1063,8 @@ def adjust_with_variance_components(
                     )
                 return res, f
             if worst.failed:
-                demote(worst)
+                if demote(worst, n_tested):
+                    res = run(f, quiet)
                 continue
             j = worst.point
             cov = res.covariance_points
@@ -1028,7 +1080,8 @@ def adjust_with_variance_components(
                 n_tests=n_tested,
             )[0]
             if direct.failed:
-                demote(direct)
+                if demote(direct, n_tested):
+                    res = run(f, quiet)
                 continue
             role[j] = PointRole.CONTROL
             res, state["warm"], state["prob"], f = saved
@@ -1089,8 +1142,12 @@ def adjust_with_variance_components(
             + ", ".join(g.replace("_", " ") for g in skipped)
             + ": their a priori sigmas are kept"
         )
-    demoted_tests = {t.name for t in tests}
-    all_tests = tuple(tests) + tuple(t for t in failed_tests if t.name not in demoted_tests)
+    # A point left partly out is reported by the test that failed it (its re-test with the
+    # components kept passed, or it would have become a tie point).
+    failed_by_name = {t.name: t for t in failed_tests}
+    last = tuple(failed_by_name.get(t.name, t) if t.name in partial else t for t in tests)
+    in_last = {t.name for t in last}
+    all_tests = last + tuple(t for t in failed_tests if t.name not in in_last)
     return BlockAdjustment(
         result=result,
         problem=final_problem,
@@ -1099,6 +1156,7 @@ def adjust_with_variance_components(
         variance=est,
         control_tests=all_tests,
         demoted=tuple(demoted),
+        partial_control=dict(partial),
         runs=int(state["runs"]),  # type: ignore[call-overload]
         warnings=tuple(result.warnings) + tuple(notes),
     )

@@ -65,7 +65,18 @@ def test_groups_and_control_tests_are_listed() -> None:
             "critical_value": 20.0,
             "components": 3,
             "failed": True,
-        }
+        },
+        {
+            "point": "C05",
+            "testable": True,
+            "difference_m": {"X": 4.1, "Y": 0.01, "Z": -0.02},
+            "sigma_difference_m": {"X": 0.05, "Y": 0.05, "Z": 0.09},
+            "statistic": 6700.0,
+            "critical_value": 20.0,
+            "components": 3,
+            "failed": True,
+            "components_left_out": "X",
+        },
     ]
     html = render_report_html(
         project_name="p",
@@ -95,6 +106,8 @@ def test_groups_and_control_tests_are_listed() -> None:
     k = cells.index("C02")
     assert cells[k + 1] == "X 6.426, Y 0.672, Z 0.772"
     assert cells[k + 5] == "fails: used as a tie point"
+    k = cells.index("C05")
+    assert cells[k + 5] == "fails: its X left out, the rest kept"
     empty = render_report_html(
         project_name="p",
         crs={"horizontal": "EPSG:25833", "vertical": "ellipsoidal"},

@@ -272,10 +272,13 @@ def test_wrong_control_point_is_named_and_the_block_as_good_as_without_it(
     offsets: tuple[float, ...],
 ) -> None:
     """A 3 x 5 film block with 10 control points of 1 cm sigma: one of them moved 2, 3 or 5
-    GSD in easting (the issue's case; a different point per seed and offset). It is named,
-    turned into a tie point, and the RMS of the centre and angle errors against the truth
-    over all cases is within 1.3 times that of the same blocks without the error (measured:
-    1.09 and 1.08); no point of the clean blocks is turned into a tie point."""
+    GSD in easting (the issue's case; a different point per seed and offset). It is named and
+    only its easting is left out (it fails on its own; northing and height pass and stay
+    control), and the RMS of the centre and angle errors against the truth over all cases is
+    within 1.3 times that of the same blocks without the error (measured: 1.02 and 1.02;
+    1.09 and 1.08 when the whole point became a tie point); no point of the clean blocks is
+    touched. The same offset in all three components turns the whole point into a tie
+    point."""
     err: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"clean": [], "wrong": []}
     for seed in (0, 1, 2):
         block = simulate_block(
@@ -297,15 +300,32 @@ def test_wrong_control_point_is_named_and_the_block_as_good_as_without_it(
             xyz[j, 0] += off * block.gsd_m
             out = adjust_with_variance_components(dataclasses.replace(p, control_xyz=xyz))
             name = p.point_names[j]
-            assert out.demoted == (name,), (seed, off, out.demoted)
-            assert out.problem.point_role[j] == PointRole.TIE
-            assert any(f"'{name}'" in w and "tie point" in w for w in out.warnings)
+            assert out.demoted == (), (seed, off, out.demoted)
+            assert dict(out.partial_control) == {name: "X"}, (seed, off, out.partial_control)
+            assert out.problem.point_role[j] == PointRole.CONTROL
+            assert np.isinf(out.problem.control_sigma_m[j, 0])
+            assert np.isfinite(out.problem.control_sigma_m[j, 1:]).all()
+            assert any(
+                f"'{name}'" in w and "X left out" in w and "YZ kept" in w for w in out.warnings
+            ), out.warnings
             err["clean"].append(_eo_errors(clean.result, block))
             err["wrong"].append(_eo_errors(out.result, block))
+            if off == offsets[-1]:  # off in every component: the whole point goes
+                xyz3 = np.array(p.control_xyz)
+                xyz3[j] += off * block.gsd_m
+                out3 = adjust_with_variance_components(dataclasses.replace(p, control_xyz=xyz3))
+                assert out3.demoted == (name,), (seed, out3.demoted, out3.partial_control)
+                assert not out3.partial_control
+                assert out3.problem.point_role[j] == PointRole.TIE
+                assert any(f"'{name}'" in w and "tie point" in w for w in out3.warnings)
     rms = {
         k: [float(np.sqrt(np.mean(np.concatenate([e[i] for e in v]) ** 2))) for i in (0, 1)]
         for k, v in err.items()
     }
+    print(
+        f"wrong / clean: centres {rms['wrong'][0] / rms['clean'][0]:.3f}, angles "
+        f"{rms['wrong'][1] / rms['clean'][1]:.3f}"
+    )
     assert rms["wrong"][0] < 1.3 * rms["clean"][0], rms
     assert rms["wrong"][1] < 1.3 * rms["clean"][1], rms
 
