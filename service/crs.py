@@ -50,6 +50,8 @@ from pyproj.exceptions import ProjError
 from pyproj.transformer import AreaOfInterest, TransformerGroup
 
 from service.photogrammetry._validate import FloatArray, as_points, readonly
+from service.photogrammetry.errors import ShapeMismatch
+from service.photogrammetry.rotation import angles_from_matrix, rotation_matrix
 
 __all__ = [
     "ELLIPSOIDAL",
@@ -632,6 +634,63 @@ class LocalFrame:
         G[:, 1, 1] = np.cos(g)
         G[:, 2, 2] = 1.0
         out: FloatArray = G @ R_station @ self.rotation.T
+        return out
+
+    def attitudes_to_crs(self, *, xyz: ArrayLike, angles: ArrayLike) -> FloatArray:
+        """omega, phi, kappa (n, 3; radians) of images in the adjustment frame -> relative to
+        their stations' grid east/north/up (the reported ones): ``R_out = M R_local`` with
+        ``M`` from :meth:`station_rotation` at the projection centres ``xyz`` (project CRS,
+        E, N, H), angles from ``R_out`` (CONVENTIONS.md "Rotation")."""
+        ang = as_points("angles", angles, 3)
+        M = self.station_rotation(xyz=xyz)
+        R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
+        return np.stack(angles_from_matrix(M @ R), axis=-1)
+
+    def attitudes_from_crs(self, *, xyz: ArrayLike, angles: ArrayLike) -> FloatArray:
+        """The inverse of :meth:`attitudes_to_crs`: omega, phi, kappa relative to the
+        stations' grid axes (GNSS/IMU, an OPK file) -> the adjustment frame,
+        ``R_local = M' R_out``."""
+        ang = as_points("angles", angles, 3)
+        M = self.station_rotation(xyz=xyz)
+        R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
+        return np.stack(angles_from_matrix(np.transpose(M, (0, 2, 1)) @ R), axis=-1)
+
+    def exterior_covariance_to_crs(
+        self, *, xyz: ArrayLike, angles: ArrayLike, covariance: ArrayLike
+    ) -> FloatArray:
+        """Covariances (n, 6, 6) of the exterior orientation (X, Y, Z, omega, phi, kappa) in
+        the adjustment frame -> of the reported elements (:meth:`from_local` positions,
+        :meth:`attitudes_to_crs` angles) at centres ``xyz`` (project CRS) and adjustment-frame
+        ``angles``.
+
+        Propagation of variances with the Jacobian ``J = diag(M, J_a)`` (Förstner & Wrobel,
+        "Photogrammetric computer vision", 2016, sec. 2.7): positions by the station rotation
+        ``M`` (:meth:`station_rotation`; the grid's scale factor, 1 +- 1e-3, is left out, as
+        in the distances of a conformal projection near its central meridian), angles by
+        ``J_a = d(angles out) / d(angles in)`` from central differences of
+        :meth:`attitudes_to_crs` (step 1e-7 rad: truncation ~1e-14, rounding ~1e-9
+        relative), the position-angle cross terms alike.
+        """
+        ang = as_points("angles", angles, 3)
+        C = np.asarray(covariance, dtype=np.float64)
+        if C.shape != (ang.shape[0], 6, 6):
+            raise ShapeMismatch(f"covariance: expected shape ({ang.shape[0]}, 6, 6), got {C.shape}")
+        M = self.station_rotation(xyz=xyz)
+        h = 1e-7
+        Ja = np.zeros((ang.shape[0], 3, 3))
+        for c in range(3):
+            e = np.zeros(3)
+            e[c] = h
+            Rp = M @ rotation_matrix(*(ang + e).T)
+            Rn = M @ rotation_matrix(*(ang - e).T)
+            d = np.stack(angles_from_matrix(Rp), axis=-1) - np.stack(
+                angles_from_matrix(Rn), axis=-1
+            )
+            Ja[:, :, c] = np.angle(np.exp(1j * d)) / (2 * h)
+        J = np.zeros((ang.shape[0], 6, 6))
+        J[:, :3, :3] = M
+        J[:, 3:, 3:] = Ja
+        out: FloatArray = J @ C @ np.transpose(J, (0, 2, 1))
         return out
 
     def _convergence(

@@ -67,7 +67,7 @@ from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import ShapeMismatch
 from service.photogrammetry.interior import FiducialMark, InteriorOrientation
 from service.photogrammetry.render import FilmFrame, ground_texture, render_image
-from service.photogrammetry.rotation import angles_from_matrix, rotation_matrix
+from service.photogrammetry.rotation import rotation_matrix
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from service.photogrammetry.synthetic_scan import scan_geometry
 
@@ -474,9 +474,7 @@ class BlockPlan:
         """True projection centres (k, 3) in the project CRS and omega, phi, kappa (k, 3) in
         radians relative to the stations' grid east/north/up (CONVENTIONS.md "Rotation")."""
         C = self.to_crs(np.asarray(self.block.true_position))
-        R = rotation_matrix(*np.asarray(self.block.true_angles).T)
-        om, ph, ka = angles_from_matrix(self.frame.station_rotation(xyz=C) @ R)
-        return C, np.column_stack([om, ph, ka])
+        return C, self.frame.attitudes_to_crs(xyz=C, angles=np.asarray(self.block.true_angles))
 
 
 def plan_block(options: SynthOptions) -> BlockPlan:

@@ -529,3 +529,59 @@ def test_station_rotation_tilts_up_to_the_station_normal() -> None:
     assert_allclose(M[2], normal_local, rtol=0, atol=1e-12)
     tilt = np.degrees(np.arccos(normal_local[2]))
     assert tilt == pytest.approx(np.degrees(np.hypot(10_000, 5_000) / 6.38e6), rel=0.01)
+
+
+def test_attitudes_to_the_crs_and_back() -> None:
+    """LocalFrame.attitudes_to_crs / attitudes_from_crs (the reported omega-phi-kappa
+    relative to the stations' grid axes): inverse to each other at random stations and
+    attitudes of a Krovak block (convergence about -7.8 deg), and a nadir image at the
+    centre gets kappa + gamma, gamma from pyproj's own factors (an independent reference)."""
+    f = _krovak_frame()
+    rng = np.random.default_rng(3)
+    xyz = np.array(PRAGUE_5514) + rng.uniform(-5000.0, 5000.0, (20, 3)) * [1, 1, 0.05]
+    ang = np.column_stack(
+        [rng.normal(0, 0.05, 20), rng.normal(0, 0.05, 20), rng.uniform(-np.pi, np.pi, 20)]
+    )
+    out = f.attitudes_to_crs(xyz=xyz, angles=ang)
+    back = f.attitudes_from_crs(xyz=xyz, angles=out)
+    assert_allclose(np.angle(np.exp(1j * (back - ang))), 0.0, atol=1e-12)
+    lon, lat = Transformer.from_pipeline(KROVAK).transform(*PRAGUE_5514[:2], direction="INVERSE")
+    gamma = np.radians(Proj(KROVAK).get_factors(lon, lat).meridian_convergence)
+    nadir = f.attitudes_to_crs(xyz=[PRAGUE_5514], angles=[[0.0, 0.0, 0.3]])[0]
+    assert_allclose(nadir, [0.0, 0.0, 0.3 + gamma], atol=1e-9)
+    with pytest.raises(ShapeMismatch, match="angles"):
+        f.attitudes_to_crs(xyz=xyz, angles=ang[:, :2])
+
+
+def test_exterior_covariance_to_the_crs_matches_a_monte_carlo() -> None:
+    """LocalFrame.exterior_covariance_to_crs against the spread of 20000 draws pushed through
+    the full conversion (pyproj's from_local for the centres, attitudes_to_crs for the
+    angles): standard deviations within 3 % (the Monte Carlo's own scatter is 0.5 %),
+    correlations within 0.03; a covariance of the wrong shape is named."""
+    f = _krovak_frame()
+    rng = np.random.default_rng(4)
+    C = np.array([[1200.0, -800.0, 1500.0]])
+    ang = np.array([[0.02, -0.03, 1.1]])
+    A = rng.normal(size=(6, 6))
+    S = A @ A.T + 3.0 * np.eye(6)
+    corr0 = S / np.sqrt(np.outer(np.diag(S), np.diag(S)))  # correlated, positive definite
+    # m, rad; anisotropic, so that the grid's rotation by the convergence shows (the north
+    # sigma grows by 90 %, the phi sigma by 45 %)
+    sd0 = np.array([0.2, 0.02, 0.08, 5e-4, 5e-5, 2e-4])
+    cov = corr0 * np.outer(sd0, sd0)
+    xyz = f.from_local(enu=C)
+    out = f.exterior_covariance_to_crs(xyz=xyz, angles=ang, covariance=cov[None])[0]
+    draws = rng.multivariate_normal(np.concatenate([C[0], ang[0]]), cov, size=20000)
+    pos = f.from_local(enu=draws[:, :3])
+    att = f.attitudes_to_crs(xyz=np.repeat(xyz, len(draws), axis=0), angles=draws[:, 3:])
+    att = ang[0] + np.angle(np.exp(1j * (att - f.attitudes_to_crs(xyz=xyz, angles=ang)[0])))
+    mc = np.cov(np.column_stack([pos, att]).T)
+    sd, sd_mc = np.sqrt(np.diag(out)), np.sqrt(np.diag(mc))
+    assert_allclose(sd, sd_mc, rtol=0.03)
+    corr = out / np.outer(sd, sd)
+    corr_mc = mc / np.outer(sd_mc, sd_mc)
+    assert_allclose(corr, corr_mc, atol=0.03)
+    assert sd[1] > 1.5 * sd0[1]  # the rotation is in it
+    assert sd[4] > 1.3 * sd0[4]
+    with pytest.raises(ShapeMismatch, match="covariance"):
+        f.exterior_covariance_to_crs(xyz=xyz, angles=ang, covariance=cov)

@@ -40,7 +40,6 @@ from service.photogrammetry.calibration import CameraCalibration
 from service.photogrammetry.rotation import (
     angles_from_matrix,
     from_radians,
-    rotation_matrix,
     to_radians,
 )
 
@@ -188,11 +187,6 @@ def _group_params(groups: tuple[Any, ...]) -> set[str]:
     return {x for g in groups for x in par[g]}
 
 
-def _output_angles(M: np.ndarray, ang: np.ndarray) -> np.ndarray:
-    R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
-    return np.stack(angles_from_matrix(M @ R), axis=-1)
-
-
 def adjust(ctx: StageContext) -> None:
     inputs = ctx.inputs
     opts = ctx.options.adjustment
@@ -268,9 +262,10 @@ def adjust(ctx: StageContext) -> None:
         assert g.angles is not None
         assert g.sigma_angle is not None
         # Given relative to the station's grid axes: R_local = M^T R_out (CONVENTIONS.md).
-        M = frame.station_rotation(xyz=[[g.X, g.Y, g.Z]])[0]
-        R_out = rotation_matrix(*to_radians(g.angles, unit))  # type: ignore[arg-type]
-        imu_ang[q] = np.stack(angles_from_matrix(M.T @ R_out))
+        imu_ang[q] = frame.attitudes_from_crs(
+            xyz=[[g.X, g.Y, g.Z]],
+            angles=[to_radians(g.angles, unit)],  # type: ignore[arg-type]
+        )[0]
         imu_sig[q] = float(to_radians(g.sigma_angle, unit))  # type: ignore[arg-type]
     obs_sigma = np.concatenate(obs_s)
     # One camera of the adjustment (and one self-calibration group) per camera of the block
@@ -339,27 +334,12 @@ def adjust(ctx: StageContext) -> None:
     ctx.warnings.extend(block.warnings)
     # Back to the project CRS.
     C_out = frame.from_local(enu=result.position)
-    M = frame.station_rotation(xyz=C_out)
-    ang_out = np.stack(
-        [_output_angles(M[i : i + 1], result.angles[i : i + 1])[0] for i in range(len(names))]
-    )
+    ang_out = frame.attitudes_to_crs(xyz=C_out, angles=result.angles)
     cov = result.covariance_exterior
     sig_out = np.zeros((len(names), 6))
     if cov is not None:
-        for i in range(len(names)):
-            J = np.zeros((3, 3))
-            for c in range(3):
-                e = np.zeros(3)
-                e[c] = 1e-7
-                d = (
-                    _output_angles(M[i : i + 1], result.angles[i : i + 1] + e)
-                    - _output_angles(M[i : i + 1], result.angles[i : i + 1] - e)
-                )[0]
-                J[:, c] = np.angle(np.exp(1j * d)) / 2e-7
-            Mp = M[i]
-            cp = Mp @ cov[i, :3, :3] @ Mp.T
-            ca = J @ cov[i, 3:, 3:] @ J.T
-            sig_out[i] = np.sqrt(np.concatenate([np.diag(cp), np.diag(ca)]))
+        cov_out = frame.exterior_covariance_to_crs(xyz=C_out, angles=result.angles, covariance=cov)
+        sig_out = np.sqrt(np.clip(np.diagonal(cov_out, axis1=1, axis2=2), 0.0, None))
     exterior = [
         {
             "image": n,
