@@ -134,12 +134,12 @@ def check_variance_components(rep: dict[str, Any], truth: dict[str, Any]) -> Non
             if c["sigma"] is not None
         )
     )
-    if not all(c["applied"] for c in groups.values()):
-        check_variance_components(rep, truth)
-        return
     noise = float(truth["noise"]["observation_px"])
     cm = groups["control_measurements"]
-    assert 0.6 * noise < cm["sigma"] < 1.8 * noise, (cm, noise)
+    if cm["applied"]:
+        assert 0.6 * noise < cm["sigma"] < 1.8 * noise, (cm, noise)
+    if not all(c["applied"] for c in groups.values()):
+        assert 0.8 <= rep["sigma0"] <= 1.25, rep["sigma0"]
 
 
 def check_accuracy(pts: dict[str, Any], gsd: float, plan: float = 1.0, height: float = 1.5) -> None:
