@@ -44,7 +44,7 @@ from .cache import (
 )
 from .errors import Cancelled, PipelineError, StageFailed
 from .options import PipelineOptions
-from .store import StageStore
+from .store import StageStore, WorkDir
 
 log = logging.getLogger("aerotri.pipeline")
 
@@ -133,6 +133,11 @@ class StageContext:
     def load(self, stage: str) -> tuple[dict[str, Any], dict[str, Any]]:
         """The saved output of an earlier stage."""
         return self.store.load(stage)
+
+    @property
+    def paths(self) -> WorkDir:
+        """The paths of the work folder (:class:`~workers.store.WorkDir`)."""
+        return WorkDir(self.workdir)
 
     def check_cancel(self) -> None:
         if self.cancelled():

@@ -37,11 +37,58 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+class WorkDir:
+    """Every path of a job's work folder, in one place (the stages, the worker, the cache's
+    snapshot and ``aerotri process`` name them through it).
+
+    ``<root>/stages/`` the stage outputs (:class:`StageStore`), ``colmap/database.db`` the
+    COLMAP database (features, matches), ``colmap/sparse/`` the SfM models, ``masks/<image>.png``
+    the film scans' masks (the frame outside the image area), ``results/`` the result files
+    (``tie_points.npz`` among them), ``block/`` the block folder a worker writes from the
+    database.
+    """
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+
+    @property
+    def stages(self) -> Path:
+        return self.root / "stages"
+
+    @property
+    def colmap_database(self) -> Path:
+        return self.root / "colmap" / "database.db"
+
+    @property
+    def colmap_models(self) -> Path:
+        return self.root / "colmap" / "sparse"
+
+    @property
+    def masks(self) -> Path:
+        return self.root / "masks"
+
+    def mask(self, image: str) -> Path:
+        """The mask of one image (``masks/<image>.png``)."""
+        return self.masks / f"{image}.png"
+
+    @property
+    def results(self) -> Path:
+        return self.root / "results"
+
+    @property
+    def tie_points(self) -> Path:
+        return self.results / "tie_points.npz"
+
+    @property
+    def block(self) -> Path:
+        return self.root / "block"
+
+
 class StageStore:
     """Saved outputs of the pipeline's stages."""
 
     def __init__(self, workdir: Path) -> None:
-        self.root = Path(workdir) / "stages"
+        self.root = WorkDir(workdir).stages
         self.root.mkdir(parents=True, exist_ok=True)
 
     def done(self, name: str) -> bool:

@@ -53,7 +53,7 @@ from .cache import StageCache
 from .errors import Cancelled, PipelineError
 from .options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
 from .pipeline import PipelineStatus, run_pipeline
-from .store import StageStore, atomic_write_bytes, atomic_write_text
+from .store import StageStore, WorkDir, atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger("aerotri.worker")
 
@@ -212,7 +212,7 @@ def collect_results(
         obs_image=ti[sel].astype(np.int64),
         image_names=np.array(names, dtype=str),
     )
-    tie_file = workdir / "results" / "tie_points.npz"
+    tie_file = WorkDir(workdir).tie_points
     atomic_write_bytes(tie_file, buf.getvalue())
     report = {k: v for k, v in rep.items() if not k.startswith("_")}
     return joblife.JobResults(
@@ -371,8 +371,8 @@ def run_job(
         beat.update("ingest", 0.0)
         try:
             options = pipeline_options(job.options)
-            write_block(db, storage, job, workdir / "block")
-            inputs = read_block(workdir / "block")
+            write_block(db, storage, job, WorkDir(workdir).block)
+            inputs = read_block(WorkDir(workdir).block)
             result = run_pipeline(
                 inputs,
                 workdir,
@@ -381,7 +381,7 @@ def run_job(
                 stop_requested,
                 cache=stage_cache(settings),
                 status=beat.status,
-                checksums=known_checksums(db, storage, job, workdir / "block"),
+                checksums=known_checksums(db, storage, job, WorkDir(workdir).block),
             )
             results = collect_results(workdir, crs, unit, storage.root)
         except Cancelled as exc:

@@ -31,6 +31,7 @@ from workers.cache import StageCache
 from workers.errors import InputError
 from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import STAGES, run_pipeline
+from workers.store import WorkDir
 from workers.synth import write_block
 
 pytestmark = pytest.mark.slow
@@ -142,6 +143,14 @@ def test_film_block_end_to_end(film_block: Path, film_run: Path) -> None:
     assert rep["tie_points"] > 1000
     opk = (film_run / "results" / "exterior.opk").read_text().splitlines()
     assert len(opk) == 1 + acc["images"]
+    # Every stage wrote where the work folder's one owner of paths says.
+    paths = WorkDir(film_run)
+    assert paths.colmap_database.is_file()
+    assert any(paths.colmap_models.iterdir())
+    names = [r["image"] for r in _rows(film_block / "truth" / "exterior.csv")]
+    assert all(paths.mask(n).is_file() for n in names)  # film scans: the frame masked
+    assert (paths.results / "exterior.opk").is_file()
+    assert {p.stem for p in paths.stages.glob("*.json")} >= {name for name, _ in STAGES}
 
 
 def _write_gnss(block: Path, sigma_m: float, imu: bool, seed: int) -> None:

@@ -308,7 +308,6 @@ def adjust(ctx: StageContext) -> None:
             "calibration_table": calibration_table(result, cal, cam_names),
         },
         {
-            "tie_points_local": result.points[:n_tie],
             "tie_points": frame.from_local(enu=result.points[:n_tie])
             if n_tie
             else np.zeros((0, 3)),

@@ -186,7 +186,7 @@ def interior(ctx: StageContext) -> None:
     dist = distortions(ctx)
     o = ctx.options.interior
     out: dict[str, Any] = {}
-    mask_dir = ctx.workdir / "masks"
+    mask_dir = ctx.paths.masks
     mask_dir.mkdir(parents=True, exist_ok=True)
     # Camera name -> its mark: taught by the user's marks, else learned from its first scan
     # whose marks were all found.
@@ -269,7 +269,7 @@ def interior(ctx: StageContext) -> None:
         ok, png = cv2.imencode(".png", mask)
         if not ok:
             raise StageFailed(f"image '{name}': could not encode its mask", stage="interior")
-        atomic_write_bytes(mask_dir / f"{name}.png", png.tobytes())
+        atomic_write_bytes(ctx.paths.mask(name), png.tobytes())
         entry["interior"] = io.to_dict()
         entry["mm_per_px"] = io.mm_per_pixel
         out[name] = entry

@@ -130,7 +130,7 @@ def report(ctx: StageContext) -> None:
         "timings": timings,
         "warnings": warnings,
     }
-    out = ctx.workdir / "results"
+    out = ctx.paths.results
     atomic_write_text(out / "exterior.csv", exterior_csv(adj["exterior"]))
     atomic_write_text(
         out / "exterior.opk",

@@ -124,7 +124,7 @@ def _colmap_camera(v: dict[str, float]) -> colmap.ColmapCamera:
 def features(ctx: StageContext) -> None:
     inputs = ctx.inputs
     virt = _virtual(ctx)
-    db = ctx.workdir / "colmap" / "database.db"
+    db = ctx.paths.colmap_database
     db.parent.mkdir(parents=True, exist_ok=True)
     db.unlink(missing_ok=True)  # a half-written database of an interrupted run
     images = [
@@ -132,7 +132,7 @@ def features(ctx: StageContext) -> None:
             name=name,
             path=inputs.image_dir / name,
             camera_key=name,
-            mask_path=ctx.workdir / "masks" / f"{name}.png",
+            mask_path=ctx.paths.mask(name),
         )
         for name in inputs.images
     ]
@@ -230,7 +230,7 @@ def matching(ctx: StageContext) -> None:
     warning: a surveyor asking for spatial matching wants the block oriented, and exhaustive
     pairs find every overlap that spatial pairs would (only slower), whereas an error would
     stop a job that can succeed."""
-    db = ctx.workdir / "colmap" / "database.db"
+    db = ctx.paths.colmap_database
     m = ctx.options.matching
     strategy = m.strategy
     positions = spatial_positions(ctx) if strategy == "spatial" else None
@@ -263,8 +263,8 @@ def matching(ctx: StageContext) -> None:
 
 
 def sfm(ctx: StageContext) -> None:
-    db = ctx.workdir / "colmap" / "database.db"
-    out_dir = ctx.workdir / "colmap" / "sparse"
+    db = ctx.paths.colmap_database
+    out_dir = ctx.paths.colmap_models
     fmeta = ctx.load("features")[0]
     approximate: dict[str, str] = dict(fmeta.get("approximate_images", {}))
     rec = colmap.reconstruct(
