@@ -1070,7 +1070,9 @@ def adjust_with_variance_components(
             cov = res.covariance_points
             direct = control_point_tests(
                 given_xyz=problem.control_xyz[j],
-                sigma_m=problem.control_sigma_m[j] * f.get("control_coordinates", 1.0),
+                # a component already left out (demote()) is not tested again
+                sigma_m=np.where(left_out[j], np.inf, problem.control_sigma_m[j])
+                * f.get("control_coordinates", 1.0),
                 adjusted_xyz=res.points[j],
                 cofactor=(np.full((3, 3), np.nan) if cov is None else cov[j]) / res.sigma0**2,
                 alpha=o.alpha,
