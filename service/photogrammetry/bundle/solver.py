@@ -997,14 +997,23 @@ class _Solver:
         self.chosen = "banded" if self.band_width <= max(60, n // 6) else "sparse_lu"
         return self.solve(data, rhs, G)
 
-    def redundancy(self) -> int:
-        """Observation equations minus unknowns of this system (as :func:`_statistics`)."""
+    def counts(self) -> tuple[int, int, int]:
+        """Observation equations, unknowns and the datum defect of this system: image
+        measurements (2 each), given control components, GNSS and IMU (3 each), priors of
+        estimated calibration parameters; exterior orientations less the fixed elements,
+        points that are measured, estimated calibration parameters; 7 with inner
+        constraints."""
         d, s = self.d, self.s
         n_eq = 2 * len(s.order) + int(np.isfinite(d.ctrl_sig).sum())
         n_eq += 3 * len(d.gnss_idx) + 3 * len(d.imu_idx) + int(np.count_nonzero(d.cal_w))
         n_unk = 6 * self.k - len(self.fixed) + 3 * len(np.unique(s.op))
-        n_unk += int(self.cal_mask.sum()) - (7 if self.inner else 0)
-        return n_eq - n_unk
+        n_unk += int(self.cal_mask.sum())
+        return n_eq, n_unk, 7 if self.inner else 0
+
+    def redundancy(self) -> int:
+        """Observation equations minus unknowns plus the datum defect (:meth:`counts`)."""
+        n_eq, n_unk, defect = self.counts()
+        return n_eq - n_unk + defect
 
     def _at_minimum(self, last_decrease: float, rate: float, cost: float) -> bool:
         """Whether a run shrinking its cost decrease by ``rate`` per step is within
@@ -1456,9 +1465,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         consider = np.where(
             cal_held & np.isfinite(cal_prior_sig) & (cal_prior_sig > 0), cal_prior_sig, 0.0
         )
-        stats = _statistics(
-            problem, st, s, d, lin, solver, o, datum, fixed_arr.size, timings, consider
-        )
+        stats = _statistics(problem, st, s, d, lin, solver, o, datum, timings, consider)
         if solver.calib and o.hold_undetermined and stats.cal is not None:
             newly, notes = _undetermined(problem, stats.cal, cal_mask, cal_prior_sig, o)
             if newly.any():
@@ -1779,7 +1786,6 @@ def _statistics(
     solver: _Solver,
     o: AdjustmentOptions,
     datum: str,
-    n_fixed: int,
     timings: dict[str, float],
     consider_sd: FloatArray | None = None,
 ) -> _Stats:
@@ -1792,15 +1798,9 @@ def _statistics(
     t0 = time.perf_counter()
     k, n = problem.n_images, problem.n_points
     calib = solver.calib
-    m_used = len(s.order)
-    n_ctrl_eq = int(np.isfinite(d.ctrl_sig).sum())
-    n_eq = 2 * m_used + n_ctrl_eq + 3 * len(d.gnss_idx) + 3 * len(d.imu_idx)
-    n_eq += int(np.count_nonzero(d.cal_w))  # calibration priors of estimated parameters
     active_points = np.zeros(n, dtype=bool)
     active_points[s.op] = True
-    n_cal = int(solver.cal_mask.sum())
-    n_unknowns = 6 * k - n_fixed + 3 * int(active_points.sum()) + n_cal
-    defect = 7 if datum == "inner constraints" else 0
+    n_eq, n_unknowns, defect = solver.counts()
     redundancy = n_eq - n_unknowns + defect
     if redundancy <= 0:
         raise DegenerateConfiguration(
