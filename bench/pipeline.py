@@ -29,8 +29,8 @@ import pycolmap
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from service.options import JobOptions, MatchingJobOptions  # noqa: E402
 from workers.block import read_block  # noqa: E402
-from workers.options import MatchingOptions, PipelineOptions  # noqa: E402
 from workers.pipeline import run_pipeline  # noqa: E402
 from workers.synth import write_block  # noqa: E402
 
@@ -86,7 +86,7 @@ def main() -> None:
             scan_px=args.scan_px,
         )
         inputs = read_block(block)
-        options = PipelineOptions(matching=MatchingOptions(max_features=args.max_features))
+        options = JobOptions(matching=MatchingJobOptions(max_features=args.max_features))
         ours: list[float] = []
         stages: list[dict[str, float]] = []
         bare: list[dict[str, float]] = []

@@ -29,9 +29,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from service.options import AdjustmentJobOptions, JobOptions, MatchingJobOptions  # noqa: E402
 from workers.block import read_block  # noqa: E402
 from workers.cache import CACHED_STAGES, StageCache  # noqa: E402
-from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions  # noqa: E402
 from workers.pipeline import PipelineResult, run_pipeline  # noqa: E402
 from workers.synth import write_block  # noqa: E402
 
@@ -71,11 +71,11 @@ def main() -> None:
     import pycolmap  # only to quieten its log; workers/colmap.py does the work
 
     pycolmap.logging.minloglevel = 2
-    options = PipelineOptions(matching=MatchingOptions(max_features=args.max_features))
+    options = JobOptions(matching=MatchingJobOptions(max_features=args.max_features))
     # An adjustment option changes too (a robust loss did not converge on these blocks:
     # "bundle adjustment: no convergence in 100 iterations" with huber, not a cache matter).
-    edited_options = PipelineOptions(
-        matching=options.matching, adjustment=AdjustmentSettings(max_iterations=150)
+    edited_options = JobOptions(
+        matching=options.matching, adjustment=AdjustmentJobOptions(max_iterations=150)
     )
     firsts: list[float] = []
     reruns: list[float] = []

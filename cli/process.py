@@ -10,10 +10,10 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from service.options import JobOptions, MatchingJobOptions
 from workers.block import read_block
 from workers.cache import StageCache
 from workers.errors import PipelineError
-from workers.options import MatchingOptions, PipelineOptions
 from workers.pipeline import PipelineStatus, run_pipeline
 
 #: The default size limit of ``--cache`` (bytes).
@@ -56,8 +56,8 @@ def process(
         raise typer.Exit(2) from exc
     if fresh and out.exists():
         shutil.rmtree(out)
-    options = PipelineOptions(
-        matching=MatchingOptions(strategy=strategy, max_features=max_features)  # type: ignore[arg-type]
+    options = JobOptions(
+        matching=MatchingJobOptions(strategy=strategy, max_features=max_features)  # type: ignore[arg-type]
     )
     with Progress(
         TextColumn("{task.description:<40}"),

@@ -1,6 +1,7 @@
 """A job's options (API.md "Jobs"): the schema clients see in the OpenAPI document, with the
-defaults that work on an ordinary block. The worker turns them into the pipeline's typed
-options (``workers.worker.pipeline_options``); a test checks that the defaults agree."""
+defaults that work on an ordinary block. The one option tree: the API validates a job's options
+with it, and the pipeline (``workers.pipeline.run_pipeline``, ``aerotri process``) takes the
+validated :class:`JobOptions` itself (frozen, so a stage cannot change them)."""
 
 from __future__ import annotations
 

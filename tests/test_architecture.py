@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -15,7 +17,12 @@ def test_import_contracts_hold() -> None:
     assert exe, "import-linter is not installed in this environment"
     proc = subprocess.run([exe], cwd=ROOT, capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "Contracts: 5 kept, 0 broken" in proc.stdout, proc.stdout
+    found = re.search(r"Contracts: (\d+) kept, (\d+) broken", proc.stdout)
+    assert found, proc.stdout
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    # Every contract of pyproject.toml was checked, and none is broken.
+    assert int(found[1]) == len(contracts["contracts"]), proc.stdout
+    assert int(found[2]) == 0, proc.stdout
 
 
 def test_photogrammetry_imports_no_heavy_packages() -> None:

@@ -20,7 +20,7 @@ changes the keys of that stage and of every later one. What each stage reads:
   GNSS positions and the CRS.
 - ``sfm``: every pipeline option except those that only later stages read
   (:data:`LATER_ONLY_OPTIONS`: the adjustment and control options). An option added to
-  :class:`~workers.options.PipelineOptions` therefore invalidates the SfM model unless it is
+  :class:`~service.options.JobOptions` therefore invalidates the SfM model unless it is
   named there: new options can make the cache miss, never go stale.
 
 Control points, their image measurements and every sigma enter no key: only absolute,
@@ -63,15 +63,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from service.options import JobOptions
+
 from .block import BlockInputs
-from .options import PipelineOptions
 
 #: The stages whose outputs are cached, in pipeline order (the key chain).
 CACHED_STAGES: tuple[str, ...] = ("interior", "features", "matching", "sfm")
 
 #: Pipeline options that only the stages after sfm read (absolute, adjust, report).
 LATER_ONLY_OPTIONS: frozenset[str] = frozenset(
-    {"adjustment", "control_observation_tolerance_px", "control_tolerance_m"}
+    {
+        "adjustment",
+        "control_observation_tolerance_px",
+        "control_tolerance_m",
+        # Applied when the job's block folder is written (approximate.csv's sigmas), which
+        # the keys of a spatial run cover.
+        "default_gnss_sigma_m",
+    }
 )
 
 #: Options of the matching stage that feature extraction reads.
@@ -150,7 +158,7 @@ def image_checksums(inputs: BlockInputs, known: Mapping[str, str] | None = None)
 
 
 def stage_reads(
-    stage: str, inputs: BlockInputs, options: PipelineOptions, checksums: Mapping[str, str]
+    stage: str, inputs: BlockInputs, options: JobOptions, checksums: Mapping[str, str]
 ) -> Any:
     """What ``stage`` reads of the inputs and options, as a JSON-able value (module docstring)."""
     if stage == "interior":
@@ -161,14 +169,14 @@ def stage_reads(
                 image: {mark: [float(xy[0]), float(xy[1])] for mark, xy in marks.items()}
                 for image, marks in inputs.fiducials.items()
             },
-            "options": dataclasses.asdict(options.interior),
+            "options": options.interior.model_dump(mode="json"),
         }
     if stage == "features":
-        m = dataclasses.asdict(options.matching)
+        m = options.matching.model_dump(mode="json")
         return {"options": {k: m[k] for k in FEATURE_OPTIONS}}
     if stage == "matching":
         out: dict[str, Any] = {
-            "options": dataclasses.asdict(options.matching),
+            "options": options.matching.model_dump(mode="json"),
             "order": list(inputs.images),
         }
         if options.matching.strategy == "spatial":
@@ -178,7 +186,7 @@ def stage_reads(
             out["crs"] = [inputs.crs_horizontal, inputs.crs_vertical]
         return out
     if stage == "sfm":
-        everything = dataclasses.asdict(options)
+        everything = options.model_dump(mode="json")
         return {"options": {k: v for k, v in everything.items() if k not in LATER_ONLY_OPTIONS}}
     raise KeyError(f"stage {stage!r} is not cached")
 
@@ -194,7 +202,7 @@ _COVERED_SPATIAL: frozenset[str] = frozenset(
 )
 
 
-def covered_reads(stage: str, options: PipelineOptions) -> frozenset[str]:
+def covered_reads(stage: str, options: JobOptions) -> frozenset[str]:
     """The fields of BlockInputs that the key of ``stage`` covers (:func:`stage_reads`)."""
     if stage in ("matching", "sfm") and options.matching.strategy == "spatial":
         return _COVERED_ALWAYS | _COVERED_SPATIAL
@@ -218,7 +226,7 @@ class RecordingInputs:
 
 def stage_keys(
     inputs: BlockInputs,
-    options: PipelineOptions,
+    options: JobOptions,
     *,
     checksums: Mapping[str, str] | None = None,
     versions: Mapping[str, str] | None = None,

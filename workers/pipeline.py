@@ -27,10 +27,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol, cast
+from typing import Any, Literal, cast
 
+from service.options import JobOptions
+
+from . import stages
 from .block import BlockInputs
 from .cache import (
     CACHED_STAGES,
@@ -42,21 +45,14 @@ from .cache import (
     snapshot,
     stage_keys,
 )
+from .context import CancelFn, StageContext
 from .errors import Cancelled, PipelineError, StageFailed
-from .options import PipelineOptions
-from .store import StageStore, WorkDir
+from .stages import STAGES
+from .store import StageStore
 
 log = logging.getLogger("aerotri.pipeline")
 
 ProgressFn = Callable[[str, float], None]
-CancelFn = Callable[[], bool]
-
-
-class ReportProgress(Protocol):
-    """A stage's progress hook: the fraction of the stage done (0..1) and, optionally, what
-    it is doing in words a person follows ("12 of 40 images")."""
-
-    def __call__(self, fraction: float, detail: str | None = None) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -97,51 +93,6 @@ class PipelineStatus:
 
 
 StatusFn = Callable[[PipelineStatus], None]
-
-#: Stages in order with their share of a typical run's time (for the progress fraction).
-STAGES: tuple[tuple[str, float], ...] = (
-    ("ingest", 0.02),
-    ("interior", 0.08),
-    ("features", 0.25),
-    ("matching", 0.25),
-    ("sfm", 0.25),
-    ("absolute", 0.03),
-    ("adjust", 0.10),
-    ("report", 0.02),
-)
-
-
-@dataclass
-class StageContext:
-    """What a stage sees: the inputs, options, the store, and progress/cancel hooks."""
-
-    inputs: BlockInputs
-    workdir: Path
-    options: PipelineOptions
-    store: StageStore
-    stage: str
-    report_progress: ReportProgress
-    cancelled: CancelFn
-    warnings: list[str] = field(default_factory=list)
-    t0: float = field(default_factory=time.perf_counter)
-
-    def save(self, meta: dict[str, Any], arrays: dict[str, Any] | None = None) -> None:
-        """Save this stage's output (marks it done), with its time and warnings."""
-        meta = {**meta, "_seconds": time.perf_counter() - self.t0, "_warnings": self.warnings}
-        self.store.save(self.stage, meta, arrays)
-
-    def load(self, stage: str) -> tuple[dict[str, Any], dict[str, Any]]:
-        """The saved output of an earlier stage."""
-        return self.store.load(stage)
-
-    @property
-    def paths(self) -> WorkDir:
-        """The paths of the work folder (:class:`~workers.store.WorkDir`)."""
-        return WorkDir(self.workdir)
-
-    def check_cancel(self) -> None:
-        if self.cancelled():
-            raise Cancelled("the job was canceled", stage=self.stage)
 
 
 @dataclass(frozen=True)
@@ -195,7 +146,7 @@ class EtaEstimator:
 def run_pipeline(
     inputs: BlockInputs,
     workdir: Path | str,
-    options: PipelineOptions | None = None,
+    options: JobOptions | None = None,
     progress: ProgressFn | None = None,
     cancelled: CancelFn | None = None,
     *,
@@ -209,9 +160,7 @@ def run_pipeline(
     ``stop_after`` ends the run after the named stage (for tests and for resuming).
     ``checksums`` are SHA-256 of image files already known (by name; the others are read).
     """
-    from . import stages as stage_functions
-
-    opts = options or PipelineOptions()
+    opts = options or JobOptions()
     wd = Path(workdir)
     store = StageStore(wd)
     notify = progress or (lambda stage, fraction: None)
@@ -317,7 +266,7 @@ def run_pipeline(
         emit(name, base / total, eta.estimate(name, 0.0, 0.0), None)
         try:
             try:
-                getattr(stage_functions, name)(ctx)
+                getattr(stages, name)(ctx)
             except PipelineError as exc:
                 exc.stage = exc.stage or name
                 raise

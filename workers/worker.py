@@ -51,28 +51,10 @@ from service.storage import Storage
 from .block import read_block
 from .cache import StageCache
 from .errors import Cancelled, PipelineError
-from .options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
 from .pipeline import PipelineStatus, run_pipeline
 from .store import StageStore, WorkDir, atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger("aerotri.worker")
-
-
-def pipeline_options(options: dict[str, Any]) -> PipelineOptions:
-    """The job's options (validated by :class:`service.options.JobOptions`) as the pipeline's
-    typed options."""
-    o = JobOptions.model_validate(options)
-    adj = o.adjustment.model_dump()
-    adj["self_calibration"] = tuple(adj["self_calibration"])
-    adj["fixed_sigma_groups"] = tuple(adj["fixed_sigma_groups"])
-    return PipelineOptions(
-        interior=InteriorOptions(**o.interior.model_dump()),
-        matching=MatchingOptions(**o.matching.model_dump()),
-        adjustment=AdjustmentSettings(**adj),
-        min_points_per_image=o.min_points_per_image,
-        control_observation_tolerance_px=o.control_observation_tolerance_px,
-        control_tolerance_m=o.control_tolerance_m,
-    )
 
 
 # ----------------------------------------------------------------------------- the block
@@ -370,7 +352,7 @@ def run_job(
             unit = project.angle_unit
         beat.update("ingest", 0.0)
         try:
-            options = pipeline_options(job.options)
+            options = JobOptions.model_validate(job.options)
             write_block(db, storage, job, WorkDir(workdir).block)
             inputs = read_block(WorkDir(workdir).block)
             result = run_pipeline(

@@ -15,6 +15,7 @@ import pytest
 
 from service.crs import LocalFrame, ProjectCRS
 from service.formats.tables import PointRecord
+from service.options import JobOptions
 from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.calibration import RadialCoefficients
 from service.photogrammetry.distortion import distortion_from_calibration
@@ -23,8 +24,7 @@ from service.photogrammetry.rotation import rotation_matrix
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from tests.service.photogrammetry.bundle.test_self_calibration import _camera
 from workers.block import BlockInputs
-from workers.options import PipelineOptions
-from workers.pipeline import StageContext
+from workers.context import StageContext
 from workers.stages.adjust import adjust as stage_adjust
 from workers.stages.interior import interior_orientations, sfm_camera, sfm_interior_orientations
 from workers.store import StageStore
@@ -146,7 +146,7 @@ def _stage_inputs(
     ctx = StageContext(
         inputs=inputs,
         workdir=tmp_path,
-        options=PipelineOptions(),
+        options=JobOptions(),
         store=store,
         stage="adjust",
         report_progress=lambda f: None,

@@ -13,13 +13,15 @@ from typing import Any
 import pytest
 
 from service.formats.tables import ImageObservation, PointRecord
+from service.options import AdjustmentJobOptions, InteriorJobOptions, JobOptions, MatchingJobOptions
 from tests.lmk15 import CALIBRATION
 from workers import stages as stage_module
 from workers.block import ApproximateOrientation, BlockInputs
 from workers.cache import CACHED_STAGES, StageCache, changed_files, snapshot, stage_keys
+from workers.context import StageContext
 from workers.errors import StageFailed
-from workers.options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
-from workers.pipeline import STAGES, EtaEstimator, PipelineStatus, StageContext, run_pipeline
+from workers.pipeline import EtaEstimator, PipelineStatus, run_pipeline
+from workers.stages import STAGES
 
 VERSIONS = {"aerotri": "1.0", "pycolmap": "4.2.1", "colmap": "4.0", "code": "abc"}
 IMAGES = ("a.tif", "b.tif", "c.tif")
@@ -49,10 +51,10 @@ def _inputs(root: Path, **changes: Any) -> BlockInputs:
 SUMS = {n: f"{i:064x}" for i, n in enumerate(IMAGES)}
 
 
-def _keys(inputs: BlockInputs, options: PipelineOptions | None = None, **kw: Any) -> dict[str, str]:
+def _keys(inputs: BlockInputs, options: JobOptions | None = None, **kw: Any) -> dict[str, str]:
     return stage_keys(
         inputs,
-        options or PipelineOptions(),
+        options or JobOptions(),
         checksums=kw.get("checksums", SUMS),
         versions=kw.get("versions", VERSIONS),
     )
@@ -77,13 +79,13 @@ def test_each_input_a_stage_reads_changes_its_key_and_the_later_ones(tmp_path: P
     renamed = _inputs(tmp_path, cameras={"rc30": CALIBRATION})
     assert _changed(base, _keys(renamed)) == everything
     # Options: of interior, of extraction, of matching, of the SfM.
-    opt = PipelineOptions(interior=InteriorOptions(transform="projective"))
+    opt = JobOptions(interior=InteriorJobOptions(transform="projective"))
     assert _changed(base, _keys(inputs, opt)) == everything
-    opt = PipelineOptions(matching=MatchingOptions(max_features=4000))
+    opt = JobOptions(matching=MatchingJobOptions(max_features=4000))
     assert _changed(base, _keys(inputs, opt)) == ["features", "matching", "sfm"]
-    opt = PipelineOptions(matching=MatchingOptions(strategy="sequential"))
+    opt = JobOptions(matching=MatchingJobOptions(strategy="sequential"))
     assert _changed(base, _keys(inputs, opt)) == ["matching", "sfm"]
-    assert _changed(base, _keys(inputs, PipelineOptions(min_points_per_image=40))) == ["sfm"]
+    assert _changed(base, _keys(inputs, JobOptions(min_points_per_image=40))) == ["sfm"]
     # A version: of pycolmap, of the code.
     assert _changed(base, _keys(inputs, versions={**VERSIONS, "pycolmap": "4.3"})) == everything
     assert _changed(base, _keys(inputs, versions={**VERSIONS, "code": "abd"})) == everything
@@ -98,8 +100,8 @@ def test_control_sigmas_and_adjustment_options_change_no_key(tmp_path: Path) -> 
     )
     obs = (ImageObservation("b.tif", "101", 11.0, 21.0, 0.2),)
     assert _keys(_inputs(tmp_path, points=control, observations=obs)) == base
-    opt = PipelineOptions(
-        adjustment=AdjustmentSettings(image_sigma_um=2.0, robust="huber"),
+    opt = JobOptions(
+        adjustment=AdjustmentJobOptions(image_sigma_um=2.0, robust="huber"),
         control_tolerance_m=2.0,
         control_observation_tolerance_px=9.0,
     )
@@ -107,7 +109,7 @@ def test_control_sigmas_and_adjustment_options_change_no_key(tmp_path: Path) -> 
     # GNSS positions enter only spatial matching (and what follows it).
     gnss = {"a.tif": ApproximateOrientation(460000.0, 5550000.0, 1800.0, 5.0)}
     assert _keys(_inputs(tmp_path, approximate=gnss)) == base
-    spatial = PipelineOptions(matching=MatchingOptions(strategy="spatial"))
+    spatial = JobOptions(matching=MatchingJobOptions(strategy="spatial"))
     with_gnss = _keys(_inputs(tmp_path, approximate=gnss), spatial)
     assert _changed(_keys(inputs, spatial), with_gnss) == ["matching", "sfm"]
 
@@ -322,7 +324,7 @@ def test_a_control_edit_reuses_interior_to_sfm(fake: FakeStages, tmp_path: Path)
     assert "absolute:[301.5]" in (tmp_path / "w2" / "absolute" / "out.txt").read_text()
     # Another matching strategy: interior and features come from the cache, matching runs on.
     fake.ran.clear()
-    seq = PipelineOptions(matching=MatchingOptions(strategy="sequential"))
+    seq = JobOptions(matching=MatchingJobOptions(strategy="sequential"))
     third = run_pipeline(inputs, tmp_path / "w3", seq, cache=cache)
     assert third.cached == ("interior", "features")
     assert fake.ran == ["ingest", "matching", "sfm", "absolute", "adjust", "report"]
@@ -342,7 +344,7 @@ def test_a_work_folder_resumed_with_other_inputs_feeds_no_cache(
     (tmp_path / "block" / "images" / "b.tif").write_bytes(b"another scan")
     changed = _inputs(tmp_path / "block")
     run_pipeline(changed, tmp_path / "w1", cache=cache)  # interior, features resumed: stale
-    keys = stage_keys(changed, PipelineOptions())
+    keys = stage_keys(changed, JobOptions())
     assert not any(cache.has(keys[s]) for s in CACHED_STAGES)
     # A fresh folder with the new scan misses and runs every stage.
     fake.ran.clear()
@@ -393,7 +395,7 @@ def test_a_stage_that_reads_inputs_its_key_does_not_cover_is_not_cached(
     cache = StageCache(tmp_path / "cache", max_bytes=10**7)
     inputs = _inputs(tmp_path / "block")
     run_pipeline(inputs, tmp_path / "w1", cache=cache)
-    keys = stage_keys(inputs, PipelineOptions())
+    keys = stage_keys(inputs, JobOptions())
     assert [cache.has(keys[s]) for s in CACHED_STAGES] == [True, True, True, False]
     assert not (tmp_path / "w1" / "stages" / "sfm.key").exists()
     fake.ran.clear()

@@ -13,16 +13,16 @@ from pathlib import Path
 
 import pytest
 
+from service.options import JobOptions, MatchingJobOptions
 from tests.synth_cache import SynthCache
 from tests.workers.test_pipeline import _accuracy, _write_gnss
 from workers.block import read_block
 from workers.errors import InputError
-from workers.options import MatchingOptions, PipelineOptions
 from workers.pipeline import run_pipeline
 
 pytestmark = pytest.mark.slow
 
-OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=3000))
+OPTIONS = JobOptions(matching=MatchingJobOptions(max_features=3000))
 BASE = dict(seed=7, strips=2, images_per_strip=4, camera="digital", scan_px=900)
 
 

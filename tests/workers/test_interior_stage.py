@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 import pytest
 
+from service.options import JobOptions
 from workers.block import read_block
 from workers.errors import StageFailed
-from workers.options import PipelineOptions
 from workers.pipeline import run_pipeline
 from workers.synth import write_block
 
@@ -60,7 +60,7 @@ def _truth(block: Path) -> dict[str, dict[str, np.ndarray]]:
 
 
 def _run(block: Path, work: Path) -> dict[str, Any]:
-    run_pipeline(read_block(block), work, PipelineOptions(), stop_after="interior")
+    run_pipeline(read_block(block), work, JobOptions(), stop_after="interior")
     images: dict[str, Any] = json.loads((work / "stages" / "interior.json").read_text())["images"]
     return images
 
@@ -140,6 +140,6 @@ def test_a_tiny_film_scan_fails_with_its_name(tmp_path: Path) -> None:
         cv2.imwrite(str(first), cv2.resize(scan, size, interpolation=cv2.INTER_AREA))
         work = tmp_path / f"work{size[0]}"
         with pytest.raises(StageFailed) as info:
-            run_pipeline(read_block(block), work, PipelineOptions(), stop_after="interior")
+            run_pipeline(read_block(block), work, JobOptions(), stop_after="interior")
         assert info.value.stage == "interior"
         assert f"image '{first.name}' ({size[0]} x {size[1]} px)" in str(info.value)

@@ -20,15 +20,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.options import JobOptions, MatchingJobOptions
 from tests.workers.test_pipeline import _accuracy, _rows, _write_rows
 from workers.block import read_block
-from workers.options import MatchingOptions, PipelineOptions
 from workers.pipeline import run_pipeline
 from workers.synth import write_block
 
 pytestmark = pytest.mark.slow
 
-OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=3000))
+OPTIONS = JobOptions(matching=MatchingJobOptions(max_features=3000))
 BLOCK = dict(
     seed=3,
     strips=2,

@@ -8,7 +8,6 @@ Accuracy targets (issue 5): every image oriented; check point RMSE <= 1 GSD hori
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import json
 import shutil
@@ -23,14 +22,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from service.options import AdjustmentJobOptions, JobOptions, MatchingJobOptions
 from service.photogrammetry.calibration import CameraCalibration
 from service.photogrammetry.distortion import distortion_from_calibration
 from tests.synth_cache import FILM_2X4, SynthCache
 from workers.block import read_block
 from workers.cache import StageCache
 from workers.errors import InputError
-from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
-from workers.pipeline import STAGES, run_pipeline
+from workers.pipeline import run_pipeline
+from workers.stages import STAGES
 from workers.store import WorkDir
 from workers.synth import write_block
 
@@ -39,7 +39,7 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 #: The forward overlap across the gap of the weak strip end (60 % elsewhere).
 WEAK_OVERLAP = 0.42
-OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=4000))
+OPTIONS = JobOptions(matching=MatchingJobOptions(max_features=4000))
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -188,8 +188,8 @@ def test_more_blocks_end_to_end(
     )
     if strategy == "spatial":
         _write_gnss(block, 2.0, imu=False, seed=6)
-    options = dataclasses.replace(
-        OPTIONS, matching=dataclasses.replace(OPTIONS.matching, strategy=strategy)
+    options = OPTIONS.model_copy(
+        update={"matching": OPTIONS.matching.model_copy(update={"strategy": strategy})}
     )
     run_pipeline(read_block(block), tmp_path / "work", options)
     acc = _accuracy(block, tmp_path / "work")
@@ -218,7 +218,7 @@ def test_spatial_without_every_position_falls_back_to_exhaustive(
     for f in (work / "stages").glob("*"):
         if f.stem not in ("ingest", "interior", "features"):
             f.unlink()
-    options = dataclasses.replace(OPTIONS, matching=MatchingOptions(strategy="spatial"))
+    options = OPTIONS.model_copy(update={"matching": MatchingJobOptions(strategy="spatial")})
     run_pipeline(read_block(block), work, options, stop_after="matching")
     meta = json.loads((work / "stages" / "matching.json").read_text())
     assert meta["strategy"] == "exhaustive"
@@ -275,9 +275,9 @@ def test_killed_run_resumes_and_an_isolated_image_is_named(
     work = tmp_path / "work"
     code = (
         "import sys; from workers.block import read_block; from workers.pipeline import "
-        "run_pipeline; from workers.options import PipelineOptions, MatchingOptions; "
+        "run_pipeline; from service.options import JobOptions, MatchingJobOptions; "
         "run_pipeline(read_block(sys.argv[1]), sys.argv[2], "
-        "PipelineOptions(matching=MatchingOptions(max_features=4000)))"
+        "JobOptions(matching=MatchingJobOptions(max_features=4000)))"
     )
     proc = subprocess.Popen(
         [sys.executable, "-c", code, str(block), str(work)],
@@ -409,8 +409,8 @@ def test_block_of_two_cameras_end_to_end(tmp_path: Path) -> None:
     for f in (work / "stages").glob("*"):
         if f.stem in ("adjust", "report"):
             f.unlink()
-    options = dataclasses.replace(
-        OPTIONS, adjustment=AdjustmentSettings(self_calibration=("radial",))
+    options = OPTIONS.model_copy(
+        update={"adjustment": AdjustmentJobOptions(self_calibration=["radial"])}
     )
     run_pipeline(inputs, work, options)
     adj = json.loads((work / "stages" / "adjust.json").read_text())
@@ -538,8 +538,8 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     assert bend < 0.5 * pin_bend
     # The whole chain: the adjustment (on the given camera: f and principal point
     # self-calibrated from there, the distortion already removed from the observations).
-    options = dataclasses.replace(
-        OPTIONS, adjustment=AdjustmentSettings(self_calibration=("focal", "principal_point"))
+    options = OPTIONS.model_copy(
+        update={"adjustment": AdjustmentJobOptions(self_calibration=["focal", "principal_point"])}
     )
     run_pipeline(read_block(block), work, options)
     acc = _accuracy(block, work)

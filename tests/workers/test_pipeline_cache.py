@@ -14,15 +14,15 @@ import cv2
 import numpy as np
 import pytest
 
+from service.options import AdjustmentJobOptions, JobOptions, MatchingJobOptions
 from workers.block import read_block
 from workers.cache import CACHED_STAGES, StageCache
-from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import PipelineStatus, run_pipeline
 from workers.synth import write_block
 
 pytestmark = pytest.mark.slow
 
-OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=2000))
+OPTIONS = JobOptions(matching=MatchingJobOptions(max_features=2000))
 
 
 def _shift_control(block: Path, out: Path, dz: float) -> None:
@@ -74,9 +74,7 @@ def test_a_control_edit_reruns_only_absolute_adjust_and_report(
     # The control moved (and its sigma changed), the adjustment options too: a cache hit.
     edited = tmp_path / "edited"
     _shift_control(block, edited, dz=0.05)
-    options = PipelineOptions(
-        matching=OPTIONS.matching, adjustment=AdjustmentSettings(robust="huber")
-    )
+    options = JobOptions(matching=OPTIONS.matching, adjustment=AdjustmentJobOptions(robust="huber"))
     second = run_pipeline(read_block(edited), tmp_path / "w2", options, cache=cache)
     assert second.cached == CACHED_STAGES
     assert [r.stage for r in second.stages if r.source == "computed"] == [

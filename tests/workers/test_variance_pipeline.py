@@ -12,7 +12,6 @@ matches and SfM model from the session's stage cache when test_pipeline ran befo
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -20,17 +19,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.options import AdjustmentJobOptions, JobOptions, MatchingJobOptions
 from tests.synth_cache import FILM_2X4, SynthCache
 from workers.block import read_block
 from workers.cache import StageCache
-from workers.options import AdjustmentSettings, MatchingOptions, PipelineOptions
 from workers.pipeline import PipelineResult, run_pipeline
 
 from .test_pipeline import _rows, _write_rows
 
 pytestmark = pytest.mark.slow
 
-OPTIONS = PipelineOptions(matching=MatchingOptions(max_features=4000))
+OPTIONS = JobOptions(matching=MatchingJobOptions(max_features=4000))
 ELEMENTS = ("X", "Y", "Z", "omega", "phi", "kappa")
 
 
@@ -84,7 +83,7 @@ def _variant(block: Path, clean_run: Path, tmp: Path) -> tuple[Path, Path]:
     return b, w
 
 
-def _run(b: Path, w: Path, options: PipelineOptions = OPTIONS) -> PipelineResult:
+def _run(b: Path, w: Path, options: JobOptions = OPTIONS) -> PipelineResult:
     result = run_pipeline(read_block(b), w, options)
     assert "features" in result.resumed
     return result
@@ -121,8 +120,8 @@ def test_control_measurements_stated_too_large_get_honest_sigmas(
     for f in (w / "stages").glob("*"):
         if f.stem in ("adjust", "report"):
             f.unlink()
-    fixed = dataclasses.replace(
-        OPTIONS, adjustment=AdjustmentSettings(fixed_sigma_groups=("control_measurements",))
+    fixed = OPTIONS.model_copy(
+        update={"adjustment": AdjustmentJobOptions(fixed_sigma_groups=["control_measurements"])}
     )
     _run(b, w, fixed)
     rep = json.loads((w / "results" / "report.json").read_text())
@@ -149,7 +148,7 @@ def test_wrong_control_point_is_named_and_turned_into_a_tie_point(
     victim = [r for r in rows if r["role"] == "control"][1]
     victim["X"] = str(float(victim["X"]) + 3 * gsd)
     _write_rows(b / "points.csv", rows)
-    result = _run(b, w, dataclasses.replace(OPTIONS, control_tolerance_m=100.0))
+    result = _run(b, w, OPTIONS.model_copy(update={"control_tolerance_m": 100.0}))
     named = [w_ for w_ in result.report["warnings"] if f"'{victim['name']}'" in w_]
     assert any("X left out" in w_ and "YZ kept" in w_ for w_ in named), result.report["warnings"]
     pts = {r["name"]: r for r in _rows(w / "results" / "points.csv")}

@@ -1,37 +1,15 @@
-"""workers.worker: the job's options (service.options.JobOptions, the API's schema) map onto
-the pipeline's typed options with the same defaults, field by field; the block folder written
-for a job reads back as the project's inputs."""
+"""workers.worker: the job's stored options (service.options.JobOptions, the API's schema,
+which the pipeline takes as they are) reach the pipeline; the block folder written for a job
+reads back as the project's inputs."""
 
 from __future__ import annotations
 
-import dataclasses
-
 from service.options import JobOptions
-from workers.options import PipelineOptions
-from workers.worker import pipeline_options
-
-
-def _fields(obj: object) -> dict[str, object]:
-    out = {}
-    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
-        v = getattr(obj, f.name)
-        out[f.name] = _fields(v) if dataclasses.is_dataclass(v) else v
-    return out
-
-
-def test_defaults_agree_field_by_field() -> None:
-    assert pipeline_options(JobOptions().model_dump(mode="json")) == PipelineOptions()
-    schema = JobOptions().model_dump()
-    pipeline = _fields(PipelineOptions())
-    for group, values in pipeline.items():
-        if isinstance(values, dict):
-            assert set(values) == set(schema[group]), group  # every knob is in the API
-        else:
-            assert group in schema
 
 
 def test_options_reach_the_pipeline() -> None:
-    opts = pipeline_options(
+    # As the job row stores them (JSON): the worker validates them with the API's schema.
+    opts = JobOptions.model_validate(
         {
             "matching": {"strategy": "spatial", "spatial_neighbours": 4},
             "adjustment": {"self_calibration": ["focal", "radial"], "robust": "huber"},
@@ -40,7 +18,7 @@ def test_options_reach_the_pipeline() -> None:
     )
     assert opts.matching.strategy == "spatial"
     assert opts.matching.spatial_neighbours == 4
-    assert opts.adjustment.self_calibration == ("focal", "radial")
+    assert opts.adjustment.self_calibration == ["focal", "radial"]
     assert opts.adjustment.robust == "huber"
     assert opts.control_tolerance_m == 1.5
 

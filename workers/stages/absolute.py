@@ -60,8 +60,8 @@ from service.photogrammetry.errors import PhotogrammetryError
 from service.photogrammetry.intersection import intersect, intersect_consensus
 from service.photogrammetry.rotation import rotation_from_cam_from_world
 
+from ..context import StageContext
 from ..errors import InputError, StageFailed
-from ..pipeline import StageContext
 from .interior import sfm_camera, sfm_interior_orientations
 
 #: Uncertainty of the SfM poses seen in the image (px), added to each measurement's sigma.

@@ -41,7 +41,7 @@ from service.photogrammetry.rotation import (
     to_radians,
 )
 
-from ..pipeline import StageContext
+from ..context import StageContext
 from .interior import sfm_interior_orientations
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import cv2
 
+from ..context import StageContext
 from ..errors import InputError
-from ..pipeline import StageContext
 
 
 def ingest(ctx: StageContext) -> None:

@@ -33,8 +33,8 @@ from service.photogrammetry.interior import (
     learn_mark,
 )
 
+from ..context import StageContext
 from ..errors import StageFailed
-from ..pipeline import StageContext
 from ..store import atomic_write_bytes
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from service.formats.exports import exterior_opk
 
-from ..pipeline import StageContext
+from ..context import StageContext
 from ..store import atomic_write_text
 
 

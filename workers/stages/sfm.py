@@ -46,8 +46,8 @@ from service.photogrammetry.distortion import ColmapModel, distortion_from_calib
 from service.photogrammetry.interior import InteriorOrientation
 
 from .. import colmap
+from ..context import StageContext
 from ..errors import StageFailed
-from ..pipeline import StageContext
 from .interior import interior_orientations
 
 #: The COLMAP model refined for a camera without a protocol: OPENCV (k1, k2 and the
