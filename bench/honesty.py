@@ -39,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from workers.block import read_block  # noqa: E402
 from workers.cache import StageCache  # noqa: E402
+from workers.outputs import AdjustOutput  # noqa: E402
 from workers.pipeline import run_pipeline  # noqa: E402
 from workers.store import StageStore  # noqa: E402
 from workers.synth import write_block  # noqa: E402
@@ -80,8 +81,11 @@ def errors(block: Path, exterior: list[dict[str, Any]]) -> dict[str, dict[str, n
 def run(block: Path, work: Path, cache: StageCache) -> dict[str, Any]:
     """Run the pipeline; the adjustment's saved output with the run's seconds."""
     t0 = time.perf_counter()
-    run_pipeline(read_block(block), work, cache=cache)
-    adj, _ = StageStore(work).load("adjust")
+    inputs = read_block(block)
+    run_pipeline(inputs, work, cache=cache)
+    out = StageStore(work).output(AdjustOutput)
+    adj, _ = out.to_json()
+    adj["exterior"] = out.exterior_in(inputs.angle_unit)  # the stage keeps radians
     adj["_seconds"] = time.perf_counter() - t0
     return adj
 

@@ -104,6 +104,10 @@ class BlockInputs:
     image_camera: dict[str, str] = field(default_factory=dict)
     #: Said while reading (e.g. which cameras came from EXIF and what of them is approximate).
     warnings: tuple[str, ...] = ()
+    #: The (width, height) of images whose size is known without decoding them: the service's
+    #: upload decoded each image once and stored its size (the worker passes them). The ingest
+    #: stage decodes only the others (a block folder on disk).
+    image_sizes: dict[str, tuple[int, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.cameras:

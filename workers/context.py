@@ -12,15 +12,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from service.options import JobOptions
 
 from .block import BlockInputs
 from .errors import Cancelled
+from .outputs import StageOutput
 from .store import StageStore, WorkDir
 
 CancelFn = Callable[[], bool]
+_O = TypeVar("_O", bound=StageOutput)
 
 
 class ReportProgress(Protocol):
@@ -50,8 +52,18 @@ class StageContext:
         self.store.save(self.stage, meta, arrays)
 
     def load(self, stage: str) -> tuple[dict[str, Any], dict[str, Any]]:
-        """The saved output of an earlier stage."""
+        """The saved output of an earlier stage, as the store's dicts."""
         return self.store.load(stage)
+
+    def save_output(self, output: StageOutput) -> None:
+        """Save this stage's typed output (:mod:`workers.outputs`)."""
+        if self.stage != output.STAGE:
+            raise TypeError(f"stage {self.stage} cannot save the output of {output.STAGE}")
+        self.save(*output.to_json())
+
+    def output(self, kind: type[_O]) -> _O:
+        """The typed output of an earlier stage (:mod:`workers.outputs`)."""
+        return self.store.output(kind)
 
     @property
     def paths(self) -> WorkDir:

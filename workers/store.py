@@ -13,9 +13,13 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+
+from .outputs import StageOutput
+
+_O = TypeVar("_O", bound=StageOutput)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -114,9 +118,9 @@ class StageStore:
                 arrays = {k: data[k] for k in data.files}
         return meta, arrays
 
-    def clear(self, name: str) -> None:
-        for suffix in (".json", ".npz", ".key"):
-            (self.root / f"{name}{suffix}").unlink(missing_ok=True)
+    def output(self, kind: type[_O]) -> _O:
+        """The typed output of a finished stage (:mod:`workers.outputs`)."""
+        return kind.from_json(*self.load(kind.STAGE))
 
     def meta_path(self, name: str) -> Path:
         """The file whose presence marks the stage done (relative to the work folder:

@@ -20,6 +20,7 @@ keeps them, with what the failing stage was doing in its error (``context``).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import logging
@@ -51,6 +52,7 @@ from service.storage import Storage
 from .block import read_block
 from .cache import StageCache
 from .errors import Cancelled, PipelineError
+from .outputs import AdjustOutput, InteriorOutput, ReportOutput
 from .pipeline import PipelineStatus, run_pipeline
 from .store import StageStore, WorkDir, atomic_write_bytes, atomic_write_text
 
@@ -174,13 +176,11 @@ def collect_results(
 ) -> joblife.JobResults:
     """The finished pipeline's output as result rows, and the tie points file."""
     store = StageStore(workdir)
-    adj, arrays = store.load("adjust")
-    rep, _ = store.load("report")
-    interior = store.load("interior")[0]["images"]
-    names = [e["image"] for e in adj["exterior"]]
-    xyz = arrays.get("tie_points", np.zeros((0, 3)))
-    tp = arrays.get("tie_obs_point", np.zeros(0, np.int64))
-    ti = arrays.get("tie_obs_image", np.zeros(0, np.int64))
+    adj = store.output(AdjustOutput)
+    report = store.output(ReportOutput).report
+    interior = store.output(InteriorOutput).images
+    names = [e["image"] for e in adj.exterior]
+    xyz, tp, ti = adj.tie_point_xyz, adj.tie_obs_point, adj.tie_obs_image
     counts = np.bincount(tp, minlength=len(xyz)) if len(xyz) else np.zeros(0, np.int64)
     keep = counts >= 2
     new_index = np.cumsum(keep) - 1
@@ -196,14 +196,13 @@ def collect_results(
     )
     tie_file = WorkDir(workdir).tie_points
     atomic_write_bytes(tie_file, buf.getvalue())
-    report = {k: v for k, v in rep.items() if not k.startswith("_")}
     return joblife.JobResults(
         crs=crs,
         angle_unit=angle_unit,
         report=report,
         interior={"images": interior},
-        exterior=adj["exterior"],
-        points=adj["points"],
+        exterior=adj.exterior_in(angle_unit),
+        points=adj.points,
         tie_points_file=str(tie_file.relative_to(data_root)),
         tie_points_count=int(keep.sum()),
     )
@@ -354,7 +353,10 @@ def run_job(
         try:
             options = JobOptions.model_validate(job.options)
             write_block(db, storage, job, WorkDir(workdir).block)
-            inputs = read_block(WorkDir(workdir).block)
+            block = WorkDir(workdir).block
+            inputs = dataclasses.replace(
+                read_block(block), image_sizes=known_sizes(db, storage, job, block)
+            )
             result = run_pipeline(
                 inputs,
                 workdir,
@@ -363,7 +365,7 @@ def run_job(
                 stop_requested,
                 cache=stage_cache(settings),
                 status=beat.status,
-                checksums=known_checksums(db, storage, job, WorkDir(workdir).block),
+                checksums=known_checksums(db, storage, job, block),
             )
             results = collect_results(workdir, crs, unit, storage.root)
         except Cancelled as exc:
@@ -424,22 +426,37 @@ def run_job(
         beat.join()
 
 
-def known_checksums(db: Database, storage: Storage, job: Job, block: Path) -> dict[str, str]:
-    """The upload's SHA-256 of every image of the job's block that is still the stored file
-    (the block's hard link to it): the stage cache's keys need not read them again. An image
-    replaced in the project since the block was written is not the same file, and is read."""
+def _stored_images(db: Database, storage: Storage, job: Job, block: Path) -> list[Any]:
+    """The project's image rows whose file in the job's block is still the stored file (the
+    block's hard link to it); an image replaced since the block was written is not."""
     with db.session() as s:
         rows = s.execute(
-            select(Image.name, Image.sha256, Image.path).where(Image.project_id == job.project_id)
+            select(Image.name, Image.sha256, Image.path, Image.width, Image.height).where(
+                Image.project_id == job.project_id
+            )
         ).all()
-    out: dict[str, str] = {}
-    for name, sha, rel in rows:
+    out = []
+    for row in rows:
         try:
-            if os.path.samefile(block / "images" / name, storage.path(rel)):
-                out[name] = sha
+            if os.path.samefile(block / "images" / row.name, storage.path(row.path)):
+                out.append(row)
         except OSError:
             continue
     return out
+
+
+def known_checksums(db: Database, storage: Storage, job: Job, block: Path) -> dict[str, str]:
+    """The upload's SHA-256 of every image of the job's block that is still the stored file:
+    the stage cache's keys need not read them again."""
+    return {r.name: r.sha256 for r in _stored_images(db, storage, job, block)}
+
+
+def known_sizes(
+    db: Database, storage: Storage, job: Job, block: Path
+) -> dict[str, tuple[int, int]]:
+    """The size (width, height) the upload decoded of every image of the job's block that is
+    still the stored file: the ingest stage need not decode them again."""
+    return {r.name: (int(r.width), int(r.height)) for r in _stored_images(db, storage, job, block)}
 
 
 def _timings(beat: _Beat) -> dict[str, float]:

@@ -25,6 +25,7 @@ from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from tests.service.photogrammetry.bundle.test_self_calibration import _camera
 from workers.block import BlockInputs
 from workers.context import StageContext
+from workers.outputs import AbsoluteOutput, InteriorOutput, ModelArrays, SfmOutput
 from workers.stages.adjust import adjust as stage_adjust
 from workers.stages.interior import interior_orientations, sfm_camera, sfm_interior_orientations
 from workers.store import StageStore
@@ -102,36 +103,35 @@ def _stage_inputs(
     local_index = np.searchsorted(tie_pts, p.obs_point[tie])
     tie_mm = (io_ref if refined else io).pixel_to_ideal_mm(pix[tie])
     store = StageStore(tmp_path)
-    store.save(
-        "interior", {"images": {n: {"mm_per_px": _P, "interior": io.to_dict()} for n in names}}
-    )
-    sfm_meta: dict[str, object] = {"images": names}
-    if refined:
-        sfm_meta["refined_cameras"] = {"exif": ref_cam.to_dict()}
-    store.save(
-        "sfm",
-        sfm_meta,
-        {
-            "points": np.asarray(p.points)[tie_pts],
-            "obs_image": p.obs_image[tie],
-            "obs_point": local_index.astype(np.int64),
-            "obs_mm": tie_mm,
-        },
-    )
-    store.save(
-        "absolute",
-        {
-            "frame_centre": centre,
-            "excluded_control": [],
-            "control_observations": control_obs,
-            "points_initial": {p.point_names[j]: list(p.points[j]) for j in ctrl},
-        },
-        {
-            "C": np.asarray(p.position),
-            "R": rotation_matrix(*np.asarray(p.angles).T),
-            "points": np.asarray(p.points)[tie_pts],
-        },
-    )
+    saved = [
+        InteriorOutput({n: {"mm_per_px": _P, "interior": io.to_dict()} for n in names}),
+        SfmOutput(
+            images=names,
+            model=ModelArrays(
+                # The SfM's own poses are not read after absolute.
+                R_cw=np.zeros((len(names), 3, 3)),
+                t=np.zeros((len(names), 3)),
+                points=np.asarray(p.points)[tie_pts],
+                obs_image=p.obs_image[tie],
+                obs_point=local_index.astype(np.int64),
+                obs_mm=tie_mm,
+            ),
+            refined_cameras={"exif": ref_cam.to_dict()} if refined else {},
+        ),
+        AbsoluteOutput(
+            frame_centre=list(centre),
+            scale=1.0,
+            datum="control",
+            excluded_control=[],
+            control_observations=control_obs,
+            points_initial={p.point_names[j]: list(p.points[j]) for j in ctrl},
+            C=np.asarray(p.position),
+            R=rotation_matrix(*np.asarray(p.angles).T),
+            points=np.asarray(p.points)[tie_pts],
+        ),
+    ]
+    for out in saved:
+        store.save(out.STAGE, *out.to_json())
     inputs = BlockInputs(
         root=tmp_path,
         crs_horizontal=inputs_crs[0],

@@ -42,35 +42,39 @@ from service.photogrammetry.rotation import (
 )
 
 from ..context import StageContext
+from ..outputs import AbsoluteOutput, AdjustOutput, InteriorOutput, SfmOutput
 from .interior import sfm_interior_orientations
 
 
 def adjust(ctx: StageContext) -> None:
     inputs = ctx.inputs
     opts = ctx.options.adjustment
-    sfm_meta, sfm = ctx.load("sfm")
-    abs_meta, ab = ctx.load("absolute")
+    sfm = ctx.output(SfmOutput)
+    ab = ctx.output(AbsoluteOutput)
     # The images and tie points of the block and of the separate models that absolute joined
     # through control (its output; the SfM's main model in an older one).
-    names: list[str] = abs_meta.get("images", sfm_meta["images"])
-    tie = ab if "obs_image" in ab else sfm
+    names = ab.images if ab.images is not None else sfm.images
+    if ab.obs_image is not None and ab.obs_point is not None and ab.obs_mm is not None:
+        tie_image, tie_point, tie_mm = ab.obs_image, ab.obs_point, ab.obs_mm
+    else:
+        tie_image, tie_point, tie_mm = sfm.model.obs_image, sfm.model.obs_point, sfm.model.obs_mm
     index = {n: i for i, n in enumerate(names)}
-    interior_meta = ctx.load("interior")[0]["images"]
-    mm_px = np.array([float(interior_meta[n]["mm_per_px"]) for n in names])
-    n_tie = ab["points"].shape[0]
+    interior = ctx.output(InteriorOutput)
+    mm_px = np.array([interior.mm_per_px(n) for n in names])
+    n_tie = ab.points.shape[0]
 
-    excluded = {e["point"] for e in abs_meta["excluded_control"] if not e.get("gnss")}
-    bad_gnss = {e["point"] for e in abs_meta["excluded_control"] if e.get("gnss")}
-    measured = [p for p in inputs.points if p.name in abs_meta["points_initial"]]
+    excluded = {e["point"] for e in ab.excluded_control if not e.get("gnss")}
+    bad_gnss = {e["point"] for e in ab.excluded_control if e.get("gnss")}
+    measured = [p for p in inputs.points if p.name in ab.points_initial]
     point_names = [f"tie {j}" for j in range(n_tie)] + [p.name for p in measured]
     role = np.zeros(len(point_names), dtype=np.int64)
     given = np.zeros((len(point_names), 3))
     sigma = np.full((len(point_names), 3), np.inf)
     crs = inputs.project_crs()
-    frame = LocalFrame.create(crs=crs, centre=abs_meta["frame_centre"])
+    frame = LocalFrame.create(crs=crs, centre=ab.frame_centre)
     # The given coordinates in the adjustment frame from absolute (a component not given holds
     # the model's value there, finite, and keeps sigma inf below).
-    given_local = abs_meta.get("control_given_local", {})
+    given_local = ab.control_given_local
     if measured and not all(p.name in given_local for p in measured):
         local = frame.to_local(xyz=np.array([[p.X, p.Y, p.Z] for p in measured]))
     for a, p in enumerate(measured):
@@ -88,19 +92,19 @@ def adjust(ctx: StageContext) -> None:
                 sigma[j, 2] = p.sigma_z_m
     initial = np.vstack(
         [
-            ab["points"],
-            np.array([abs_meta["points_initial"][p.name] for p in measured]).reshape(-1, 3),
+            ab.points,
+            np.array([ab.points_initial[p.name] for p in measured]).reshape(-1, 3),
         ]
     )
     # Observations: tie points, then the tested control/check measurements.
     tie_sigma = opts.image_sigma_um / 1000.0 if opts.image_sigma_um else 0.5 * mm_px
-    obs_i = [tie["obs_image"]]
-    obs_p = [tie["obs_point"]]
-    obs_mm = [tie["obs_mm"]]
-    obs_s = [np.broadcast_to(tie_sigma, (len(names),))[tie["obs_image"]]]
+    obs_i = [tie_image]
+    obs_p = [tie_point]
+    obs_mm = [tie_mm]
+    obs_s = [np.broadcast_to(tie_sigma, (len(names),))[tie_image]]
     pidx = {p.name: n_tie + a for a, p in enumerate(measured)}
-    ios = sfm_interior_orientations(ctx, sfm_meta.get("refined_cameras"))
-    for o in abs_meta["control_observations"]:
+    ios = sfm_interior_orientations(ctx, sfm.refined_cameras)
+    for o in ab.control_observations:
         i = index[o["image"]]
         obs_i.append(np.array([i]))
         obs_p.append(np.array([pidx[o["point"]]]))
@@ -131,7 +135,7 @@ def adjust(ctx: StageContext) -> None:
     cam_names = sorted({inputs.image_camera[n] for n in names})
     image_camera = np.array([cam_names.index(inputs.image_camera[n]) for n in names])
     cal = calibration_setup(
-        inputs.cameras, cam_names, sfm_meta.get("refined_cameras"), tuple(opts.self_calibration)
+        inputs.cameras, cam_names, sfm.refined_cameras, tuple(opts.self_calibration)
     )
     is_tie = np.concatenate(obs_p) < n_tie
 
@@ -170,10 +174,10 @@ def adjust(ctx: StageContext) -> None:
         self_calibration=cal.groups,
         max_iterations=opts.max_iterations,
     )
-    angles0 = np.stack(angles_from_matrix(ab["R"]), axis=-1)
+    angles0 = np.stack(angles_from_matrix(ab.R), axis=-1)
     fixed = set(opts.fixed_sigma_groups) | ({"tie_measurements"} if opts.image_sigma_um else set())
     block = adjust_with_variance_components(
-        build(ab["C"], angles0, initial, obs_sigma),
+        build(ab.C, angles0, initial, obs_sigma),
         settings,
         control_measurement=~is_tie,
         fixed_groups=fixed,
@@ -198,22 +202,24 @@ def adjust(ctx: StageContext) -> None:
     if cov is not None:
         cov_out = frame.exterior_covariance_to_crs(xyz=C_out, angles=result.angles, covariance=cov)
         sig_out = np.sqrt(np.clip(np.diagonal(cov_out, axis1=1, axis2=2), 0.0, None))
+    # Angles stay in radians in the stage's output; the results (the files, the service's
+    # rows) have them in the project's unit (AdjustOutput.exterior_in).
     exterior = [
         {
             "image": n,
             "X": float(C_out[i, 0]),
             "Y": float(C_out[i, 1]),
             "Z": float(C_out[i, 2]),
-            "omega": float(from_radians(ang_out[i, 0], unit)),  # type: ignore[arg-type]
-            "phi": float(from_radians(ang_out[i, 1], unit)),  # type: ignore[arg-type]
-            "kappa": float(from_radians(ang_out[i, 2], unit)),  # type: ignore[arg-type]
+            "omega": float(ang_out[i, 0]),
+            "phi": float(ang_out[i, 1]),
+            "kappa": float(ang_out[i, 2]),
             "sigma": {
                 "X": float(sig_out[i, 0]),
                 "Y": float(sig_out[i, 1]),
                 "Z": float(sig_out[i, 2]),
-                "omega": float(from_radians(sig_out[i, 3], unit)),  # type: ignore[arg-type]
-                "phi": float(from_radians(sig_out[i, 4], unit)),  # type: ignore[arg-type]
-                "kappa": float(from_radians(sig_out[i, 5], unit)),  # type: ignore[arg-type]
+                "omega": float(sig_out[i, 3]),
+                "phi": float(sig_out[i, 4]),
+                "kappa": float(sig_out[i, 5]),
             },
         }
         for i, n in enumerate(names)
@@ -271,49 +277,46 @@ def adjust(ctx: StageContext) -> None:
     used = result.used
     tie_used = used & (problem.obs_point < n_tie)
     mult = np.bincount(np.bincount(problem.obs_point[tie_used], minlength=n_tie))
-    ctx.save(
-        {
-            "exterior": exterior,
-            "points": points,
-            "sigma0": result.sigma0,
-            "redundancy": result.redundancy,
-            "observations": result.n_equations,
-            "unknowns": result.n_unknowns,
-            "iterations": result.iterations,
-            "datum": result.datum,
-            "rms_image_residual_um": 1000 * float(np.sqrt(np.mean(result.residuals_mm[used] ** 2))),
-            "rms_image_residual_px": float(np.sqrt(np.mean(result.residuals_px[used] ** 2))),
-            "tie_points": int(
-                np.sum(np.bincount(problem.obs_point[tie_used], minlength=n_tie) >= 2)
-            ),
-            "multiplicity_histogram": {str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
-            "rejected_observations": rejections,
-            "image_sigma_um": float(np.median(np.atleast_1d(tie_sigma)) * 1000),
-            "image_sigma_estimated": any(
+    ctx.save_output(
+        AdjustOutput(
+            exterior=exterior,
+            points=points,
+            sigma0=result.sigma0,
+            redundancy=result.redundancy,
+            observations=result.n_equations,
+            unknowns=result.n_unknowns,
+            iterations=result.iterations,
+            datum=result.datum,
+            rms_image_residual_um=1000 * float(np.sqrt(np.mean(result.residuals_mm[used] ** 2))),
+            rms_image_residual_px=float(np.sqrt(np.mean(result.residuals_px[used] ** 2))),
+            tie_points=int(np.sum(np.bincount(problem.obs_point[tie_used], minlength=n_tie) >= 2)),
+            multiplicity_histogram={str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
+            rejected_observations=rejections,
+            image_sigma_um=float(np.median(np.atleast_1d(tie_sigma)) * 1000),
+            image_sigma_estimated=any(
                 c["applied"] for c in components if c["group"] == "tie_measurements"
             ),
-            "tie_sigma_factor": tie_factor,
-            "adjustment_runs": block.runs,
-            "variance_factors": factors,
-            "variance_components": components,
-            "control_point_tests": [
+            tie_sigma_factor=tie_factor,
+            exterior_angle_unit="rad",
+            adjustment_runs=block.runs,
+            variance_factors=factors,
+            variance_components=components,
+            control_point_tests=[
                 {**t.as_dict(), "components_left_out": block.partial_control.get(t.name)}
                 for t in block.control_tests
             ],
-            "control_turned_into_tie_points": list(block.demoted),
-            "control_components_left_out": dict(block.partial_control),
-            "adjustment_timings": result.timings,
-            "calibration": None if result.calibration is None else result.calibration.tolist(),
-            "calibration_cameras": cam_names,
-            "calibration_table": calibration_table(result, cal, cam_names),
-        },
-        {
-            "tie_points": frame.from_local(enu=result.points[:n_tie])
+            control_turned_into_tie_points=list(block.demoted),
+            control_components_left_out=dict(block.partial_control),
+            adjustment_timings=result.timings,
+            calibration=None if result.calibration is None else result.calibration.tolist(),
+            calibration_cameras=cam_names,
+            calibration_table=calibration_table(result, cal, cam_names),
+            tie_point_xyz=frame.from_local(enu=result.points[:n_tie])
             if n_tie
             else np.zeros((0, 3)),
             # The tracks that the adjustment kept: tie point index and image index (into
             # ``exterior``) of every used tie observation.
-            "tie_obs_point": problem.obs_point[tie_used].astype(np.int64),
-            "tie_obs_image": problem.obs_image[tie_used].astype(np.int64),
-        },
+            tie_obs_point=problem.obs_point[tie_used].astype(np.int64),
+            tie_obs_image=problem.obs_image[tie_used].astype(np.int64),
+        )
     )

@@ -1,4 +1,8 @@
-"""Stage 1, ingest: every image readable, a camera for it, enough control, the CRS usable."""
+"""Stage 1, ingest: every image readable, a camera for it, enough control, the CRS usable.
+
+An image whose size the service's upload already found by decoding it
+(:attr:`BlockInputs.image_sizes`) is not decoded again; the images of a block folder on disk
+(``aerotri process``) are decoded here once to check them and take their size."""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import cv2
 
 from ..context import StageContext
 from ..errors import InputError
+from ..outputs import IngestOutput
 
 
 def ingest(ctx: StageContext) -> None:
@@ -15,12 +20,16 @@ def ingest(ctx: StageContext) -> None:
     sizes: dict[str, list[int]] = {}
     for i, name in enumerate(inputs.images):
         ctx.check_cancel()
-        img = cv2.imread(str(inputs.image_dir / name), cv2.IMREAD_UNCHANGED)
-        if img is None or img.size == 0:
-            raise InputError(
-                f"images/{name}: not a readable image", stage="ingest", code="bad_image"
-            )
-        sizes[name] = [int(img.shape[1]), int(img.shape[0])]
+        known = inputs.image_sizes.get(name)
+        if known is not None:  # decoded by the service's upload, which stored its size
+            sizes[name] = [int(known[0]), int(known[1])]
+        else:
+            img = cv2.imread(str(inputs.image_dir / name), cv2.IMREAD_UNCHANGED)
+            if img is None or img.size == 0:
+                raise InputError(
+                    f"images/{name}: not a readable image", stage="ingest", code="bad_image"
+                )
+            sizes[name] = [int(img.shape[1]), int(img.shape[0])]
         ctx.report_progress((i + 1) / len(inputs.images))
     control = [p for p in inputs.points if p.role == "control"]
     measured = {o.point for o in inputs.observations}
@@ -49,4 +58,4 @@ def ingest(ctx: StageContext) -> None:
                 f"'{inputs.image_camera[name]}' is {w} x {h}",
                 stage="ingest",
             )
-    ctx.save({"sizes": sizes})
+    ctx.save_output(IngestOutput(sizes))

@@ -35,6 +35,7 @@ from service.photogrammetry.interior import (
 
 from ..context import StageContext
 from ..errors import StageFailed
+from ..outputs import IngestOutput, InteriorOutput
 from ..store import atomic_write_bytes
 
 
@@ -53,12 +54,12 @@ def distortions(ctx: StageContext) -> dict[str, Any]:
 def interior_orientations(ctx: StageContext) -> dict[str, InteriorOrientation]:
     """The saved interior orientation of every image (for later stages): one read of the
     stage's output and one distortion model per camera."""
-    meta, _ = ctx.load("interior")
+    saved = ctx.output(InteriorOutput)
     dist = distortions(ctx)
     cam_of = ctx.inputs.image_camera
     return {
         name: InteriorOrientation.from_dict(e["interior"], distortion=dist[cam_of[name]])
-        for name, e in meta["images"].items()
+        for name, e in saved.images.items()
     }
 
 
@@ -83,7 +84,7 @@ def sfm_interior_orientations(
     ios = interior_orientations(ctx)
     if not refined:
         return ios
-    meta = ctx.load("interior")[0]["images"]
+    meta = ctx.output(InteriorOutput).images
     for name in ios:
         cal = sfm_camera(ctx, name, refined)
         if cal is not ctx.inputs.camera_of(name):
@@ -182,7 +183,7 @@ def _detect(
 
 def interior(ctx: StageContext) -> None:
     inputs = ctx.inputs
-    sizes = ctx.load("ingest")[0]["sizes"]
+    sizes = ctx.output(IngestOutput).sizes
     dist = distortions(ctx)
     o = ctx.options.interior
     out: dict[str, Any] = {}
@@ -274,4 +275,4 @@ def interior(ctx: StageContext) -> None:
         entry["mm_per_px"] = io.mm_per_pixel
         out[name] = entry
         ctx.report_progress((i + 1) / len(inputs.images))
-    ctx.save({"images": out})
+    ctx.save_output(InteriorOutput(out))

@@ -13,6 +13,7 @@ import numpy as np
 from service.formats.exports import exterior_opk
 
 from ..context import StageContext
+from ..outputs import AdjustOutput, InteriorOutput, ReportOutput
 from ..store import atomic_write_text
 
 
@@ -89,30 +90,30 @@ def points_csv(points: list[dict[str, Any]]) -> str:
 
 
 def report(ctx: StageContext) -> None:
-    adj, _ = ctx.load("adjust")
+    adj = ctx.output(AdjustOutput)
     warnings: list[str] = []
     timings: dict[str, float] = {}
     for stage in ("ingest", "interior", "features", "matching", "sfm", "absolute", "adjust"):
         meta, _ = ctx.load(stage)
         warnings.extend(meta.get("_warnings", []))
         timings[stage] = float(meta.get("_seconds", 0.0))
-    interior = ctx.load("interior")[0]["images"]
+    interior = ctx.output(InteriorOutput).images
     rep = {
-        "sigma0": adj["sigma0"],
-        "image_sigma_um": adj["image_sigma_um"],
-        "redundancy": adj["redundancy"],
-        "observations": adj["observations"],
-        "unknowns": adj["unknowns"],
-        "iterations": adj["iterations"],
-        "datum": adj["datum"],
-        "rms_image_residual_um": adj["rms_image_residual_um"],
-        "rms_image_residual_px": adj["rms_image_residual_px"],
-        "tie_points": adj["tie_points"],
-        "multiplicity_histogram": adj["multiplicity_histogram"],
-        "rejected_observations": adj["rejected_observations"],
-        "oriented_images": len(adj["exterior"]),
+        "sigma0": adj.sigma0,
+        "image_sigma_um": adj.image_sigma_um,
+        "redundancy": adj.redundancy,
+        "observations": adj.observations,
+        "unknowns": adj.unknowns,
+        "iterations": adj.iterations,
+        "datum": adj.datum,
+        "rms_image_residual_um": adj.rms_image_residual_um,
+        "rms_image_residual_px": adj.rms_image_residual_px,
+        "tie_points": adj.tie_points,
+        "multiplicity_histogram": adj.multiplicity_histogram,
+        "rejected_observations": adj.rejected_observations,
+        "oriented_images": len(adj.exterior),
         "images": len(ctx.inputs.images),
-        "summary": summary(adj["points"]),
+        "summary": summary(adj.points),
         "interior_orientation": {
             n: {
                 "rms_px": e.get("fiducials", {}).get("rms_px"),
@@ -120,22 +121,23 @@ def report(ctx: StageContext) -> None:
             }
             for n, e in interior.items()
         },
-        "calibration": adj["calibration"],
-        "calibration_cameras": adj.get("calibration_cameras"),
-        "calibration_table": adj.get("calibration_table") or [],
-        "image_sigma_estimated": adj.get("image_sigma_estimated", False),
-        "variance_factors": adj.get("variance_factors"),
-        "variance_components": adj.get("variance_components", []),
-        "control_point_tests": adj.get("control_point_tests", []),
+        "calibration": adj.calibration,
+        "calibration_cameras": adj.calibration_cameras,
+        "calibration_table": adj.calibration_table or [],
+        "image_sigma_estimated": adj.image_sigma_estimated,
+        "variance_factors": adj.variance_factors,
+        "variance_components": adj.variance_components,
+        "control_point_tests": adj.control_point_tests,
         "timings": timings,
         "warnings": warnings,
     }
     out = ctx.paths.results
-    atomic_write_text(out / "exterior.csv", exterior_csv(adj["exterior"]))
+    exterior = adj.exterior_in(ctx.inputs.angle_unit)
+    atomic_write_text(out / "exterior.csv", exterior_csv(exterior))
     atomic_write_text(
         out / "exterior.opk",
-        exterior_opk(exterior=adj["exterior"], angle_unit=ctx.inputs.angle_unit),
+        exterior_opk(exterior=exterior, angle_unit=ctx.inputs.angle_unit),
     )
-    atomic_write_text(out / "points.csv", points_csv(adj["points"]))
+    atomic_write_text(out / "points.csv", points_csv(adj.points))
     atomic_write_text(out / "report.json", json.dumps(rep, indent=1))
-    ctx.save(rep)
+    ctx.save_output(ReportOutput(rep))

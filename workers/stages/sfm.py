@@ -18,7 +18,7 @@ point with zero distortion) that COLMAP's mapping refines in every bundle adjust
 consumer lens held to a pinhole bends the block, PITFALLS.md). After the mapping that camera
 is converted into ours (:func:`service.photogrammetry.colmap_camera.calibration_from_colmap`:
 f in mm at the given pixel size, principal point, Brown K1, K2 and, for OPENCV, P1, P2), saved
-as ``meta["refined_cameras"][camera name]`` (``CameraCalibration.to_dict()``, still marked
+as ``SfmOutput.refined_cameras[camera name]`` (``CameraCalibration.to_dict()``, still marked
 approximate), and the tie observations of its images are given in ideal mm of that refined
 camera (its distortion removed), so that the adjustment can start there.
 
@@ -48,6 +48,14 @@ from service.photogrammetry.interior import InteriorOrientation
 from .. import colmap
 from ..context import StageContext
 from ..errors import StageFailed
+from ..outputs import (
+    FeaturesOutput,
+    InteriorOutput,
+    MatchingOutput,
+    ModelArrays,
+    SfmOutput,
+    SfmPart,
+)
 from .interior import interior_orientations
 
 #: The COLMAP model refined for a camera without a protocol: OPENCV (k1, k2 and the
@@ -94,7 +102,7 @@ def _with_size(cam: CameraCalibration, width: int, height: int) -> CameraCalibra
 
 
 def _virtual(ctx: StageContext) -> dict[str, dict[str, float]]:
-    meta = ctx.load("interior")[0]["images"]
+    meta = ctx.output(InteriorOutput).images
     out = {}
     for name, e in meta.items():
         cam = ctx.inputs.camera_of(name)
@@ -190,13 +198,13 @@ def features(ctx: StageContext) -> None:
         transforms={name: to_virtual(name) for name in inputs.images if name not in approximate},
     )
     refine = sorted({int(report.camera_ids[f"camera:{c}"]) for c in approximate.values()})
-    ctx.save(
-        {
-            "keypoints": dict(report.keypoints),
-            "virtual": virt,
-            "approximate_images": approximate,
-            "refine_camera_ids": refine,
-        }
+    ctx.save_output(
+        FeaturesOutput(
+            keypoints=dict(report.keypoints),
+            virtual=virt,
+            approximate_images=approximate,
+            refine_camera_ids=refine,
+        )
     )
 
 
@@ -253,27 +261,27 @@ def matching(ctx: StageContext) -> None:
     )
     for name in report.isolated_images:
         ctx.warnings.append(f"image '{name}' overlaps no other image (no verified pair)")
-    ctx.save(
-        {
-            "strategy": strategy,
-            "pairs_tried": report.pairs_tried,
-            "pairs_verified": report.pairs_verified,
-        }
+    ctx.save_output(
+        MatchingOutput(
+            strategy=strategy,
+            pairs_tried=report.pairs_tried,
+            pairs_verified=report.pairs_verified,
+        )
     )
 
 
 def sfm(ctx: StageContext) -> None:
     db = ctx.paths.colmap_database
     out_dir = ctx.paths.colmap_models
-    fmeta = ctx.load("features")[0]
-    approximate: dict[str, str] = dict(fmeta.get("approximate_images", {}))
+    features = ctx.output(FeaturesOutput)
+    approximate = dict(features.approximate_images)
     rec = colmap.reconstruct(
         database_path=db,
         image_dir=ctx.inputs.image_dir,
         output_dir=out_dir,
         options=colmap.MapperOptions(
             min_points_per_image=ctx.options.min_points_per_image,
-            refine_cameras=tuple(int(c) for c in fmeta.get("refine_camera_ids", [])),
+            refine_cameras=tuple(int(c) for c in features.refine_camera_ids),
             refine_focal_length=REFINE_FOCAL_LENGTH,
             refine_principal_point=REFINE_PRINCIPAL_POINT,
         ),
@@ -301,34 +309,33 @@ def sfm(ctx: StageContext) -> None:
             code="sfm_failed",
         )
     ctx.warnings.extend(rec.warnings)
-    virt = ctx.load("features")[0]["virtual"]
+    virt = features.virtual
     refined = _refined_cameras(ctx, rec, names, approximate)
-    arrays, n_out = _model_arrays(rec, virt, refined, approximate)
+    model, n_out = _model_arrays(rec, virt, refined, approximate)
     if n_out:
         ctx.warnings.append(f"{n_out} repeated or single-image tie observations left out")
     for cam_name, (_cal, _io, note) in refined.items():
         ctx.warnings.append(f"camera '{cam_name}' (no protocol) refined by COLMAP: {note}")
     # The separate models, each in its own frame: for a join through control (absolute).
     parts = []
-    for k, part in enumerate(rec.parts, start=1):
-        part_arrays, _ = _model_arrays(part, virt, refined, approximate)
-        arrays.update({f"part{k}_{key}": v for key, v in part_arrays.items()})
-        parts.append({"images": list(part.image_names)})
+    for part in rec.parts:
+        part_model, _ = _model_arrays(part, virt, refined, approximate)
+        parts.append(SfmPart(list(part.image_names), part_model))
         ctx.warnings.append(
             f"a separate model of {len(part.image_names)} images "
             f"({', '.join(part.image_names)}) shares no usable tie points with the block: "
             "kept in its own frame for a join through control"
         )
-    ctx.save(
-        {
-            "images": names,
-            "refined_cameras": {c: v[0].to_dict() for c, v in refined.items()},
-            "refined_camera_model": APPROXIMATE_MODEL if refined else None,
-            "joined": dict(rec.joined),
-            "mean_reprojection_error_px": rec.mean_reprojection_error,
-            "parts": parts,
-        },
-        arrays,
+    ctx.save_output(
+        SfmOutput(
+            images=names,
+            model=model,
+            refined_cameras={c: v[0].to_dict() for c, v in refined.items()},
+            refined_camera_model=APPROXIMATE_MODEL if refined else None,
+            joined=dict(rec.joined),
+            mean_reprojection_error_px=rec.mean_reprojection_error,
+            parts=parts,
+        )
     )
 
 
@@ -337,11 +344,11 @@ def _model_arrays(
     virt: dict[str, dict[str, float]],
     refined: dict[str, tuple[CameraCalibration, InteriorOrientation, str]],
     approximate: dict[str, str],
-) -> tuple[dict[str, np.ndarray], int]:
-    """The sfm stage's arrays of one model (``R_cw``, ``t``, ``points``, ``obs_image``,
-    ``obs_point``, ``obs_mm``: tie observations in ideal image mm, the virtual pixels mapped
-    back, or through the refined camera for a camera without a protocol), and the number of
-    repeated or single-image observations left out."""
+) -> tuple[ModelArrays, int]:
+    """The sfm stage's arrays of one model (:class:`~workers.outputs.ModelArrays`; the tie
+    observations in ideal image mm: the virtual pixels mapped back, or through the refined
+    camera for a camera without a protocol), and the number of repeated or single-image
+    observations left out."""
     names = list(rec.image_names)
     p = np.array([virt[n]["p"] for n in names])
     w = np.array([virt[n]["w"] for n in names])
@@ -364,15 +371,15 @@ def _model_arrays(
         if name in approximate and approximate[name] in refined:
             sel = ti == k
             obs_mm[sel] = refined[approximate[name]][1].pixel_to_ideal_mm(xy[sel])
-    arrays = {
-        "R_cw": np.asarray([rec.images[n].R_cw for n in names]),
-        "t": np.asarray([rec.images[n].t for n in names]),
-        "points": np.asarray(rec.xyz),
-        "obs_image": np.asarray(ti, dtype=np.int64),
-        "obs_point": np.asarray(tp, dtype=np.int64),
-        "obs_mm": obs_mm,
-    }
-    return arrays, int((~keep).sum())
+    model = ModelArrays(
+        R_cw=np.asarray([rec.images[n].R_cw for n in names]),
+        t=np.asarray([rec.images[n].t for n in names]),
+        points=np.asarray(rec.xyz),
+        obs_image=np.asarray(ti, dtype=np.int64),
+        obs_point=np.asarray(tp, dtype=np.int64),
+        obs_mm=obs_mm,
+    )
+    return model, int((~keep).sum())
 
 
 def _refined_cameras(
