@@ -5,7 +5,7 @@ pycolmap with the same options: ``extract_features`` (SIFT at full resolution, t
 maximum number of features, masks off), ``match_exhaustive`` and ``incremental_mapping`` with
 the camera held fixed (a PINHOLE camera per image at the nominal scan pixel). Ours is
 ``run_pipeline`` end to end: ingest, interior orientation from the fiducials, the same
-pycolmap steps through workers/colmap.py (keypoints mapped through each scan's interior
+pycolmap steps through workers/colmap/ (keypoints mapped through each scan's interior
 orientation), absolute orientation, the bundle adjustment with data snooping and all
 covariances, and the report. Printed: time per stage, the medians of several runs, and the
 overhead ratio ours / baseline (goal <= 1.15).

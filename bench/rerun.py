@@ -68,7 +68,7 @@ def main() -> None:
     parser.add_argument("--max-features", type=int, default=8192)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    import pycolmap  # only to quieten its log; workers/colmap.py does the work
+    import pycolmap  # only to quieten its log; workers/colmap/ does the work
 
     pycolmap.logging.minloglevel = 2
     options = PipelineOptions(matching=MatchingOptions(max_features=args.max_features))

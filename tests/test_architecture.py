@@ -15,7 +15,7 @@ def test_import_contracts_hold() -> None:
     assert exe, "import-linter is not installed in this environment"
     proc = subprocess.run([exe], cwd=ROOT, capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "Contracts: 5 kept, 0 broken" in proc.stdout, proc.stdout
+    assert "Contracts: 6 kept, 0 broken" in proc.stdout, proc.stdout
 
 
 def test_photogrammetry_imports_no_heavy_packages() -> None:

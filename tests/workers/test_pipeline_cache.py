@@ -48,7 +48,7 @@ def _within(events: list[PipelineStatus], stage: str) -> list[PipelineStatus]:
 def test_a_control_edit_reruns_only_absolute_adjust_and_report(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr("workers.colmap._PROGRESS_INTERVAL_S", 0.05)
+    monkeypatch.setattr("workers.colmap.watch._PROGRESS_INTERVAL_S", 0.05)
     block = tmp_path / "block"
     write_block(block, seed=5, strips=2, images_per_strip=3, camera="film", scan_px=1000)
     cache = StageCache(tmp_path / "cache", max_bytes=10**9)

@@ -1,5 +1,5 @@
 """COLMAP's camera models against ours (service.photogrammetry.colmap_camera), with pycolmap's
-own projection (``Camera.img_from_cam`` / ``cam_from_img``, through workers.colmap) as the
+own projection (``Camera.img_from_cam`` / ``cam_from_img``, through workers.colmap.types) as the
 reference: the refined camera of a camera without a protocol enters the adjustment through
 this conversion, so it must agree with COLMAP across the whole frame.
 
@@ -11,6 +11,7 @@ these strong distortions), far below SIFT's 0.1-0.3 px.
 from __future__ import annotations
 
 import numpy as np
+import pycolmap
 import pytest
 
 from service.photogrammetry.calibration import CameraCalibration
@@ -23,7 +24,12 @@ from service.photogrammetry.colmap_camera import (
 from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import ShapeMismatch
 from service.photogrammetry.interior import InteriorOrientation
-from workers.colmap import ColmapCamera, camera_cam_from_img, camera_img_from_cam
+from workers.colmap.types import (
+    ColmapCamera,
+    camera_cam_from_img,
+    camera_img_from_cam,
+    colmap_versions,
+)
 
 W, H = 1200, 900
 PIX_MM = 0.0052  # 6.24 x 4.68 mm sensor
@@ -161,3 +167,9 @@ def test_bad_conversions_are_named() -> None:
             height=900,
             base=_base(),
         )
+
+
+def test_versions() -> None:
+    v = colmap_versions()
+    assert v["pycolmap"] == pycolmap.__version__
+    assert "COLMAP" in v["colmap"]
