@@ -146,8 +146,8 @@ def colmap_params_from_calibration(
 ) -> tuple[float, ...]:
     """COLMAP parameters of a digital camera (the start of COLMAP's refinement): ``f/p`` and
     the principal point's pixel (module text), and its Brown coefficients converted when it
-    has them (k3 and a decentring that the model cannot hold raise :class:`ShapeMismatch`; a
-    distortion table is refused: use :func:`~.distortion.approximate_colmap_camera`)."""
+    has them (k3 and a decentring that the model cannot hold raise :class:`ShapeMismatch`; so
+    does a distortion table, which no COLMAP model holds)."""
     if calibration.kind != "digital" or calibration.pixel_size_um is None:
         raise ShapeMismatch(f"calibration {calibration.name!r}: a digital camera is needed")
     if calibration.sensor_px is None:

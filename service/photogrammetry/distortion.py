@@ -30,8 +30,7 @@ Models, each with the same vectorised methods ``to_ideal(xy)``, ``to_measured(xy
   of OpenCV and COLMAP, in mm; the odd polynomial of CONVENTIONS.md is its radial part.
 
 :func:`fit_odd_polynomial` fits ``dr = k1 r^3 + k2 r^5 + k3 r^7 (+ k0 r)`` to a table by least
-squares and reports the residual at every table radius; :func:`approximate_colmap_camera` fits a
-COLMAP camera model (pixels) to an exact model over the format and reports its worst error.
+squares and reports the residual at every table radius.
 """
 
 from __future__ import annotations
@@ -44,7 +43,6 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.interpolate import CubicSpline
-from scipy.optimize import least_squares
 
 from ._validate import FloatArray, as_float_array, as_points, positive_scalar, readonly
 from .calibration import (
@@ -58,14 +56,12 @@ from .errors import DegenerateConfiguration, NoConvergence, ShapeMismatch, TooFe
 
 __all__ = [
     "BrownDistortion",
-    "ColmapCameraApproximation",
     "ColmapModel",
     "DistortionModel",
     "Interpolation",
     "NoDistortion",
     "PolynomialFit",
     "RadialTableDistortion",
-    "approximate_colmap_camera",
     "distortion_from_calibration",
     "fit_odd_polynomial",
     "format_grid",
@@ -710,174 +706,4 @@ def fit_odd_polynomial(
         rms_um=float(np.sqrt(np.mean(res**2))),
         max_abs_residual_um=float(np.max(np.abs(res))),
         dof=n_info - len(powers),
-    )
-
-
-# ----------------------------------------------------------------------------- COLMAP
-
-
-@dataclass(frozen=True, eq=False)
-class ColmapCameraApproximation:
-    """A COLMAP camera standing in for the exact model, for feature matching only.
-
-    Attributes
-    ----------
-    model : str
-        COLMAP model name (``"SIMPLE_RADIAL"``, ...).
-    width, height : int
-        Image size (px).
-    params : tuple of float
-        COLMAP's parameter list for ``model`` (pixels; e.g. f, cx, cy, k for SIMPLE_RADIAL),
-        in COLMAP's pixel convention (the centre of the top-left pixel at (0.5, 0.5)).
-    pixel_size_mm : float
-        The (nominal) pixel size used.
-    max_error_px, max_error_um, rms_error_px : float
-        Largest and RMS distance between the COLMAP projection and the exact model's pixel
-        position over a check grid over the format (twice as dense as the fitting grid).
-    worst_point_mm : (2,)
-        Image-frame position (mm) of the largest error.
-    """
-
-    model: str
-    width: int
-    height: int
-    params: tuple[float, ...]
-    pixel_size_mm: float
-    max_error_px: float
-    max_error_um: float
-    rms_error_px: float
-    worst_point_mm: FloatArray
-
-
-_N_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
-
-
-def _colmap_project(model: str, p: FloatArray, u: FloatArray, v: FloatArray) -> FloatArray:
-    """COLMAP's img_from_cam for normalised coordinates (u, v) = (X/Z, Y/Z), y down."""
-    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-        fx = fy = p[0]
-        cx, cy = p[1], p[2]
-        extra = p[3:]
-    else:
-        fx, fy, cx, cy = p[0], p[1], p[2], p[3]
-        extra = p[4:]
-    r2 = u * u + v * v
-    if model == "SIMPLE_RADIAL":
-        radial = extra[0] * r2
-        du, dv = u * radial, v * radial
-    elif model == "RADIAL":
-        radial = extra[0] * r2 + extra[1] * r2 * r2
-        du, dv = u * radial, v * radial
-    elif model == "OPENCV":
-        k1, k2, p1, p2 = extra
-        radial = k1 * r2 + k2 * r2 * r2
-        uv = u * v
-        du = u * radial + 2 * p1 * uv + p2 * (r2 + 2 * u * u)
-        dv = v * radial + 2 * p2 * uv + p1 * (r2 + 2 * v * v)
-    else:
-        du = dv = np.zeros_like(u)
-    return np.column_stack([fx * (u + du) + cx, fy * (v + dv) + cy])
-
-
-def approximate_colmap_camera(
-    *,
-    calibration: CameraCalibration,
-    distortion: DistortionModel,
-    model: ColmapModel,
-    scan_pixel_size_um: float | None = None,
-    image_size_px: tuple[int, int] | None = None,
-    samples: int = 41,
-) -> ColmapCameraApproximation:
-    """Fit a COLMAP camera (model + pixel parameters) to the exact interior orientation.
-
-    The pixel <-> image relation is the nominal one: ``col = w/2 + x'/s``, ``row = h/2 -
-    y'/s`` with s the pixel size (CONVENTIONS.md for digital cameras; for film an axis-aligned
-    scan with the fiducial centre at the image centre, which real scans only approximate:
-    PITFALLS.md, such a camera is for matching, never for the adjustment). An image point x'
-    (image frame) measured at ``x' - PPA = to_measured(x_ideal)`` lies on COLMAP's normalised
-    ray ``(x_ideal / f, -y_ideal / f)`` (COLMAP: x right, y down, z forward). The COLMAP
-    parameters are fitted to those correspondences by least squares (scipy ``least_squares``,
-    "lm") over a ``samples x samples`` grid over the format (:meth:`CameraCalibration.
-    format_bounds_mm`), started at ``f/s``, the PPA's pixel and zero distortion; the errors are
-    then measured on a grid twice as dense. The fit minimises the RMS, not the maximum: with an
-    asymmetric (per-diagonal) table the worst corner of a radial COLMAP model can exceed the
-    distortion itself (the seed per diagonal, cubic, at 20 um/px: SIMPLE_PINHOLE 0.41 px max
-    and 0.120 px RMS, RADIAL 0.66 px max but 0.102 px RMS).
-
-    Parameters
-    ----------
-    calibration : CameraCalibration
-    distortion : DistortionModel
-        The exact model (e.g. from :func:`distortion_from_calibration`).
-    model : {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"}
-    scan_pixel_size_um : float, optional
-        Film: the nominal scan pixel size (required). Digital: must be None (the camera's
-        pixel size is used).
-    image_size_px : (int, int), optional
-        Image width and height; default the sensor (digital) or the format at the scan pixel
-        size, centred (film).
-    samples : int
-        Fitting grid size per axis (>= 5).
-    """
-    if model not in _N_PARAMS:
-        raise ShapeMismatch(f"model: must be one of {sorted(_N_PARAMS)}, got {model!r}")
-    if samples < 5:
-        raise TooFewPoints(f"samples: at least 5 needed, got {samples}")
-    if calibration.kind == "film":
-        if scan_pixel_size_um is None:
-            raise ShapeMismatch("scan_pixel_size_um: required for a film camera")
-        s = positive_scalar("scan_pixel_size_um", scan_pixel_size_um) / 1000.0
-    else:
-        if scan_pixel_size_um is not None:
-            raise ShapeMismatch("scan_pixel_size_um: a digital camera has its own pixel size")
-        assert calibration.pixel_size_um is not None
-        s = calibration.pixel_size_um / 1000.0
-    bounds = calibration.format_bounds_mm()
-    if image_size_px is None:
-        if calibration.sensor_px is not None:
-            w, h = calibration.sensor_px
-        else:
-            half = max(abs(v) for v in bounds)
-            w = h = math.ceil(2 * half / s)
-    else:
-        if len(image_size_px) != 2 or min(image_size_px) < 1:
-            raise ShapeMismatch(f"image_size_px: expected (width, height), got {image_size_px}")
-        w, h = int(image_size_px[0]), int(image_size_px[1])
-    f = calibration.focal_mm
-    x0, y0 = calibration.principal_point_mm
-
-    def correspondences(n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        img = format_grid(bounds_mm=bounds, samples=n)
-        ideal = distortion.to_ideal(img - np.array([x0, y0]))
-        pix = np.column_stack([w / 2 + img[:, 0] / s, h / 2 - img[:, 1] / s])
-        return img, ideal[:, 0] / f, -ideal[:, 1] / f, pix
-
-    _, u, v, pix = correspondences(samples)
-    fp, cx, cy = f / s, w / 2 + x0 / s, h / 2 - y0 / s
-    start = {
-        "SIMPLE_PINHOLE": [fp, cx, cy],
-        "PINHOLE": [fp, fp, cx, cy],
-        "SIMPLE_RADIAL": [fp, cx, cy, 0.0],
-        "RADIAL": [fp, cx, cy, 0.0, 0.0],
-        "OPENCV": [fp, fp, cx, cy, 0.0, 0.0, 0.0, 0.0],
-    }[model]
-
-    def resid(p: FloatArray) -> FloatArray:
-        return (_colmap_project(model, p, u, v) - pix).ravel()
-
-    sol = least_squares(resid, np.array(start), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    params = np.asarray(sol.x, dtype=np.float64)
-    img, u2, v2, pix2 = correspondences(2 * samples - 1)
-    err = np.hypot(*(_colmap_project(model, params, u2, v2) - pix2).T)
-    worst = int(np.argmax(err))
-    return ColmapCameraApproximation(
-        model=model,
-        width=w,
-        height=h,
-        params=tuple(float(p) for p in params),
-        pixel_size_mm=s,
-        max_error_px=float(err[worst]),
-        max_error_um=float(err[worst] * s * 1000.0),
-        rms_error_px=float(np.sqrt(np.mean(err**2))),
-        worst_point_mm=readonly(img[worst]),
     )

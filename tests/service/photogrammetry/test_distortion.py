@@ -1,15 +1,13 @@
-"""Distortion models: hand-computed values on the seed's table, inverses, OpenCV, COLMAP."""
+"""Distortion models: hand-computed values on the seed's table, inverses, OpenCV."""
 
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 from typing import Any
 
 import cv2
 import numpy as np
-import pycolmap
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -20,7 +18,6 @@ from service.photogrammetry.distortion import (
     BrownDistortion,
     NoDistortion,
     RadialTableDistortion,
-    approximate_colmap_camera,
     distortion_from_calibration,
     fit_odd_polynomial,
     format_grid,
@@ -445,99 +442,3 @@ def test_table_without_zero_radius_starts_at_the_origin() -> None:
         radius_mm=[20, 40], distortion_um=[2, 4], interpolation="linear"
     )
     assert_allclose(t.dr_um(radius_mm=[0.0, 10.0, 30.0]), [0.0, 1.0, 3.0], atol=1e-12)
-
-
-# ----------------------------------------------------------------------------- COLMAP
-
-
-def _colmap_errors(approx: Any, calib: CameraCalibration, model: Any, n: int) -> np.ndarray:
-    """Distance (px) between pycolmap's projection of the ideal rays and the exact pixels."""
-    cam = pycolmap.Camera(
-        model=approx.model, width=approx.width, height=approx.height, params=list(approx.params)
-    )
-    s = approx.pixel_size_mm
-    img = format_grid(bounds_mm=calib.format_bounds_mm(), samples=n)
-    ideal = model.to_ideal(img - np.array(calib.principal_point_mm))
-    f = calib.focal_mm
-    rays = np.column_stack([ideal[:, 0] / f, -ideal[:, 1] / f, np.ones(len(ideal))])
-    uv = np.asarray(cam.img_from_cam(rays))
-    exact = np.column_stack([approx.width / 2 + img[:, 0] / s, approx.height / 2 - img[:, 1] / s])
-    return np.asarray(np.hypot(*(uv - exact).T))
-
-
-def test_colmap_radial_is_exact_for_a_brown_camera() -> None:
-    d = copy.deepcopy(DIGITAL)
-    d["radial_distortion"] = {"k1": -1.5e-6, "k2": 2.0e-10}
-    del d["decentring"]
-    c = CameraCalibration.from_dict(d)
-    m = distortion_from_calibration(calibration=c, interpolation=None)
-    a = approximate_colmap_camera(calibration=c, distortion=m, model="RADIAL")
-    s = 0.0046
-    f = 100.5
-    w, h = 14430, 9420
-    expected = [f / s, w / 2 + 0.012 / s, h / 2 + 0.008 / s, -1.5e-6 * f**2, 2.0e-10 * f**4]
-    assert (a.width, a.height) == (w, h)
-    assert_allclose(a.params, expected, rtol=1e-8)
-    assert a.max_error_px < 1e-6
-    assert np.max(_colmap_errors(a, c, m, 41)) < 1e-6
-
-
-def test_colmap_opencv_is_exact_with_decentring() -> None:
-    c = CameraCalibration.from_dict({**DIGITAL, "radial_distortion": {"k1": -1.5e-6}})
-    m = distortion_from_calibration(calibration=c, interpolation=None)
-    assert isinstance(m, BrownDistortion)
-    a = approximate_colmap_camera(calibration=c, distortion=m, model="OPENCV")
-    k1, k2, p1, p2, _ = m.to_opencv(focal_mm=c.focal_mm)
-    assert_allclose(a.params[4:], [k1, k2, p1, p2], rtol=1e-6, atol=1e-12)
-    assert a.max_error_px < 1e-6
-    assert np.max(_colmap_errors(a, c, m, 41)) < 1e-6
-
-
-@pytest.mark.parametrize("model", ["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
-def test_colmap_approximation_of_the_seed_film_camera(model: Any) -> None:
-    m = distortion_from_calibration(calibration=SEED, interpolation="cubic", use="per_diagonal")
-    a = approximate_colmap_camera(
-        calibration=SEED, distortion=m, model=model, scan_pixel_size_um=20.0, samples=31
-    )
-    assert a.model == model
-    assert a.width == a.height == math.ceil(2 * 110.039 / 0.02)
-    # pycolmap's own projection agrees with the errors reported (check grid 2 * 31 - 1).
-    errs = _colmap_errors(a, SEED, m, 61)
-    assert float(np.max(errs)) == pytest.approx(a.max_error_px, abs=1e-7)
-    assert float(np.sqrt(np.mean(errs**2))) == pytest.approx(a.rms_error_px, abs=1e-7)
-    assert a.max_error_um == pytest.approx(a.max_error_px * 20.0)
-    # A least-squares (RMS) fit: the worst point may be worse than the distortion itself, but
-    # at 20 um per pixel the seed's few um stay well below a pixel.
-    assert a.max_error_px < 1.0
-
-
-def test_colmap_nested_models_fit_no_worse() -> None:
-    # Each model contains the one before it, so its least-squares RMS on the fitting grid
-    # cannot be larger; the RMS reported is on the denser check grid, hence 1 % slack.
-    m = distortion_from_calibration(calibration=SEED, interpolation="cubic", use="per_diagonal")
-    rms = [
-        approximate_colmap_camera(
-            calibration=SEED, distortion=m, model=name, scan_pixel_size_um=20.0, samples=31
-        ).rms_error_px
-        for name in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
-    ]
-    assert all(b <= 1.01 * a for a, b in itertools.pairwise(rms)), rms
-    assert rms[1] < 0.9 * rms[0], rms
-
-
-def test_colmap_approximation_arguments() -> None:
-    m = _linear_mean()
-    with pytest.raises(ShapeMismatch, match="scan_pixel_size_um"):
-        approximate_colmap_camera(calibration=SEED, distortion=m, model="RADIAL")
-    with pytest.raises(ShapeMismatch, match="model"):
-        approximate_colmap_camera(
-            calibration=SEED,
-            distortion=m,
-            model="FISHEYE",  # type: ignore[arg-type]
-            scan_pixel_size_um=20,
-        )
-    c = CameraCalibration.from_dict(DIGITAL)
-    with pytest.raises(ShapeMismatch, match="own pixel size"):
-        approximate_colmap_camera(
-            calibration=c, distortion=NoDistortion(), model="RADIAL", scan_pixel_size_um=5
-        )
