@@ -72,7 +72,7 @@ def build(folder: Path, size: int) -> tuple[Path, Path, Path, float, np.ndarray]
     """Render the scan into ``scan.npy`` by bands; write ``scan_lzw.tif`` and ``scan_raw.tif``."""
     import cv2
 
-    from service.photogrammetry.interior import FiducialMark
+    from service.photogrammetry.fiducials import FiducialMark
     from service.photogrammetry.synthetic_scan import render_film_scan, scan_geometry
 
     pixel = EXTENT_MM / size
@@ -114,7 +114,7 @@ def child(mode: str, path: str, runs: int, pixel: float | None) -> None:
     if mode == "decode":
         import cv2
     else:
-        from service.photogrammetry.interior import (
+        from service.photogrammetry.fiducials import (
             ArrayWindowReader,
             FiducialMark,
             detect_fiducials,
@@ -165,7 +165,7 @@ def _run_marks(
     reader: object, P: np.ndarray, given: float | None, priors: dict[str, float], **kw: object
 ) -> tuple[int, float, float, float]:
     """Marks found, RMS and largest error (px) against the truth, CPU seconds."""
-    from service.photogrammetry.interior import detect_fiducials
+    from service.photogrammetry.fiducials import detect_fiducials
 
     t0 = time.process_time()
     det = detect_fiducials(reader, fiducials_mm=SMALL, pixel_size_mm=given, **priors, **kw)  # type: ignore[arg-type]
@@ -178,7 +178,7 @@ def _run_marks(
 
 def marks_table(sizes: list[float], resolutions: list[int], old: bool) -> None:
     """Print the kind x size x resolution table of the template-free detection."""
-    from service.photogrammetry.interior import FiducialMark
+    from service.photogrammetry.fiducials import FiducialMark
     from service.photogrammetry.synthetic_scan import SyntheticScanReader, scan_geometry
 
     priors = {"max_offset_mm": 1.0, "max_rotation_deg": 1.0, "max_border_mm": 8.0}

@@ -65,7 +65,8 @@ from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.calibration import CameraCalibration, Decentring, RadialCoefficients
 from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import ShapeMismatch
-from service.photogrammetry.interior import FiducialMark, InteriorOrientation
+from service.photogrammetry.fiducials import FiducialMark
+from service.photogrammetry.interior import InteriorOrientation
 from service.photogrammetry.render import FilmFrame, ground_texture, render_image
 from service.photogrammetry.rotation import rotation_matrix
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block

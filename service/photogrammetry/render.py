@@ -60,7 +60,8 @@ from scipy.ndimage import gaussian_filter
 from ._validate import FloatArray, as_float_array, as_points, positive_scalar
 from .collinearity import image_rays
 from .errors import DegenerateConfiguration, NoConvergence, ShapeMismatch
-from .interior import FiducialMark, InteriorOrientation
+from .fiducials import FiducialMark
+from .interior import InteriorOrientation
 from .simulate import Terrain
 from .synthetic_scan import render_film_scan
 

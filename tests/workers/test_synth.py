@@ -26,7 +26,8 @@ from service.photogrammetry.calibration import CameraCalibration
 from service.photogrammetry.collinearity import project
 from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import ShapeMismatch
-from service.photogrammetry.interior import FiducialMark, InteriorOrientation, detect_fiducials
+from service.photogrammetry.fiducials import FiducialMark, detect_fiducials
+from service.photogrammetry.interior import InteriorOrientation
 from service.photogrammetry.rotation import rotation_matrix
 from workers.block import read_block
 from workers.synth import SynthOptions, plan_block, write_block

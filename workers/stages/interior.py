@@ -22,16 +22,14 @@ import numpy as np
 from service.photogrammetry.calibration import CameraCalibration
 from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import PhotogrammetryError
-from service.photogrammetry.interior import (
+from service.photogrammetry.fiducials import (
     FiducialDetection,
-    InteriorOrientation,
     LearnedMark,
     as_window_reader,
     detect_fiducials,
-    feature_mask,
-    fit_interior,
     learn_mark,
 )
+from service.photogrammetry.interior import InteriorOrientation, feature_mask, fit_interior
 
 from ..errors import StageFailed
 from ..pipeline import StageContext

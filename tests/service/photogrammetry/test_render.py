@@ -25,7 +25,8 @@ from service.photogrammetry.errors import (
     NonFiniteInput,
     ShapeMismatch,
 )
-from service.photogrammetry.interior import FiducialMark, InteriorOrientation, detect_fiducials
+from service.photogrammetry.fiducials import FiducialMark, detect_fiducials
+from service.photogrammetry.interior import InteriorOrientation
 from service.photogrammetry.render import (
     FilmFrame,
     GroundTexture,
