@@ -4,9 +4,10 @@ no web, no pycolmap.
 - :mod:`.rotation`, :mod:`.collinearity`: the conventions of CONVENTIONS.md (shared docs).
 - :mod:`.transforms2d`, :mod:`.similarity3d`: plane and spatial transforms by least squares.
 - :mod:`.resection`, :mod:`.intersection`, :mod:`.relative`: orientation methods.
-- :mod:`.calibration`, :mod:`.distortion`, :mod:`.interior`: calibration protocols, lens
-  distortion, fiducial detection and the per-image interior orientation.
-- :mod:`.bundle`: the bundle block adjustment (problem, solver, statistics).
+- :mod:`.calibration`, :mod:`.distortion`, :mod:`.fiducials`, :mod:`.interior`: calibration
+  protocols, lens distortion, fiducial detection and the per-image interior orientation.
+- :mod:`.bundle`: the bundle block adjustment (problem, solver, its statistics on plain
+  arrays, variance components, self-calibration set-up).
 - :mod:`.simulate`, :mod:`.synthetic_scan`: seeded synthetic blocks and film scans with truth.
 - :mod:`.errors`: the one error tree of the library.
 """

@@ -551,9 +551,10 @@ def test_consumer_camera_is_refined_in_the_sfm(tmp_path: Path) -> None:
     # the refined camera, workers/stages/interior.sfm_camera.) f is held at its EXIF value
     # (correlation 0.997 with the mean flying height, PITFALLS.md), 1 % off the truth: the
     # projection centres are 8 GSD off in height, the check points (fitted to the control)
-    # not; the reported sigmas carry the held f's prior (3 %, solver._consider), so the
-    # centres' error / sigma is 0.66 (0.44) instead of 11 when f counted as exact. Holding
-    # the K and P corrections at zero changes the check points by under 0.05 GSD.
+    # not; the reported sigmas carry the held f's prior (3 %,
+    # statistics.consider_covariance), so the centres' error / sigma is 0.66 (0.44) instead
+    # of 11 when f counted as exact. Holding the K and P corrections at zero changes the
+    # check points by under 0.05 GSD.
     assert acc["oriented"] == acc["images"] == 8
     assert acc["check_xy"] <= 0.5, acc
     assert acc["check_z"] <= 1.6, acc

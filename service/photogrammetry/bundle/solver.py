@@ -17,6 +17,11 @@ Blunders: robust IRLS weights (Huber, Cauchy) and data snooping (Baarda 1968; Po
 the a posteriori sigma0) on normalised residuals ``w_i = v_i / (sigma0 sqrt(r_i))``, with the
 redundancy numbers ``r_i`` from :mod:`._kernels_stats`; the largest is rejected and the block
 adjusted again until none exceeds the critical value.
+
+The statistics themselves (cofactor matrices and their propagation, redundancy numbers,
+normalised residuals, the snooping's critical value and rejections, the calibration
+correlations) are functions on plain arrays in :mod:`.statistics`; this module assembles
+their inputs from the normal equations and names the results.
 """
 
 from __future__ import annotations
@@ -31,18 +36,16 @@ from typing import Literal, TypedDict, TypeVar
 
 import numpy as np
 import scipy.linalg
-import scipy.linalg.lapack
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
 from numpy.typing import NDArray
-from scipy.special import ndtri
 
 from .._validate import FloatArray, readonly
 from ..errors import DegenerateConfiguration, NoConvergence, ShapeMismatch, TooFewPoints
 from ..intersection import intersect
 from ..rotation import rotation_derivatives, rotation_matrix
-from . import _kernels, _kernels_stats
+from . import _kernels, _kernels_stats, statistics
 from .problem import BundleProblem, PointRole
 
 __all__ = [
@@ -54,7 +57,6 @@ __all__ = [
     "ParameterUpdate",
     "Rejection",
     "adjust",
-    "snooping_critical_value",
 ]
 
 IntArray = NDArray[np.int64]
@@ -330,7 +332,7 @@ class BundleResult:
         parameters not estimated, the prior's for those held by the rule) and each camera's
         correlation matrix (c, 8, 8) of the estimated parameters. The exterior orientation
         and point covariances include the uncertainty of parameters held by the rule
-        (consider covariance, :func:`_consider`).
+        (consider covariance, :func:`.statistics.consider_covariance`).
     calibration_estimated, calibration_held
         (c, 8) masks: parameters estimated in the final adjustment, and those held at their
         prior by the rule of :func:`adjust` (named in ``warnings``).
@@ -871,7 +873,7 @@ class _Solver:
             Sqq[np.diag_indices_from(Sqq)] += lam * self.cal_scale.reshape(-1)
         off = ~self.cal_mask.reshape(-1)
         # The border of the parameters held out of the system, kept for the covariance of
-        # held parameters with a prior (:func:`_consider`).
+        # held parameters with a prior (:func:`.statistics.consider_covariance`).
         self.border_off = (np.flatnonzero(off), Seq[:, off].copy(), Sqq[:, off].copy())
         Seq[:, off] = 0.0
         Seq[self.fixed_mask, :] = 0.0
@@ -1669,14 +1671,9 @@ def _check_point_covariance(
     sigma0: float,
     calib: bool,
 ) -> FloatArray:
-    """Covariance of intersected check points with the adjusted images' own uncertainty.
-
-    ``X = X(l, e)`` solves the intersection normal equations ``N_p dX = A_p' l``, so
-    ``dX/de_i = -N_p^-1 sum_(o in i) A_p,o' A_e,o`` and, with the check observations
-    independent of the adjustment, ``Q_X = N_p^-1 + sum_(i, i') G_i Q_(i i') G_i'^T``
-    (propagation of variances; Förstner & Wrobel, "Photogrammetric computer vision", 2016,
-    sec. 2.7), ``e_i`` each image's reduced parameters. Scaled by the adjustment's sigma0^2.
-    """
+    """Covariance of intersected check points with the adjusted images' own uncertainty
+    (:func:`.statistics.intersected_point_covariances` on the check observations' design
+    rows), each image's reduced parameters ``e_i`` from the cofactor matrix ``Q``."""
     R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
     dR = np.ascontiguousarray(
         np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
@@ -1695,28 +1692,18 @@ def _check_point_covariance(
         np.ascontiguousarray(X),
     )[:, :, _reduced_columns(calib)]
     nr = A.shape[2] - 3
-    Ae, Ap = A[:, :, :nr], A[:, :, nr:]
     ridx = _reduced_index(problem.n_images, d.cam, calib)
-    out = np.empty((X.shape[0], 3, 3))
-    for j in range(X.shape[0]):
-        rows = np.flatnonzero(local == j)
-        Np = np.einsum("oki,okj->ij", Ap[rows], Ap[rows])
-        Npi = np.linalg.inv(Np)
-        images = np.unique(oi[rows])
-        G = [
-            -Npi @ np.einsum("oki,okj->ij", Ap[rows][oi[rows] == i], Ae[rows][oi[rows] == i])
-            for i in images
-        ]
-        idx = ridx[images].ravel()
-        Gm = np.concatenate(G, axis=1)  # (3, R t)
-        out[j] = sigma0**2 * (Npi + Gm @ Q[np.ix_(idx, idx)] @ Gm.T)
-    return out
+    return statistics.intersected_point_covariances(
+        A[:, :, :nr], A[:, :, nr:], local, oi, ridx, Q, sigma0, X.shape[0]
+    )
 
 
 def _cofactor(
     st: _State, lin: _Linear, solver: _Solver, datum: str, where: str = "at the solution"
 ) -> tuple[FloatArray, FloatArray]:
-    """The dense cofactor matrix ``Q`` of the (bordered) reduced system and ``V^-1``."""
+    """The dense cofactor matrix ``Q`` of the (bordered) reduced system
+    (:func:`.statistics.cofactor_matrix`; a free network under inner constraints on the
+    exterior orientation) and ``V^-1``."""
     s, k, calib = solver.s, solver.k, solver.calib
     Vinv, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
     N = scipy.sparse.csc_matrix((data, s.csc_indices, s.csc_indptr), shape=(6 * k, 6 * k))
@@ -1724,57 +1711,15 @@ def _cofactor(
     nq = 8 * solver.n_cam if calib else 0
     if calib:
         M = np.block([[M, Seq], [Seq.T, Sqq]])
-    G = H = None
+    inner = None
     if datum == "inner constraints":
         G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in _nullspace(st))
-        M += G @ G.T
-    # The inverse from the Cholesky factor in place (LAPACK dpotrf + dpotri: n^3 flops, a
-    # third of solving for the identity).
-    L, info = scipy.linalg.lapack.dpotrf(M, lower=True, overwrite_a=True, clean=False)
-    if info == 0:
-        Q, info = scipy.linalg.lapack.dpotri(L, lower=True, overwrite_c=True)
-    if info != 0:
-        raise DegenerateConfiguration(f"reduced camera system is singular {where}")
-    Q = np.tril(Q) + np.tril(Q, -1).T
-    if G is not None and H is not None:
-        # Covariance under the inner constraints G'dx = 0 (Koch, "Parameter estimation and
-        # hypothesis testing in linear models", sec. 3.4): (N + GG')^-1 - H (H'GG'H)^-1 H'.
-        HG = H.T @ G
-        Q -= H @ np.linalg.solve(HG @ HG.T, H.T)
+        inner = (G, H)
     held = np.concatenate([solver.fixed_mask, ~solver.cal_mask.reshape(-1)[:nq]])
-    Q[held, :] = 0.0
-    Q[:, held] = 0.0
-    Q = np.ascontiguousarray(Q)
+    Q = statistics.cofactor_matrix(
+        M, inner=inner, held=held, singular_message=f"reduced camera system is singular {where}"
+    )
     return Q, Vinv
-
-
-def _consider(Q: FloatArray, solver: _Solver, k: int, sd: FloatArray) -> FloatArray:
-    """The cofactor matrix of the bordered reduced system with the uncertainty of parameters
-    held at their prior ("consider" parameters).
-
-    A held parameter ``h`` with prior standard deviation ``s_h`` is a constant of the model
-    whose value is only known to ``s_h``; an error ``dh`` in it moves the estimates by
-    ``de = -M_ee^-1 M_eh dh = G dh`` (the reduced normal equations ``M``; ``Q = M_ee^-1``),
-    so that ``Cov(e) = Q + G S G'``, ``Cov(e, h) = G S``, ``Cov(h) = S`` with ``S =
-    diag(s_h^2)`` (consider covariance: Bierman, "Factorization methods for discrete
-    sequential estimation", 1977, ch. VIII; Tapley, Schutz & Born, "Statistical orbit
-    determination", 2004, sec. 6.3). The eliminated points follow through ``W`` as for the
-    estimated parameters. ``sd (c, 8)`` in cofactor units (divided by sigma0), 0 where a
-    parameter is estimated or held exactly; ``Q`` has zero rows at held and fixed parameters.
-    """
-    if solver.border_off is None:
-        return Q
-    off_idx, seq_off, sqq_off = solver.border_off
-    h = np.flatnonzero(sd.reshape(-1) > 0)
-    if not h.size:
-        return Q
-    cols = np.searchsorted(off_idx, h)
-    if np.any(off_idx[np.minimum(cols, off_idx.size - 1)] != h):
-        return Q  # a considered parameter that the system did not hold out: nothing to add
-    Meh = np.vstack([seq_off[:, cols], sqq_off[:, cols]])
-    P = -(Q @ Meh)
-    P[6 * k + h, np.arange(h.size)] = 1.0
-    return np.ascontiguousarray(Q + (P * sd.reshape(-1)[h] ** 2) @ P.T)
 
 
 def _statistics(
@@ -1793,7 +1738,8 @@ def _statistics(
 
     ``consider_sd (c, 8)``: the prior standard deviations of calibration parameters held at
     their prior by the hold rule (0 elsewhere); the reported covariances carry their
-    uncertainty (:func:`_consider`), the tests (redundancy numbers, the hold rule) do not.
+    uncertainty (:func:`.statistics.consider_covariance`), the tests (redundancy numbers, the
+    hold rule) do not.
     """
     t0 = time.perf_counter()
     k, n = problem.n_images, problem.n_points
@@ -1834,7 +1780,9 @@ def _statistics(
     Qpp = _kernels.point_covariances(Wr, Vinv, Q, s.ptr, s.oi, ridx)
     Qr, Qppr = Q, Qpp  # reported: with the uncertainty of held parameters
     if calib and consider_sd is not None and np.any(consider_sd > 0):
-        Qr = _consider(Q, solver, k, consider_sd / max(sigma0, 1e-12))
+        Qr = statistics.consider_covariance(
+            Q, solver.border_off, 6 * k, consider_sd / max(sigma0, 1e-12)
+        )
         Qppr = _kernels.point_covariances(Wr, Vinv, Qr, s.ptr, s.oi, ridx)
     if o.compute_covariance:
         idx = np.arange(k)[:, None] * 6 + np.arange(6)[None, :]
@@ -1866,44 +1814,14 @@ def _statistics(
         )
         A = np.ascontiguousarray(A[:, :, _reduced_columns(calib)])
         aqa = _kernels_stats.observation_cofactors(A, Wr, Vinv, Qpp, Q, s.ptr, s.oi, ridx, lin.wt)
-        r = np.clip(1.0 - aqa, 1e-12, 1.0)
-        w = np.sqrt(lin.wt)[:, None] * lres / (sigma0 * np.sqrt(r))
-        out.r = r
-        out.w = np.where(r > 1e-6, w, 0.0)
+        out.r = statistics.redundancy_numbers(aqa)
+        out.w = statistics.normalized_residuals(np.sqrt(lin.wt)[:, None] * lres, sigma0, out.r)
         # Control: whitened residual (given - X)/sigma, r = 1 - Qpp_cc / sigma^2.
         qd = np.diagonal(Qpp[d.ctrl_idx], axis1=1, axis2=2)
-        fin = np.isfinite(d.ctrl_sig)
-        rc = np.where(fin, 1.0 - qd / np.where(fin, d.ctrl_sig, 1.0) ** 2, 0.0)
-        out.w_ctrl = np.where(rc > 1e-6, lc / (sigma0 * np.sqrt(np.maximum(rc, 1e-12))), 0.0)
+        rc = statistics.direct_redundancy_numbers(qd, d.ctrl_sig)
+        out.w_ctrl = statistics.normalized_residuals(lc, sigma0, rc)
         timings["snooping"] = timings.get("snooping", 0.0) + time.perf_counter() - t1
     return out
-
-
-def snooping_critical_value(
-    *, n_tests: int, alpha: float = 0.001, critical_value: float | None = None
-) -> float:
-    """The critical value of data snooping's normalised residuals.
-
-    ``critical_value`` when given; otherwise the two-sided standard normal quantile of
-    ``alpha`` divided among the ``n_tests`` one-dimensional tests (Bonferroni), and never below
-    3.29 (Baarda 1968's ``alpha_0 = 0.001``): ``max(3.29, -Phi^-1(alpha / (2 n_tests)))``.
-    One function for the solver's rounds and for the trimmed variance components
-    (:mod:`.variance`).
-
-    Parameters
-    ----------
-    n_tests : int
-        Number of normalised residuals tested (observation components).
-    alpha : float
-        Family-wise significance level, in (0, 1).
-    critical_value : float, optional
-        A fixed critical value that overrides the computed one.
-    """
-    if critical_value is not None:
-        return float(critical_value)
-    if not 0.0 < alpha < 1.0:
-        raise ShapeMismatch(f"alpha: must be in (0, 1), got {alpha}")
-    return max(3.29, float(-ndtri(alpha / (2 * max(int(n_tests), 1)))))
 
 
 def _snoop(
@@ -1914,23 +1832,15 @@ def _snoop(
     o: AdjustmentOptions,
     n_rejected: int,
 ) -> list[Rejection]:
-    """Rejections of this round: the largest normalised residual above the critical value,
-    and others above it and above half the largest that share no point with one already
-    taken."""
+    """Rejections of this round (:func:`.statistics.snooping_rejections`), named."""
     w, wc, v_mm = stats.w, stats.w_ctrl, stats.v_mm
-    crit = snooping_critical_value(
+    crit = statistics.snooping_critical_value(
         n_tests=w.size + int(np.isfinite(d.ctrl_sig).sum()),
         alpha=o.alpha,
         critical_value=o.critical_value,
     )
-    wi = np.abs(w).max(axis=1) if w.size else np.zeros(0)
-    wcm = np.abs(wc).max(axis=1) if wc.size else np.zeros(0)
-    best_img = float(wi.max(initial=0.0))
-    best_ctrl = float(wcm.max(initial=0.0))
-    if max(best_img, best_ctrl) <= crit:
-        return []
-    if best_ctrl > best_img:
-        c = int(np.argmax(wcm))
+    c, rows = statistics.snooping_rejections(w, wc, s.op, crit, o.max_rejections - n_rejected)
+    if c is not None:
         j = int(d.ctrl_idx[c])
         return [
             Rejection(
@@ -1938,32 +1848,21 @@ def _snoop(
                 observation=j,
                 image=None,
                 point=problem.point_names[j],
-                normalized_residual=best_ctrl,
+                normalized_residual=float(np.abs(wc[c]).max()),
                 residual=tuple(float(x) for x in stats.v_ctrl[c]),
             )
         ]
-    out: list[Rejection] = []
-    taken_p: set[int] = set()
-    for a in np.argsort(-wi):
-        if wi[a] <= crit or n_rejected + len(out) >= o.max_rejections:
-            break
-        i, j = int(s.oi[a]), int(s.op[a])
-        if j in taken_p:
-            continue  # one per point and round: a blunder smears onto its point's other rays
-        if out and wi[a] < 0.5 * best_img:
-            break  # much smaller ones may be smearing of the large ones: test them again
-        taken_p.add(j)
-        out.append(
-            Rejection(
-                kind="image",
-                observation=int(s.order[a]),
-                image=problem.image_names[i],
-                point=problem.point_names[j],
-                normalized_residual=float(wi[a]),
-                residual=(float(v_mm[a, 0]), float(v_mm[a, 1])),
-            )
+    return [
+        Rejection(
+            kind="image",
+            observation=int(s.order[a]),
+            image=problem.image_names[int(s.oi[a])],
+            point=problem.point_names[int(s.op[a])],
+            normalized_residual=float(np.abs(w[a]).max()),
+            residual=(float(v_mm[a, 0]), float(v_mm[a, 1])),
         )
-    return out
+        for a in rows
+    ]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1992,49 +1891,23 @@ def _calibration_stats(
     scale: FloatArray,
 ) -> _CalStats:
     """Standard deviations, correlations and the correlations with the exterior orientation
-    of the calibration parameters, from the cofactor matrix ``Q`` of the bordered reduced
-    system (exterior orientation ``0 .. 6k``, then 8 per camera).
-
-    The common part of element ``e`` over the camera's images ``I`` is their mean
-    ``h_e = sum_(i in I) e_i / |I|``, so ``cov(q, h_e) = mean_i Q_(q, e_i)`` and
-    ``var(h_e) = mean_(i, i') Q_(e_i, e_i')`` (propagation of variances).
-    """
+    of the calibration parameters (:func:`.statistics.calibration_correlations`), from the
+    cofactor matrix ``Q`` of the bordered reduced system (exterior orientation ``0 .. 6k``,
+    then 8 per camera): for each estimated parameter its largest correlation with the mean of
+    an exterior element over the camera's images, and with a single image's."""
+    cc = statistics.calibration_correlations(Q, k, cam, mask)
     c = mask.shape[0]
-    sd_cof = np.zeros((c, 8))
-    corr = np.zeros((c, 8, 8))
     common = np.zeros((c, 8))
     common_el = np.zeros((c, 8), dtype=np.int64)
-    cond = np.ones(c)
     found: list[CalibrationCorrelation] = []
-    q_eo = np.diagonal(Q)[: 6 * k].reshape(k, 6)
     for ci in range(c):
-        q = 6 * k + 8 * ci + np.arange(8)
-        Qc = Q[np.ix_(q, q)]
-        sd = np.sqrt(np.clip(np.diag(Qc), 0.0, None))
-        est = mask[ci] & (sd > 0)
-        sd_cof[ci] = np.where(est, sd, 0.0)
-        D = np.where(est, sd, 1.0)
-        corr[ci] = np.where(est[:, None] & est[None, :], Qc / np.outer(D, D), 0.0)
-        if est.sum() > 1:
-            ev = np.linalg.eigvalsh(corr[ci][np.ix_(est, est)])
-            cond[ci] = float(ev[-1] / max(ev[0], 1e-300))
-        imgs = np.flatnonzero(cam == ci)
-        if not imgs.size or not est.any():
+        if not cc.images[ci] or not cc.estimated[ci].any():
             continue
-        eo = 6 * imgs[:, None] + np.arange(6)[None, :]  # (t, 6)
-        Qqe = Q[np.ix_(q, eo.ravel())].reshape(8, imgs.size, 6)
-        sd_e = np.sqrt(np.clip(q_eo[imgs], 0.0, None))  # (t, 6)
-        den = D[:, None, None] * sd_e[None]
-        single = np.divide(Qqe, den, out=np.zeros_like(Qqe), where=den > 0)
-        var_m = np.array([Q[np.ix_(eo[:, e], eo[:, e])].mean() for e in range(6)])
-        sd_m = np.sqrt(np.clip(var_m, 0.0, None))
-        den_m = D[:, None] * sd_m[None, :]
-        cm = np.divide(Qqe.mean(axis=1), den_m, out=np.zeros((8, 6)), where=den_m > 1e-300)
-        cm = np.clip(cm, -1.0, 1.0)
         cname = problem.camera_names[ci]
-        for p in np.flatnonzero(est):
-            e = int(np.argmax(np.abs(cm[p])))
-            common[ci, p] = abs(cm[p, e])
+        for p in np.flatnonzero(cc.estimated[ci]):
+            cm = cc.with_mean[ci, p]
+            e = int(np.argmax(np.abs(cm)))
+            common[ci, p] = abs(cm[e])
             common_el[ci, p] = e
             found.append(
                 CalibrationCorrelation(
@@ -2042,30 +1915,29 @@ def _calibration_stats(
                     parameter=CALIBRATION_PARAMETERS[p],
                     element=EXTERIOR_ELEMENTS[e],
                     image=None,
-                    images=int(imgs.size),
-                    correlation=float(cm[p, e]),
+                    images=int(cc.images[ci]),
+                    correlation=float(cm[e]),
                 )
             )
-            t, e2 = np.unravel_index(int(np.argmax(np.abs(single[p]))), single[p].shape)
             found.append(
                 CalibrationCorrelation(
                     camera=cname,
                     parameter=CALIBRATION_PARAMETERS[p],
-                    element=EXTERIOR_ELEMENTS[int(e2)],
-                    image=problem.image_names[int(imgs[t])],
+                    element=EXTERIOR_ELEMENTS[int(cc.image_element[ci, p])],
+                    image=problem.image_names[int(cc.image[ci, p])],
                     images=1,
-                    correlation=float(np.clip(single[p, t, e2], -1.0, 1.0)),
+                    correlation=float(cc.with_image[ci, p]),
                 )
             )
     return _CalStats(
-        sd_cofactor=sd_cof,
-        sd=sigma0 * sd_cof,
-        corr=corr,
+        sd_cofactor=cc.sd_cofactor,
+        sd=sigma0 * cc.sd_cofactor,
+        corr=cc.corr,
         common=common,
         common_element=common_el,
         correlations=found,
-        condition=cond,
-        sd_relative=sd_cof / scale,
+        condition=cc.condition,
+        sd_relative=cc.sd_cofactor / scale,
     )
 
 
@@ -2187,7 +2059,8 @@ def _calibration_fields(
     cs = stats.cal
     c = mask.shape[0]
     sd = cs.sd if cs is not None else np.zeros((c, 8))
-    # A parameter held at its prior is known to its prior's sigma (:func:`_consider`).
+    # A parameter held at its prior is known to its prior's sigma
+    # (:func:`.statistics.consider_covariance`).
     sd = np.where(consider_sd > 0, consider_sd, sd)
     return {
         "calibration_initial": readonly(initial),

@@ -53,13 +53,14 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import ndtr, ndtri
+from scipy.special import ndtr
 from scipy.stats import chi2
 
 from .._validate import FloatArray, readonly
 from ..errors import DegenerateConfiguration, ShapeMismatch
 from .problem import BundleProblem, PointRole
-from .solver import AdjustmentOptions, BundleResult, adjust, snooping_critical_value
+from .solver import AdjustmentOptions, BundleResult, adjust
+from .statistics import direct_redundancy_numbers, snooping_critical_value
 
 __all__ = [
     "GROUPS",
@@ -645,10 +646,11 @@ def component_failures(
     (the marginal of the point's test: Förstner & Wrobel, "Photogrammetric computer vision",
     2016, sec. 4.6, one-dimensional tests); two-sided at ``alpha`` divided among the
     ``n_tests`` points' given components (Bonferroni), never below 3.29 (Baarda's
-    ``alpha_0 = 0.001``). A point 2 m off in easting only keeps its northing and height.
+    ``alpha_0 = 0.001``): :func:`.statistics.snooping_critical_value`. A point 2 m off in
+    easting only keeps its northing and height.
     """
     given = np.isfinite(t.difference) & np.isfinite(t.sigma_difference)
-    crit = max(3.29, float(-ndtri(alpha / (2 * max(int(n_tests), 1) * max(t.dof, 1)))))
+    crit = snooping_critical_value(n_tests=max(int(n_tests), 1) * max(t.dof, 1), alpha=alpha)
     z = np.where(given, np.abs(t.difference) / np.where(given, t.sigma_difference, 1.0), 0.0)
     out: NDArray[np.bool_] = given & (z > crit)
     return out
@@ -749,14 +751,10 @@ def _wrap(a: FloatArray) -> FloatArray:
     return out
 
 
-def _cofactor_redundancy(cov: FloatArray, sigma0: float, sig: FloatArray) -> FloatArray:
-    """``r = 1 - diag(Q) / sigma^2`` of direct observations of parameters with covariance
-    ``cov = sigma0^2 Q`` (Förstner 1979; ``R = I - A Q A' P`` with ``A`` selecting them)."""
-    q = np.diagonal(cov, axis1=-2, axis2=-1) / sigma0**2
-    out: FloatArray = np.where(
-        np.isfinite(sig), 1.0 - q / np.where(np.isfinite(sig), sig, 1.0) ** 2, 0.0
-    )
-    return out
+def _direct_redundancy(cov: FloatArray, sigma0: float, sig: FloatArray) -> FloatArray:
+    """Redundancy numbers of direct observations of parameters with covariance
+    ``cov = sigma0^2 Q`` (:func:`.statistics.direct_redundancy_numbers`)."""
+    return direct_redundancy_numbers(np.diagonal(cov, axis1=-2, axis2=-1) / sigma0**2, sig)
 
 
 def _group_residuals(
@@ -790,7 +788,7 @@ def _group_residuals(
     v = (result.points[ctrl] - problem.control_xyz[ctrl]) / np.where(fin, sig, 1.0)
     out["control_coordinates"] = GroupResiduals(
         whitened=readonly(v[fin]),
-        redundancy=readonly(_cofactor_redundancy(cp[ctrl], s0, sig)[fin]),
+        redundancy=readonly(_direct_redundancy(cp[ctrl], s0, sig)[fin]),
         cluster=np.repeat(ctrl, 3).reshape(-1, 3)[fin],
     )
     gi, ai = problem.gnss_image, problem.imu_image
@@ -798,14 +796,12 @@ def _group_residuals(
     da = _wrap(result.angles[ai] - problem.imu_angles) / problem.imu_sigma_rad
     out["gnss_positions"] = GroupResiduals(
         whitened=readonly(dg.ravel()),
-        redundancy=readonly(_cofactor_redundancy(ce[gi, :3, :3], s0, problem.gnss_sigma_m).ravel()),
+        redundancy=readonly(_direct_redundancy(ce[gi, :3, :3], s0, problem.gnss_sigma_m).ravel()),
         cluster=np.repeat(gi, 3),
     )
     out["imu_attitudes"] = GroupResiduals(
         whitened=readonly(da.ravel()),
-        redundancy=readonly(
-            _cofactor_redundancy(ce[ai, 3:, 3:], s0, problem.imu_sigma_rad).ravel()
-        ),
+        redundancy=readonly(_direct_redundancy(ce[ai, 3:, 3:], s0, problem.imu_sigma_rad).ravel()),
         cluster=np.repeat(ai, 3),
     )
     return out

@@ -132,10 +132,11 @@ def test_a_held_focal_length_carries_its_prior_into_the_exterior_sigmas() -> Non
     block: every projection centre's height is off by about the flying height times the
     relative error of f (300 m x 1 % = 3 m: the image scale f / H is what the block
     determines), and the reported sigma of Z must say so (consider covariance,
-    ``solver._consider``). Closed form: sigma_Z^2 = sigma_Z,est^2 + (H s_f / f)^2 with H the
-    height above the mean ground, within 15 %; error / sigma of Z within 0.7-1.4 (the
-    error is one prior sigma by construction). Without the held parameter's uncertainty the
-    reported sigma is the estimation's alone, some 10-30 cm: error / sigma over 10."""
+    ``statistics.consider_covariance``). Closed form: sigma_Z^2 = sigma_Z,est^2 +
+    (H s_f / f)^2 with H the height above the mean ground, within 15 %; error / sigma of Z
+    within 0.7-1.4 (the error is one prior sigma by construction). Without the held
+    parameter's uncertainty the reported sigma is the estimation's alone, some 10-30 cm:
+    error / sigma over 10."""
     b, k1 = _consumer_block(5)
     s_f = 0.3
     p = _distorted(

@@ -20,7 +20,6 @@ from service.photogrammetry.bundle.solver import (
     AdjustmentOptions,
     BundleResult,
     adjust,
-    snooping_critical_value,
 )
 from service.photogrammetry.bundle.variance import (
     GroupResiduals,
@@ -42,15 +41,6 @@ from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 def test_truncated_normal_variance_matches_scipy(c: float) -> None:
     assert truncated_normal_variance(c) == pytest.approx(float(truncnorm.var(-c, c)), rel=1e-12)
     assert truncated_normal_variance(np.inf) == 1.0
-
-
-def test_snooping_critical_value() -> None:
-    assert snooping_critical_value(n_tests=1) == pytest.approx(3.2905, abs=1e-4)
-    # Bonferroni: alpha / (2 n) in each tail.
-    assert snooping_critical_value(n_tests=1000, alpha=0.001) == pytest.approx(4.8916, abs=1e-4)
-    assert snooping_critical_value(n_tests=1000, critical_value=4.0) == 4.0
-    with pytest.raises(ShapeMismatch, match="alpha"):
-        snooping_critical_value(n_tests=10, alpha=1.5)
 
 
 def _linear_model(seed: int, sigma: tuple[float, float], n: tuple[int, int] = (200, 100)):
