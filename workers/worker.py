@@ -47,6 +47,7 @@ from service.formats.tables import (
     write_points_csv,
 )
 from service.options import JobOptions
+from service.photogrammetry.tracks import MIN_IMAGES, seen_in_two_images
 from service.storage import Storage
 
 from .block import read_block
@@ -181,10 +182,10 @@ def collect_results(
     interior = store.output(InteriorOutput).images
     names = [e["image"] for e in adj.exterior]
     xyz, tp, ti = adj.tie_point_xyz, adj.tie_obs_point, adj.tie_obs_image
-    counts = np.bincount(tp, minlength=len(xyz)) if len(xyz) else np.zeros(0, np.int64)
-    keep = counts >= 2
+    # The tie points still seen in two images after the adjustment's rejections.
+    sel, counts = seen_in_two_images(tp, ti, len(xyz))
+    keep = counts >= MIN_IMAGES
     new_index = np.cumsum(keep) - 1
-    sel = keep[tp] if len(tp) else np.zeros(0, bool)
     buf = io.BytesIO()
     np.savez(
         buf,

@@ -40,6 +40,7 @@ from service.photogrammetry.rotation import (
     from_radians,
     to_radians,
 )
+from service.photogrammetry.tracks import MIN_IMAGES, images_per_point
 
 from ..context import StageContext
 from ..outputs import AbsoluteOutput, AdjustOutput, InteriorOutput, SfmOutput
@@ -276,7 +277,8 @@ def adjust(ctx: StageContext) -> None:
     ]
     used = result.used
     tie_used = used & (problem.obs_point < n_tie)
-    mult = np.bincount(np.bincount(problem.obs_point[tie_used], minlength=n_tie))
+    n_img = images_per_point(problem.obs_point[tie_used], problem.obs_image[tie_used], n_tie)
+    mult = np.bincount(n_img)
     ctx.save_output(
         AdjustOutput(
             exterior=exterior,
@@ -289,8 +291,10 @@ def adjust(ctx: StageContext) -> None:
             datum=result.datum,
             rms_image_residual_um=1000 * float(np.sqrt(np.mean(result.residuals_mm[used] ** 2))),
             rms_image_residual_px=float(np.sqrt(np.mean(result.residuals_px[used] ** 2))),
-            tie_points=int(np.sum(np.bincount(problem.obs_point[tie_used], minlength=n_tie) >= 2)),
-            multiplicity_histogram={str(k): int(v) for k, v in enumerate(mult) if k >= 2 and v},
+            tie_points=int(np.sum(n_img >= MIN_IMAGES)),
+            multiplicity_histogram={
+                str(k): int(v) for k, v in enumerate(mult) if k >= MIN_IMAGES and v
+            },
             rejected_observations=rejections,
             image_sigma_um=float(np.median(np.atleast_1d(tie_sigma)) * 1000),
             image_sigma_estimated=any(

@@ -44,6 +44,7 @@ from service.photogrammetry.colmap_camera import (
 )
 from service.photogrammetry.distortion import ColmapModel, distortion_from_calibration
 from service.photogrammetry.interior import InteriorOrientation
+from service.photogrammetry.tracks import seen_in_two_images
 
 from .. import colmap
 from ..context import StageContext
@@ -356,11 +357,7 @@ def _model_arrays(
     # One observation per point and image (COLMAP tracks may repeat an image, PITFALLS.md),
     # and only points still seen from two images.
     tp, ti, tk = rec.track_point, rec.track_image, rec.track_keypoint
-    _, first = np.unique(tp * len(names) + ti, return_index=True)
-    keep = np.zeros(len(tp), dtype=bool)
-    keep[first] = True
-    n_img = np.bincount(tp[keep], minlength=len(rec.xyz))
-    keep &= n_img[tp] >= 2
+    keep, _ = seen_in_two_images(tp, ti, len(rec.xyz))
     tp, ti, tk = tp[keep], ti[keep], tk[keep]
     xy = np.zeros((len(ti), 2))
     for k, name in enumerate(names):
