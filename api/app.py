@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from importlib import metadata
 from typing import Any
 
 from fastapi import Depends, FastAPI
@@ -17,6 +16,7 @@ from fastapi.openapi.utils import get_openapi
 from service.config import Settings
 from service.db import Database, open_database
 from service.storage import Storage
+from service.versions import package_version
 
 from . import problems
 from .deps import KeyCache, require_key
@@ -30,13 +30,6 @@ full precision statistics out (JSON, CSV, OPK, LAS, HTML).
 
 Every route but /healthz and /readyz needs `Authorization: Bearer <api key>`. Errors are
 RFC 9457 `application/problem+json`; `detail` names the field, file, line or point."""
-
-
-def _version() -> str:
-    try:
-        return metadata.version("aerotri")
-    except metadata.PackageNotFoundError:  # pragma: no cover - always installed here
-        return "0"
 
 
 def create_app(settings: Settings | None = None, *, database: Database | None = None) -> FastAPI:
@@ -59,7 +52,9 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
             if own:
                 db.dispose()
 
-    app = FastAPI(title="aerotri", version=_version(), description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(
+        title="aerotri", version=package_version(), description=DESCRIPTION, lifespan=lifespan
+    )
     problems.install(app)
     app.include_router(service.router)
     secured = [Depends(require_key)]

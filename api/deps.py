@@ -13,9 +13,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.config import Settings
 from service.db import Database
+from service.repository import keys
+from service.repository.common import MAX_LIMIT
 from service.storage import Storage
 
 
@@ -62,7 +63,7 @@ class KeyCache:
         if not key:
             return None
         with self._lock:
-            hit = self._seen.get(repo.key_digest(key))
+            hit = self._seen.get(keys.key_digest(key))
         if hit is not None and time.monotonic() - hit[0] < self.ttl:
             return hit[1]
         return None
@@ -71,11 +72,11 @@ class KeyCache:
         """The key's id; :class:`~service.errors.Unauthorized` for a missing or bad key."""
         if not key:
             with db.session() as s:
-                return repo.authenticate(s, None).id
-        digest = repo.key_digest(key)
+                return keys.authenticate(s, None).id
+        digest = keys.key_digest(key)
         now = time.monotonic()
         with db.session() as s:
-            key_id = repo.authenticate(s, key).id
+            key_id = keys.authenticate(s, key).id
         with self._lock:
             if len(self._seen) > 10000:
                 self._seen.clear()
@@ -97,5 +98,5 @@ async def require_key(
     return await run_in_threadpool(cache.check, get_db(request), key)
 
 
-Limit = Annotated[int, Query(ge=1, le=repo.MAX_LIMIT, description="Items per page.")]
+Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description="Items per page.")]
 Cursor = Annotated[str | None, Query(description="next_cursor of the previous page.")]

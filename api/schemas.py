@@ -9,8 +9,20 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictFloat,
+    StrictInt,
+    ValidationInfo,
+    computed_field,
+    field_validator,
+    model_validator,
+)
 
+from service.defaults import MEASUREMENT_SIGMA_PX, POINT_SIGMA_M
 from service.options import JobOptions
 
 T = TypeVar("T")
@@ -25,6 +37,10 @@ class In(BaseModel):
 
 
 class Out(BaseModel):
+    """A response read from the ORM row itself (``from_attributes``): a route returns the row
+    and ``response_model`` makes the JSON; what the row does not hold as such is a validation
+    alias, a validator or a computed field of the schema."""
+
     model_config = ConfigDict(from_attributes=True)
 
 
@@ -38,7 +54,7 @@ class Problem(BaseModel):
     errors: list[dict[str, Any]] | None = None
 
 
-class Page(BaseModel, Generic[T]):
+class Page(Out, Generic[T]):
     items: list[T]
     next_cursor: str | None = Field(None, description="Pass as ?cursor= for the next page.")
 
@@ -166,24 +182,31 @@ class CameraFromImage(In):
     )
 
 
-class CameraPublic(BaseModel):
+class CameraPublic(Out):
     id: str
     project_id: str
     name: str
     kind: str
     created_at: dt.datetime
-    calibration: dict[str, Any] = Field(..., description="The protocol as stored.")
-    approximate: list[str] = Field(
-        default_factory=list,
-        description="The fields of `calibration` known only approximately (also "
-        "`calibration.approximate`); empty for a calibrated camera.",
+    calibration: dict[str, Any] = Field(
+        ...,
+        validation_alias=AliasChoices("body", "calibration"),
+        description="The protocol as stored.",
     )
+
+    @computed_field(  # type: ignore[prop-decorator]
+        description="The fields of `calibration` known only approximately (also "
+        "`calibration.approximate`); empty for a calibrated camera."
+    )
+    @property
+    def approximate(self) -> list[str]:
+        return list(self.calibration.get("approximate") or [])
 
 
 # ----------------------------------------------------------------------------- images
 
 
-class ImagePublic(BaseModel):
+class ImagePublic(Out):
     id: str
     name: str
     camera_id: str = Field(
@@ -197,10 +220,12 @@ class ImagePublic(BaseModel):
     sha256: str
     created_at: dt.datetime
     fiducials: dict[str, list[float]] | None = None
-    approximate_orientation: dict[str, float] | None = None
+    approximate_orientation: dict[str, float] | None = Field(
+        None, validation_alias=AliasChoices("approximate", "approximate_orientation")
+    )
 
 
-class ImageList(BaseModel):
+class ImageList(Out):
     items: list[ImagePublic]
 
 
@@ -240,13 +265,13 @@ class PointIn(In):
         "xyz", description="Given components: xyz (full), xy (planimetric), z (height)."
     )
     sigma_xy_m: Num = Field(
-        0.02,
+        POINT_SIGMA_M,
         gt=0,
         le=1000,
         description="Standard deviation of X and Y (m): 2 for a handheld "
         "GPS, 0.005 for a total station.",
     )
-    sigma_z_m: Num = Field(0.02, gt=0, le=1000, description="Standard deviation of Z (m).")
+    sigma_z_m: Num = Field(POINT_SIGMA_M, gt=0, le=1000, description="Standard deviation of Z (m).")
 
     @model_validator(mode="after")
     def _z_for_components(self) -> PointIn:
@@ -280,7 +305,7 @@ class ObservationIn(In):
     point: str = Field(..., min_length=1, description="The point's name.")
     col: Num
     row: Num
-    sigma_px: Num = Field(0.5, gt=0)
+    sigma_px: Num = Field(MEASUREMENT_SIGMA_PX, gt=0)
 
 
 class ObservationsIn(In):
@@ -340,7 +365,7 @@ class StageReportPublic(BaseModel):
     warnings: list[str] = Field(default_factory=list)
 
 
-class JobPublic(BaseModel):
+class JobPublic(Out):
     id: str
     project_id: str
     status: JobStatus
@@ -368,6 +393,22 @@ class JobPublic(BaseModel):
     )
     cancel_requested: bool
     options: dict[str, Any]
+
+    @field_validator("eta_seconds")
+    @classmethod
+    def _eta_while_running(cls, v: float | None, info: ValidationInfo) -> float | None:
+        # The worker's last estimate stays in the row; it is an answer only while the job runs.
+        return v if info.data.get("status") == "running" else None
+
+    @field_validator("timings", mode="before")
+    @classmethod
+    def _no_timings(cls, v: Any) -> Any:
+        return {} if v is None else v
+
+    @field_validator("warnings", "stages", mode="before")
+    @classmethod
+    def _none_yet(cls, v: Any) -> Any:
+        return [] if v is None else v
 
 
 class PartialReport(BaseModel):

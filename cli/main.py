@@ -3,7 +3,6 @@ keys) and its client (submit)."""
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Annotated
 
@@ -12,6 +11,7 @@ import typer
 from cli.process import process
 from cli.service import keys_app, serve, worker
 from cli.submit import submit
+from service.versions import package_version
 
 app = typer.Typer(
     name="aerotri",
@@ -21,16 +21,9 @@ app = typer.Typer(
 )
 
 
-def _version() -> str:
-    try:
-        return version("aerotri")
-    except PackageNotFoundError:  # running from a checkout that is not installed
-        return "0+unknown"
-
-
 def _print_version(value: bool) -> None:
     if value:
-        typer.echo(f"aerotri {_version()}")
+        typer.echo(f"aerotri {package_version()}")
         raise typer.Exit()
 
 
@@ -50,13 +43,12 @@ def main(
 @app.command()
 def info() -> None:
     """Print the versions of aerotri and of the numeric libraries it uses."""
-    import numpy
     import pyproj
-    import scipy
 
-    typer.echo(f"aerotri {_version()}")
-    typer.echo(f"numpy {numpy.__version__}, scipy {scipy.__version__}")
-    typer.echo(f"pyproj {pyproj.__version__}, PROJ {pyproj.proj_version_str}")
+    v = {d: package_version(d) for d in ("aerotri", "numpy", "scipy", "pyproj")}
+    typer.echo(f"aerotri {v['aerotri']}")
+    typer.echo(f"numpy {v['numpy']}, scipy {v['scipy']}")
+    typer.echo(f"pyproj {v['pyproj']}, PROJ {pyproj.proj_version_str}")
 
 
 @app.command()

@@ -53,13 +53,13 @@ def keys_create(
     name: Annotated[str, typer.Argument(help="Who or what uses the key.")], data_dir: DataDir = None
 ) -> None:
     """Create an API key and print it (only the key; it is shown this once)."""
-    from service import repository as repo
     from service.errors import ServiceError
+    from service.repository import keys
 
     db = _database(settings_for(data_dir))
     try:
         with db.session() as s:
-            _, key = repo.create_api_key(s, name)
+            _, key = keys.create_api_key(s, name)
     except ServiceError as exc:
         typer.echo(f"aerotri keys create: {exc.detail}", err=True)
         raise typer.Exit(2) from None
@@ -71,13 +71,13 @@ def keys_create(
 @keys_app.command("list")
 def keys_list(data_dir: DataDir = None) -> None:
     """List the keys (id, name, prefix, created, last used, revoked); never the keys."""
-    from service import repository as repo
     from service.ids import rfc3339
+    from service.repository import keys
 
     db = _database(settings_for(data_dir))
     try:
         with db.session() as s:
-            rows = repo.list_api_keys(s)
+            rows = keys.list_api_keys(s)
     finally:
         db.dispose()
     typer.echo("id\tname\tprefix\tcreated_at\trevoked_at")
@@ -93,12 +93,12 @@ def keys_revoke(
     data_dir: DataDir = None,
 ) -> None:
     """Revoke keys by id, name or prefix."""
-    from service import repository as repo
+    from service.repository import keys
 
     db = _database(settings_for(data_dir))
     try:
         with db.session() as s:
-            n = repo.revoke_api_key(s, key)
+            n = keys.revoke_api_key(s, key)
     finally:
         db.dispose()
     if n == 0:
@@ -196,14 +196,14 @@ def serve(
     import uvicorn
 
     from api import create_app
-    from service import repository as repo
+    from service.repository import keys
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = settings_for(data_dir)
     db = _database(settings)  # migrates before any worker starts
     with db.session() as s:
-        if repo.active_key_count(s) == 0:
-            _, key = repo.create_api_key(s, "first key (aerotri serve)")
+        if keys.active_key_count(s) == 0:
+            _, key = keys.create_api_key(s, "first key (aerotri serve)")
             typer.echo(f"API key (shown once): {key}")
     db.dispose()
     supervisor = _Workers(workers, settings)

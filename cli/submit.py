@@ -23,7 +23,7 @@ import httpx
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
+from service.defaults import IMAGE_SUFFIXES
 
 
 class ApiError(Exception):

@@ -8,6 +8,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.defaults import GNSS_SIGMA_M
+
 
 class _Options(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
@@ -115,5 +117,5 @@ class JobOptions(_Options):
         "so that earlier job options still validate.",
     )
     default_gnss_sigma_m: float = Field(
-        0.5, gt=0, description="Sigma of a GNSS position given without sigma_position_m."
+        GNSS_SIGMA_M, gt=0, description="Sigma of a GNSS position given without sigma_position_m."
     )

@@ -32,10 +32,10 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+from .defaults import IMAGE_SUFFIXES
 from .errors import InvalidInput, PayloadTooLarge
 from .formats.exif import ExifCamera, read_exif
 
-IMAGE_NAME_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
 _BAD_NAME = re.compile(r"[\x00-\x1f\x7f/\\]")
 
 
@@ -51,9 +51,11 @@ def check_image_name(name: str, *, loc: list[str | int] | None = None) -> str:
             "or surrounding spaces)",
             loc=loc,
         )
-    if not name.lower().endswith(IMAGE_NAME_SUFFIXES):
+    if not name.lower().endswith(IMAGE_SUFFIXES):
         raise InvalidInput(
-            f"image name {name!r}: must end in .tif, .tiff, .jpg, .jpeg or .png", loc=loc
+            f"image name {name!r}: must end in {', '.join(IMAGE_SUFFIXES[:-1])} or "
+            f"{IMAGE_SUFFIXES[-1]}",
+            loc=loc,
         )
     return name
 

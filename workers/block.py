@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from service.crs import CRSError, ProjectCRS
+from service.defaults import IMAGE_SUFFIXES
 from service.formats.exif import (
     ExifError,
     camera_body_defaults,
@@ -62,8 +63,6 @@ from service.formats.tables import (
 from service.photogrammetry.calibration import CalibrationError, CameraCalibration
 
 from .errors import InputError
-
-IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
 
 
 @dataclass(frozen=True)

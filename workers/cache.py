@@ -63,6 +63,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from service.versions import package_version
+
 from .block import BlockInputs
 from .options import PipelineOptions
 
@@ -125,17 +127,11 @@ def code_digest() -> str:
 def runtime_versions() -> dict[str, str]:
     """The versions that enter every key: aerotri's, pycolmap's and COLMAP's, and the source
     digest (:func:`code_digest`)."""
-    from importlib.metadata import PackageNotFoundError, version
-
     from . import colmap
 
-    try:
-        aerotri = version("aerotri")
-    except PackageNotFoundError:
-        aerotri = "unknown"
     v = colmap.colmap_versions()
     return {
-        "aerotri": aerotri,
+        "aerotri": package_version(),
         "pycolmap": v["pycolmap"],
         "colmap": v["colmap"],
         "code": code_digest(),

@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.crs import LocalFrame, ProjectCRS
+from service.defaults import POINT_SIGMA_M
 from service.formats.exif import exif_bytes, with_exif
 from service.formats.protocol_text import read_protocol_text, write_protocol_text
 from service.formats.tables import (
@@ -126,7 +127,6 @@ _SCAN_EXTENT_MM = 240.0  # the scan covers the format and a 5 mm border on each 
 # along the flight gives a base/height ratio of about 0.4 at 60 % overlap, as mapping cameras.
 _SENSOR_MM = (36.0, 24.0)
 _DIGITAL_FOCAL_MM = 35.0
-_CONTROL_SIGMA_M = 0.02
 _MIN_SIGMA_PX = 0.1
 
 
@@ -263,7 +263,7 @@ class SynthOptions:
         Default: TIFF for film, JPEG (quality 95) for digital.
     control_sigma_m : float, optional
         Noise of the given control coordinates and their stated sigma (m), e.g. 2 for a
-        handheld GPS; default 0.02.
+        handheld GPS; default :data:`service.defaults.POINT_SIGMA_M`.
     control_components : str
         Components given for the control points: "xyz", "xy" (heights unknown: no Z in
         points.csv), "z", or a comma list cycled over the points (e.g. "xy,xy,xyz").
@@ -548,7 +548,7 @@ def plan_block(options: SynthOptions) -> BlockPlan:
         image_sigma_mm=max(float(o.noise_px), _MIN_SIGMA_PX) * pixel_mm,
         control=o.control,  # type: ignore[arg-type]
         check_points=int(o.check_points),
-        control_sigma_m=_CONTROL_SIGMA_M if o.control_sigma_m is None else o.control_sigma_m,
+        control_sigma_m=POINT_SIGMA_M if o.control_sigma_m is None else o.control_sigma_m,
         control_components=[c.strip() for c in str(o.control_components).split(",")],
         control_blunders=int(o.wrong_control),
         control_blunder_m=float(o.wrong_control_m),
@@ -926,7 +926,7 @@ def _write(
     csig = np.asarray(prob.control_sigma_m)
     records: list[PointRecord] = []
     for j, p in enumerate(marked):  # a loop over the control and check points (a few dozen)
-        s = csig[p] if role[j] == "control" else np.full(3, _CONTROL_SIGMA_M)
+        s = csig[p] if role[j] == "control" else np.full(3, POINT_SIGMA_M)
         comps = "xyz" if np.all(np.isfinite(s)) else ("xy" if np.isfinite(s[0]) else "z")
         records.append(
             PointRecord(
@@ -936,8 +936,8 @@ def _write(
                 Y=round(float(given[j, 1]), 4),
                 Z=round(float(given[j, 2]), 4) if comps != "xy" else None,
                 components=comps,  # type: ignore[arg-type]
-                sigma_xy_m=float(s[0]) if np.isfinite(s[0]) else _CONTROL_SIGMA_M,
-                sigma_z_m=float(s[2]) if np.isfinite(s[2]) else _CONTROL_SIGMA_M,
+                sigma_xy_m=float(s[0]) if np.isfinite(s[0]) else POINT_SIGMA_M,
+                sigma_z_m=float(s[2]) if np.isfinite(s[2]) else POINT_SIGMA_M,
             )
         )
     (out / "points.csv").write_text(write_points_csv(records), "utf-8")
@@ -1068,7 +1068,7 @@ def _write(
             "image_dn": float(opts.image_noise_dn),
             "blur_px": float(opts.blur_px),
             "control_sigma_m": (
-                _CONTROL_SIGMA_M if opts.control_sigma_m is None else float(opts.control_sigma_m)
+                POINT_SIGMA_M if opts.control_sigma_m is None else float(opts.control_sigma_m)
             ),
         },
         "observations": {"written": int(inside.sum()), "outside_image": int((~inside).sum())},

@@ -36,9 +36,9 @@ import numpy as np
 from sqlalchemy import select
 
 from service import jobs as joblife
-from service import repository as repo
 from service.config import Settings
 from service.db import Camera, Database, Image, Job, Observation, Point, Project, open_database
+from service.defaults import MEASUREMENT_SIGMA_PX, POINT_SIGMA_M
 from service.formats.tables import (
     ImageObservation,
     PointRecord,
@@ -46,7 +46,9 @@ from service.formats.tables import (
     write_points_csv,
 )
 from service.options import JobOptions
+from service.repository import service as repo
 from service.storage import Storage
+from service.versions import package_version
 
 from .block import read_block
 from .cache import StageCache
@@ -139,8 +141,8 @@ def write_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
                     p.Y,
                     p.Z,
                     p.components,  # type: ignore[arg-type]
-                    p.sigma_xy_m if p.sigma_xy_m is not None else 0.02,
-                    p.sigma_z_m if p.sigma_z_m is not None else 0.02,
+                    p.sigma_xy_m if p.sigma_xy_m is not None else POINT_SIGMA_M,
+                    p.sigma_z_m if p.sigma_z_m is not None else POINT_SIGMA_M,
                 )
                 for p in points
             ]
@@ -155,7 +157,7 @@ def write_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
                     point_name[o.point_id],
                     o.col,
                     o.row,
-                    o.sigma_px if o.sigma_px is not None else 0.5,
+                    o.sigma_px if o.sigma_px is not None else MEASUREMENT_SIGMA_PX,
                 )
                 for o in obs
             ]
@@ -480,15 +482,6 @@ def stage_cache(settings: Settings) -> StageCache | None:
     return StageCache(settings.cache_path, max_bytes=settings.cache_max_bytes)
 
 
-def _aerotri_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("aerotri")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
 
@@ -504,7 +497,7 @@ def run_worker(
     me = worker_name()
     from . import colmap
 
-    versions = {"aerotri": _aerotri_version(), **colmap.colmap_versions()}
+    versions = {"aerotri": package_version(), **colmap.colmap_versions()}
     n = 0
     seen = 0.0
     try:

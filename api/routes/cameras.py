@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.db import Camera
 from service.errors import InvalidInput
+from service.repository import cameras as repo
 
 from ..deps import Cursor, DatabaseDep, Limit, SessionDep, StorageDep
 from ..schemas import CameraCreate, CameraFromImage, CameraPublic, Page
@@ -16,32 +16,18 @@ from ._common import problems, read_text
 router = APIRouter(prefix="/v1/projects/{project_id}/cameras", tags=["cameras"])
 
 
-def public(c: Camera) -> CameraPublic:
-    return CameraPublic(
-        id=c.id,
-        project_id=c.project_id,
-        name=c.name,
-        kind=c.kind,
-        created_at=c.created_at,
-        calibration=c.body,
-        approximate=list(c.body.get("approximate") or []),
-    )
-
-
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=CameraPublic,
     responses=problems(404, 409, 422),
 )
-def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> CameraPublic:
+def create_camera(project_id: str, body: CameraCreate, s: SessionDep) -> Camera:
     """Add a calibration protocol (film with fiducials, or digital); each field is checked and
     a wrong one named. A digital camera without a protocol may leave out
     `principal_point_mm` (then at the sensor centre and marked approximate) and name the
     fields it knows only approximately in `approximate`."""
-    return public(
-        repo.create_camera(s, project_id, body.model_dump(exclude_none=True, mode="json"))
-    )
+    return repo.create_camera(s, project_id, body.model_dump(exclude_none=True, mode="json"))
 
 
 @router.post(
@@ -69,15 +55,15 @@ async def import_camera(
     request: Request,
     db: DatabaseDep,
     name: str | None = Query(None, description="The camera's name (default: from the text)."),
-) -> CameraPublic:
+) -> Camera:
     """Import a calibration protocol as text; a wrong line is named."""
     text = await read_text(request, "protocol")
     if not text.strip():
         raise InvalidInput("protocol: the body is empty", loc=["body"])
 
-    def work() -> CameraPublic:
+    def work() -> Camera:
         with db.session() as s:
-            return public(repo.import_camera(s, project_id, text, name))
+            return repo.import_camera(s, project_id, text, name)
 
     return await run_in_threadpool(work)
 
@@ -100,7 +86,7 @@ def camera_from_image(
     s: SessionDep,
     storage: StorageDep,
     response: Response,
-) -> CameraPublic:
+) -> Camera:
     """A digital camera from the EXIF of an uploaded image (a camera without a protocol):
     FocalLength; the pixel pitch from FocalPlaneX/YResolution and its unit, else from a table
     of common sensors (make and model), else from FocalLengthIn35mmFilm; the sensor is the
@@ -112,20 +98,21 @@ def camera_from_image(
     )
     if not created:
         response.status_code = status.HTTP_200_OK
-    return public(cam)
+    return cam
 
 
 @router.get("", response_model=Page[CameraPublic], responses=problems(404, 422))
 def list_cameras(
     project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
 ) -> Page[CameraPublic]:
-    page = repo.list_cameras(s, project_id, limit=limit, cursor=cursor)
-    return Page(items=[public(c) for c in page.items], next_cursor=page.next_cursor)
+    return Page[CameraPublic].model_validate(
+        repo.list_cameras(s, project_id, limit=limit, cursor=cursor)
+    )
 
 
 @router.get("/{camera_id}", response_model=CameraPublic, responses=problems(404))
-def get_camera(project_id: str, camera_id: str, s: SessionDep) -> CameraPublic:
-    return public(repo.get_camera(s, project_id, camera_id))
+def get_camera(project_id: str, camera_id: str, s: SessionDep) -> Camera:
+    return repo.get_camera(s, project_id, camera_id)
 
 
 @router.delete("/{camera_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problems(404, 409))

@@ -7,8 +7,10 @@ from typing import Any
 from fastapi import APIRouter, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.db import Image
+from service.defaults import IMAGE_SUFFIXES
+from service.repository import images as repo
+from service.repository.projects import get_project
 
 from ..deps import Cursor, DatabaseDep, Limit, SessionDep, SettingsDep, StorageDep
 from ..schemas import ApproximateIn, FiducialsIn, ImageList, ImagePublic, Page
@@ -16,21 +18,6 @@ from ..uploads import stream_form
 from ._common import problems
 
 router = APIRouter(prefix="/v1/projects/{project_id}/images", tags=["images"])
-
-
-def public(i: Image) -> ImagePublic:
-    return ImagePublic(
-        id=i.id,
-        name=i.name,
-        camera_id=i.camera_id,
-        width=i.width,
-        height=i.height,
-        bytes=i.bytes,
-        sha256=i.sha256,
-        created_at=i.created_at,
-        fiducials=i.fiducials,
-        approximate_orientation=i.approximate,
-    )
 
 
 _UPLOAD_BODY: dict[str, Any] = {
@@ -46,7 +33,7 @@ _UPLOAD_BODY: dict[str, Any] = {
                             "type": "array",
                             "items": {"type": "string", "format": "binary"},
                             "description": "TIFF, JPEG or PNG images; the file name is the image's "
-                            "name (.tif/.tiff/.jpg/.jpeg/.png).",
+                            f"name ({'/'.join(IMAGE_SUFFIXES)}).",
                         },
                         "camera_id": {
                             "type": "string",
@@ -85,32 +72,33 @@ async def upload_images(
 
     def exists() -> None:
         with db.session() as s:
-            repo.get_project(s, project_id)
+            get_project(s, project_id)
 
     await run_in_threadpool(exists)
     form = await stream_form(
         request, storage, project_id, file_field="files", limit=settings.max_upload_bytes
     )
 
-    def keep() -> list[ImagePublic]:
+    def keep() -> ImageList:
         with db.session() as s:
             rows = repo.add_images(s, storage, project_id, form.fields.get("camera_id"), form.files)
-            return [public(r) for r in rows]
+            return ImageList.model_validate({"items": rows})
 
-    return ImageList(items=await run_in_threadpool(keep))
+    return await run_in_threadpool(keep)
 
 
 @router.get("", response_model=Page[ImagePublic], responses=problems(404, 422))
 def list_images(
     project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
 ) -> Page[ImagePublic]:
-    page = repo.list_images(s, project_id, limit=limit, cursor=cursor)
-    return Page(items=[public(i) for i in page.items], next_cursor=page.next_cursor)
+    return Page[ImagePublic].model_validate(
+        repo.list_images(s, project_id, limit=limit, cursor=cursor)
+    )
 
 
 @router.get("/{image_id}", response_model=ImagePublic, responses=problems(404))
-def get_image(project_id: str, image_id: str, s: SessionDep) -> ImagePublic:
-    return public(repo.get_image(s, project_id, image_id))
+def get_image(project_id: str, image_id: str, s: SessionDep) -> Image:
+    return repo.get_image(s, project_id, image_id)
 
 
 @router.delete("/{image_id}", status_code=status.HTTP_204_NO_CONTENT, responses=problems(404))
@@ -121,16 +109,14 @@ def delete_image(project_id: str, image_id: str, s: SessionDep, storage: Storage
 
 
 @router.put("/{image_id}/fiducials", response_model=ImagePublic, responses=problems(404, 422))
-def put_fiducials(project_id: str, image_id: str, body: FiducialsIn, s: SessionDep) -> ImagePublic:
+def put_fiducials(project_id: str, image_id: str, body: FiducialsIn, s: SessionDep) -> Image:
     """Measured fiducial marks of a film image (otherwise they are detected)."""
-    return public(repo.set_fiducials(s, project_id, image_id, body.marks))
+    return repo.set_fiducials(s, project_id, image_id, body.marks)
 
 
 @router.put(
     "/{image_id}/approximate-orientation", response_model=ImagePublic, responses=problems(404, 422)
 )
-def put_approximate(
-    project_id: str, image_id: str, body: ApproximateIn, s: SessionDep
-) -> ImagePublic:
+def put_approximate(project_id: str, image_id: str, body: ApproximateIn, s: SessionDep) -> Image:
     """GNSS/IMU exterior orientation in the project CRS and angle unit."""
-    return public(repo.set_approximate(s, project_id, image_id, body.model_dump()))
+    return repo.set_approximate(s, project_id, image_id, body.model_dump())

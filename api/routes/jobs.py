@@ -11,8 +11,8 @@ from fastapi import APIRouter, Header, Request, Response, status
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.db import Job
+from service.repository import jobs as repo
 
 from ..deps import Cursor, DatabaseDep, Limit, SessionDep, SettingsDep, StorageDep
 from ..schemas import JobCreate, JobPublic, Page
@@ -21,27 +21,6 @@ from ._common import body_spec, problems, read_body, read_json
 router = APIRouter(tags=["jobs"])
 
 FINAL = ("succeeded", "failed", "canceled")
-
-
-def public(j: Job) -> JobPublic:
-    return JobPublic(
-        id=j.id,
-        project_id=j.project_id,
-        status=j.status,
-        stage=j.stage,
-        progress=j.progress,
-        eta_seconds=j.eta_seconds if j.status == "running" else None,
-        attempts=j.attempts,
-        created_at=j.created_at,
-        started_at=j.started_at,
-        finished_at=j.finished_at,
-        timings=j.timings or {},
-        error=j.error,
-        warnings=j.warnings or [],
-        stages=j.stages or [],
-        cancel_requested=j.cancel_requested,
-        options=j.options,
-    )
 
 
 @router.post(
@@ -63,9 +42,8 @@ async def create_job(
     response: Response,
     db: DatabaseDep,
     storage: StorageDep,
-    settings: SettingsDep,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
-) -> JobPublic:
+) -> Job:
     """Queue an aerial triangulation of the project. With an ``Idempotency-Key`` used before
     in this project, the job made then is answered (202) instead of a new one."""
     raw = await read_body(request)
@@ -74,14 +52,12 @@ async def create_job(
 
     def make() -> Job:
         with db.session() as s:
-            job, _new = repo.create_job(
-                s, storage, project_id, options, idempotency_key, settings.max_attempts
-            )
+            job, _new = repo.create_job(s, storage, project_id, options, idempotency_key)
             return job
 
     job = await run_in_threadpool(make)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return public(job)
+    return job
 
 
 @router.get(
@@ -90,8 +66,7 @@ async def create_job(
 def list_jobs(
     project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
 ) -> Page[JobPublic]:
-    page = repo.list_jobs(s, project_id, limit=limit, cursor=cursor)
-    return Page(items=[public(j) for j in page.items], next_cursor=page.next_cursor)
+    return Page[JobPublic].model_validate(repo.list_jobs(s, project_id, limit=limit, cursor=cursor))
 
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic, responses=problems(404))
@@ -102,7 +77,7 @@ async def get_job(job_id: str, db: DatabaseDep) -> Response:
 
     def load() -> bytes:
         with db.session() as s:
-            return public(repo.get_job(s, job_id)).model_dump_json().encode()
+            return JobPublic.model_validate(repo.get_job(s, job_id)).model_dump_json().encode()
 
     return Response(await run_in_threadpool(load), media_type="application/json")
 
@@ -113,10 +88,10 @@ async def get_job(job_id: str, db: DatabaseDep) -> Response:
     response_model=JobPublic,
     responses=problems(404, 409),
 )
-def cancel_job(job_id: str, s: SessionDep) -> JobPublic:
+def cancel_job(job_id: str, s: SessionDep) -> Job:
     """Cancel: a queued job ends at once, a running one stops within seconds (its status says
     when); a finished job is 409."""
-    return public(repo.cancel_job(s, job_id))
+    return repo.cancel_job(s, job_id)
 
 
 @router.get(
@@ -137,7 +112,7 @@ async def job_events(job_id: str, db: DatabaseDep, settings: SettingsDep) -> Str
 
     def load() -> JobPublic:
         with db.session() as s:
-            return public(repo.get_job(s, job_id))
+            return JobPublic.model_validate(repo.get_job(s, job_id))
 
     first = await run_in_threadpool(load)
 

@@ -8,9 +8,10 @@ from fastapi import APIRouter, Query, Request, Response, status
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.db import Image, Observation, Point
+from service.defaults import POINT_SIGMA_M
 from service.formats.tables import ImageObservation, PointRecord
+from service.repository import points as repo
 
 from ..deps import Cursor, DatabaseDep, Limit, SessionDep
 from ..schemas import (
@@ -27,10 +28,6 @@ router = APIRouter(prefix="/v1/projects/{project_id}", tags=["points"])
 
 POINT_COLUMNS = "name,role,X,Y[,Z,components,sigma_xy_m,sigma_z_m] (Z empty for components xy)"
 OBS_COLUMNS = "image,point,col,row[,sigma_px]"
-
-
-def point_public(p: Point) -> PointPublic:
-    return PointPublic.model_validate(p)
 
 
 def obs_public(s: Session, rows: list[Observation]) -> list[ObservationPublic]:
@@ -72,7 +69,7 @@ async def upsert_points(project_id: str, request: Request, db: DatabaseDep) -> P
     def work() -> Page[PointPublic]:
         with db.session() as s:
             rows = repo.upsert_points(s, project_id, records, source)
-            return Page(items=[point_public(p) for p in rows], next_cursor=None)
+            return Page[PointPublic].model_validate({"items": rows, "next_cursor": None})
 
     return await run_in_threadpool(work)
 
@@ -81,8 +78,9 @@ async def upsert_points(project_id: str, request: Request, db: DatabaseDep) -> P
 def list_points(
     project_id: str, s: SessionDep, limit: Limit = 100, cursor: Cursor = None
 ) -> Page[PointPublic]:
-    page = repo.list_points(s, project_id, limit=limit, cursor=cursor)
-    return Page(items=[point_public(p) for p in page.items], next_cursor=page.next_cursor)
+    return Page[PointPublic].model_validate(
+        repo.list_points(s, project_id, limit=limit, cursor=cursor)
+    )
 
 
 @router.delete(
@@ -170,7 +168,8 @@ async def import_gcp_list(
             gt=0,
             le=1000,
             description="Standard deviation of X and Y of every point of the file (m), e.g. "
-            "2 for a handheld GPS; default 0.02 (a point already in the project keeps its own).",
+            f"2 for a handheld GPS; default {POINT_SIGMA_M:g} (a point already in the project "
+            "keeps its own).",
         ),
     ] = None,
     sigma_z_m: Annotated[

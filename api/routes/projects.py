@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response, status
 from sqlalchemy.orm import Session
 
-from service import repository as repo
 from service.db import Project
+from service.repository import projects as repo
 
 from ..deps import Cursor, Limit, SessionDep, StorageDep
 from ..schemas import Counts, CRSOut, Page, ProjectCreate, ProjectPublic, ProjectUpdate
@@ -16,6 +16,8 @@ router = APIRouter(prefix="/v1/projects", tags=["projects"])
 
 
 def public(s: Session, p: Project) -> ProjectPublic:
+    # A mapper, not the row through response_model: the counts are queries (a Session), and
+    # the row holds the CRS as two columns where the answer nests them.
     return ProjectPublic(
         id=p.id,
         name=p.name,

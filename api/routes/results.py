@@ -16,10 +16,11 @@ from fastapi.responses import HTMLResponse, PlainTextResponse
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.db import Project, Result
 from service.errors import InvalidInput
 from service.formats import exports
+from service.repository import results as repo
+from service.repository.jobs import get_job
 
 from ..deps import DatabaseDep, Limit, SessionDep, StorageDep
 from ..schemas import (
@@ -204,7 +205,7 @@ async def report(
             from service.formats.report_html import render_report_html
 
             _, pts = _points(s, job_id)
-            job = repo.get_job(s, job_id)
+            job = get_job(s, job_id)
             project = s.get(Project, job.project_id)
             return render_report_html(
                 project_name=project.name if project else job.project_id,

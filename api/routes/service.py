@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from importlib import metadata
 from typing import Any
 
 from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
-from service import repository as repo
+from service.repository import service as repo
+from service.versions import UNKNOWN, package_version
 
 from ..deps import DatabaseDep, StorageDep, require_key
 from ..schemas import Info
@@ -39,13 +39,6 @@ def readyz(db: DatabaseDep, storage: StorageDep) -> Any:
     )
 
 
-def _version(dist: str) -> str:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return "not installed"
-
-
 @router.get(
     "/v1/info", response_model=Info, responses=problems(), dependencies=[Depends(require_key)]
 )
@@ -54,9 +47,9 @@ def info(db: DatabaseDep) -> Info:
     import pyproj
 
     versions = {
-        "aerotri": _version("aerotri"),
-        "pycolmap": _version("pycolmap"),
-        "colmap": "unknown",
+        "aerotri": package_version("aerotri"),
+        "pycolmap": package_version("pycolmap"),
+        "colmap": UNKNOWN,
         "proj": pyproj.proj_version_str,
         "pyproj": pyproj.__version__,
     }
@@ -75,5 +68,5 @@ def info(db: DatabaseDep) -> Info:
     ]
     for key in ("pycolmap", "colmap"):
         found = next((w.versions[key] for w in seen if key in w.versions), None)
-        versions[key] = found or f"{versions.get(key, 'unknown')} (no worker has reported yet)"
+        versions[key] = found or f"{versions.get(key, UNKNOWN)} (no worker has reported yet)"
     return Info(versions=versions, queue=queue, workers=workers)

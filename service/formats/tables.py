@@ -23,6 +23,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from service.defaults import MEASUREMENT_SIGMA_PX, POINT_SIGMA_M
+
 __all__ = [
     "ImageObservation",
     "PointRecord",
@@ -60,8 +62,8 @@ class PointRecord:
     Y: float | None
     Z: float | None
     components: Components = "xyz"
-    sigma_xy_m: float = 0.02
-    sigma_z_m: float = 0.02
+    sigma_xy_m: float = POINT_SIGMA_M
+    sigma_z_m: float = POINT_SIGMA_M
     #: The CSV line it was read from (for messages), None when it did not come from a file.
     line: int | None = field(default=None, compare=False)
 
@@ -74,7 +76,7 @@ class ImageObservation:
     point: str
     col: float
     row: float
-    sigma_px: float = 0.5
+    sigma_px: float = MEASUREMENT_SIGMA_PX
     #: The CSV line it was read from (for messages), None when it did not come from a file.
     line: int | None = field(default=None, compare=False)
 

@@ -25,9 +25,9 @@ from fastapi import FastAPI
 from starlette.exceptions import StarletteDeprecationWarning
 
 from api.app import create_app
-from service import repository as repo
 from service.config import Settings
 from service.db import Base, Database
+from service.repository import keys
 from tests.lmk15 import CALIBRATION, PROTOCOL
 from tests.postgres import pg_database
 
@@ -145,7 +145,7 @@ def running(root: Path, url: str | None, backend: str, **overrides: Any) -> Iter
     try:
         with TestClient(app, raise_server_exceptions=False) as client:
             with app.state.db.session() as s:
-                _, key = repo.create_api_key(s, "tests")
+                _, key = keys.create_api_key(s, "tests")
             yield Env(settings, app, client, key, backend)
     finally:
         if backend == "postgresql" and url is not None:

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from service import jobs as joblife
-from service import repository as repo
+from service.repository import keys
 from tests.api.conftest import (
     PROJECT_BODY,
     Env,
@@ -109,8 +109,8 @@ def _world(root: Path, url: str | None, backend: str) -> Iterator[World]:
             )
         ids["thin"], ids["bare"] = thin, bare
         with e.db.session() as s:
-            row, revoked = repo.create_api_key(s, "old")
-            repo.revoke_api_key(s, row.id)
+            row, revoked = keys.create_api_key(s, "old")
+            keys.revoke_api_key(s, row.id)
         yield World(e, ids, revoked)
 
 

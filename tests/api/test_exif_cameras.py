@@ -281,10 +281,10 @@ def test_two_uploads_of_a_new_exif_camera_at_the_same_moment_share_it(
     commit clashes on the camera's name, takes the camera the first one made and succeeds
     (was 409 "added concurrently"). The race is made deterministic: the first request's
     camera plan is made, then the other upload runs to its end, then the first commits."""
-    from service import repository
+    from service.repository import images
 
     pid = _project(env)
-    original = repository._cameras_from_exif
+    original = images._cameras_from_exif
     calls = {"n": 0}
     other: dict[str, Any] = {}
 
@@ -295,7 +295,7 @@ def test_two_uploads_of_a_new_exif_camera_at_the_same_moment_share_it(
             other["r"] = _upload(env, pid, [("B.jpg", exif_jpeg(serial="R1", seed=2))])
         return plan
 
-    monkeypatch.setattr(repository, "_cameras_from_exif", racing)
+    monkeypatch.setattr(images, "_cameras_from_exif", racing)
     r = _upload(env, pid, [("A.jpg", exif_jpeg(serial="R1", seed=1))])
     assert other["r"].status_code == 201, other["r"].text
     assert r.status_code == 201, r.text
@@ -312,10 +312,10 @@ def test_an_image_name_taken_at_the_same_moment_is_still_a_conflict(
 ) -> None:
     """The retry is for the camera only: the same image name uploaded by another request in
     the window is 409 naming it, and the loser leaves no file or camera behind."""
-    from service import repository
+    from service.repository import images
 
     pid = _project(env)
-    original = repository._cameras_from_exif
+    original = images._cameras_from_exif
     other: dict[str, Any] = {}
 
     def racing(*args: Any, **kw: Any) -> Any:
@@ -325,7 +325,7 @@ def test_an_image_name_taken_at_the_same_moment_is_still_a_conflict(
             other["r"] = _upload(env, pid, [("A.jpg", exif_jpeg(serial="R2", seed=2))])
         return plan
 
-    monkeypatch.setattr(repository, "_cameras_from_exif", racing)
+    monkeypatch.setattr(images, "_cameras_from_exif", racing)
     before = {p for p in env.data_dir.rglob("*") if p.is_file()}
     r = _upload(env, pid, [("A.jpg", exif_jpeg(serial="R2", seed=1))])
     assert other["r"].status_code == 201, other["r"].text

@@ -5,8 +5,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from service import repository as repo
 from service.db import Database
+from service.repository import keys
+from service.repository import service as repo
 from service.storage import Storage
 from tests.api.conftest import API_PATHS, Block, Env, assert_problem
 
@@ -75,11 +76,11 @@ def test_keys(env: Env, block: Block) -> None:
     assert_problem(env.client.get(url, headers={"Authorization": "Bearer nope"}), 401)
     assert_problem(env.client.get(url, headers={"Authorization": f"Basic {env.key}"}), 401)
     with env.db.session() as s:
-        row, other = repo.create_api_key(s, "second")
+        row, other = keys.create_api_key(s, "second")
     ok = {"Authorization": f"Bearer {other}"}
     assert env.client.get(url, headers=ok).status_code == 200
     with env.db.session() as s:
-        assert repo.revoke_api_key(s, row.id) == 1
+        assert keys.revoke_api_key(s, row.id) == 1
     # A key found valid is trusted for key_cache_seconds (5 s by default) without a query.
     cache = env.client.app.state.keys  # type: ignore[attr-defined]
     assert env.client.get(url, headers=ok).status_code == 200

@@ -11,14 +11,15 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
 from service import jobs
-from service import repository as repo
 from service.db import Database, Job, Result, ResultExterior, ResultPoint
 from service.ids import new_id, utcnow
+from service.repository import jobs as repo
+from service.repository.projects import create_project
 
 
 def _project(db: Database) -> str:
     with db.session() as s:
-        p = repo.create_project(
+        p = create_project(
             s,
             name=f"p{new_id()}",
             horizontal="EPSG:25833",

@@ -167,10 +167,10 @@ def test_submit_without_camera_and_the_worker_block_keep_approximate(
     job's block folder written by the worker: `approximate` survives the round trip."""
     from api.app import create_app
     from cli.submit import Client, upload_block
-    from service import repository as repo
     from service.config import Settings
     from service.db import Job
     from service.ids import new_id, utcnow
+    from service.repository import keys
     from service.storage import Storage
     from tests.api.conftest import TestClient
     from workers.worker import write_block as worker_block
@@ -179,7 +179,7 @@ def test_submit_without_camera_and_the_worker_block_keep_approximate(
     app = create_app(settings)
     with TestClient(app, raise_server_exceptions=False) as http:
         with app.state.db.session() as s:
-            _, key = repo.create_api_key(s, "t")
+            _, key = keys.create_api_key(s, "t")
         c = Client("http://testserver", key)
         c.http.close()
         c.http = http

@@ -49,10 +49,10 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
     import cv2
     import numpy as np
 
-    from service import repository as repo
     from service.db import Job, open_database
     from service.formats.tables import ImageObservation, PointRecord
     from service.ids import new_id, utcnow
+    from service.repository import cameras, images, points, projects
     from service.storage import Storage
     from tests.lmk15 import CALIBRATION
     from workers.block import read_block
@@ -63,7 +63,7 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
     storage.ensure()
     rng = np.random.default_rng(1)
     with db.session() as s:
-        p = repo.create_project(
+        p = projects.create_project(
             s,
             name="p",
             horizontal="EPSG:5514",
@@ -71,8 +71,8 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
             angle_unit="gon",
             allow_ballpark_vertical=False,
         )
-        film = repo.create_camera(s, p.id, CALIBRATION.to_dict())
-        digital = repo.create_camera(
+        film = cameras.create_camera(s, p.id, CALIBRATION.to_dict())
+        digital = cameras.create_camera(
             s,
             p.id,
             {
@@ -95,8 +95,8 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
             u = storage.begin_upload(p.id, name=name, limit=10**6)
             u.write(data.tobytes())
             u.finish()
-            names[name] = repo.add_images(s, storage, p.id, cam.id, [u])[0].id
-        repo.upsert_points(
+            names[name] = images.add_images(s, storage, p.id, cam.id, [u])[0].id
+        points.upsert_points(
             s,
             p.id,
             [
@@ -106,7 +106,7 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
                 PointRecord("H", "control", -743300.0, -1043300.0, 299.5, "z", 5.0, 0.003),
             ],
         )
-        repo.upsert_observations(
+        points.upsert_observations(
             s,
             p.id,
             [
@@ -114,8 +114,8 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
                 ImageObservation("d1.png", "B", 5.0, 6.0),
             ],
         )
-        repo.set_fiducials(s, p.id, names["f1.tif"], {"1": [50.0, 30.0], "2": [10.0, 30.0]})
-        repo.set_approximate(
+        images.set_fiducials(s, p.id, names["f1.tif"], {"1": [50.0, 30.0], "2": [10.0, 30.0]})
+        images.set_approximate(
             s,
             p.id,
             names["d1.png"],

@@ -1,0 +1,131 @@
+"""Jobs (API.md "Jobs"): queue one (idempotent by key), read, list, cancel. Claiming, leases
+and the end of a job are the queue's (:mod:`service.jobs`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.db.models import Image, Job, Observation, Point
+from service.errors import Conflict, InvalidInput
+from service.ids import new_id, utcnow
+from service.repository.common import ACTIVE, Page, get_row, page
+from service.repository.projects import get_project
+from service.storage import Storage
+
+
+def create_job(
+    s: Session,
+    storage: Storage,
+    project_id: str,
+    options: dict[str, Any],
+    idempotency_key: str | None,
+) -> tuple[Job, bool]:
+    """Queue a job; with an Idempotency-Key already used in this project, the job made then
+    (and False: not new). The project must have images and enough control or GNSS."""
+    p = get_project(s, project_id)
+    if idempotency_key is not None:
+        old = s.scalar(
+            select(Job).where(Job.project_id == p.id, Job.idempotency_key == idempotency_key)
+        )
+        if old is not None:
+            if old.options != options:
+                raise Conflict("Idempotency-Key: used before with other options")
+            return old, False
+    n_images = (
+        s.scalar(select(func.count()).select_from(Image).where(Image.project_id == p.id)) or 0
+    )
+    if n_images < 2:
+        raise InvalidInput(
+            f"project {p.name!r} has {n_images} image(s): at least 2 needed",
+            loc=["project", "images"],
+        )
+    control = (
+        s.scalar(
+            select(func.count(func.distinct(Observation.point_id)))
+            .join(Point, Point.id == Observation.point_id)
+            .where(Point.project_id == p.id, Point.role == "control")
+        )
+        or 0
+    )
+    gnss = (
+        s.scalar(
+            select(func.count())
+            .select_from(Image)
+            .where(Image.project_id == p.id, Image.approximate.is_not(None))
+        )
+        or 0
+    )
+    if control < 3 and gnss < 3:
+        raise InvalidInput(
+            f"project {p.name!r} has {control} measured control point(s) and {gnss} image(s) "
+            "with GNSS positions: at least 3 control points, or GNSS positions, are needed",
+            loc=["project", "points"],
+        )
+    job_id = new_id()
+    job = Job(
+        id=job_id,
+        project_id=p.id,
+        status="queued",
+        options=options,
+        idempotency_key=idempotency_key,
+        created_at=utcnow(),
+        timings={},
+        workdir=storage.job_rel(p.id, job_id),
+    )
+    s.add(job)
+    try:
+        s.commit()
+    except IntegrityError:
+        s.rollback()
+        old = s.scalar(
+            select(Job).where(Job.project_id == p.id, Job.idempotency_key == idempotency_key)
+        )
+        if old is None:
+            raise
+        return old, False
+    return job, True
+
+
+def get_job(s: Session, job_id: str) -> Job:
+    return get_row(s, Job, "job", job_id)
+
+
+def list_jobs(s: Session, project_id: str, *, limit: int, cursor: str | None) -> Page[Job]:
+    get_project(s, project_id)
+    return page(s, Job, [Job.project_id == project_id], limit, cursor)
+
+
+def cancel_job(s: Session, job_id: str) -> Job:
+    """Cancel: a queued job ends at once; a running one is flagged and its worker stops it."""
+    job = get_job(s, job_id)
+    if job.status in ACTIVE:
+        # Each write is conditional on the status it finds, not on the one read above: a
+        # worker may claim the job (or its lease may run out) in between, and the cancel must
+        # still land, as the end of a queued job or as the flag of a running one.
+        done = s.execute(
+            update(Job)
+            .where(Job.id == job.id, Job.status == "queued")
+            .values(
+                status="canceled",
+                cancel_requested=True,
+                finished_at=utcnow(),
+                error={"code": "canceled", "message": "canceled before it started", "stage": None},
+            )
+            .execution_options(synchronize_session=False)
+        ).rowcount  # type: ignore[attr-defined]
+        if not done:
+            done = s.execute(
+                update(Job)
+                .where(Job.id == job.id, Job.status == "running")
+                .values(cancel_requested=True)
+                .execution_options(synchronize_session=False)
+            ).rowcount  # type: ignore[attr-defined]
+        s.commit()
+        s.refresh(job)
+        if done:
+            return job
+    raise Conflict(f"job {job.id} is {job.status}: only a queued or running job can be canceled")

@@ -1,0 +1,319 @@
+"""Control and check points and their image measurements (API.md "Control points and their
+image measurements"): upsert as JSON or CSV, list, delete, and the gcp_list.txt import."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.db.models import Image, Observation, Point
+from service.defaults import POINT_SIGMA_M
+from service.errors import InvalidInput
+from service.formats.tables import (
+    ImageObservation,
+    PointRecord,
+    TableError,
+    point_problem,
+    read_observations_csv,
+    read_points_csv,
+)
+from service.ids import new_id, utcnow
+from service.repository.common import Page, commit_or_conflict, finite, get_row, page
+from service.repository.projects import get_project
+
+
+def _at(source: str, index: int, line: int | None) -> str:
+    """Where an item is: ``points CSV line 4`` for a file, ``items[2]`` for a JSON body."""
+    return f"{source} line {line}" if line is not None else f"{source}[{index}]"
+
+
+def _point_check(i: int, p: PointRecord, where: str) -> None:
+    if p.role not in ("control", "check"):
+        raise InvalidInput(
+            f"{where}: role must be control or check", loc=["body", "items", i, "role"]
+        )
+    if p.components not in ("xyz", "xy", "z"):
+        raise InvalidInput(
+            f"{where}: components must be xyz, xy or z", loc=["body", "items", i, "components"]
+        )
+    bad = point_problem(p)
+    if bad is not None:
+        raise InvalidInput(f"{where}: {bad[0]}: {bad[1]}", loc=["body", "items", i, bad[0]])
+
+
+def upsert_points(
+    s: Session,
+    project_id: str,
+    points: Sequence[PointRecord],
+    source: str = "items",
+    *,
+    commit: bool = True,
+) -> list[Point]:
+    get_project(s, project_id)
+    if not points:
+        raise InvalidInput(f"{source}: no points given", loc=["body", "items"])
+    seen: set[str] = set()
+    for i, p in enumerate(points):
+        where = f"{_at(source, i, p.line)} (point {p.name!r})"
+        if not p.name or len(p.name) > 200:
+            raise InvalidInput(
+                f"{where}: name must be 1 to 200 characters", loc=["body", "items", i, "name"]
+            )
+        if p.name in seen:
+            raise InvalidInput(
+                f"{where}: point {p.name!r} is given twice", loc=["body", "items", i, "name"]
+            )
+        seen.add(p.name)
+        _point_check(i, p, where)
+    existing = {
+        r.name: r
+        for r in s.scalars(
+            select(Point).where(Point.project_id == project_id, Point.name.in_(seen))
+        )
+    }
+    rows = []
+    for p in points:
+        row = existing.get(p.name) or Point(
+            id=new_id(), project_id=project_id, name=p.name, created_at=utcnow()
+        )
+        row.role, row.X, row.Y, row.Z = p.role, p.X, p.Y, p.Z
+        row.components, row.sigma_xy_m, row.sigma_z_m = p.components, p.sigma_xy_m, p.sigma_z_m
+        s.add(row)
+        rows.append(row)
+    if commit:
+        commit_or_conflict(s, "a point was added concurrently")
+    else:
+        s.flush()
+    return rows
+
+
+def points_from_csv(text: str) -> list[PointRecord]:
+    try:
+        return read_points_csv(text=text, source="points CSV")
+    except TableError as exc:
+        raise InvalidInput(str(exc), loc=["body", f"line {exc.line}"]) from exc
+
+
+def list_points(s: Session, project_id: str, *, limit: int, cursor: str | None) -> Page[Point]:
+    get_project(s, project_id)
+    return page(s, Point, [Point.project_id == project_id], limit, cursor)
+
+
+def delete_point(s: Session, project_id: str, point_id: str) -> None:
+    s.delete(get_row(s, Point, "point", point_id, project_id))
+    s.commit()
+
+
+def upsert_observations(
+    s: Session, project_id: str, items: Sequence[ImageObservation], source: str = "items"
+) -> list[Observation]:
+    get_project(s, project_id)
+    if not items:
+        raise InvalidInput(f"{source}: no observations given", loc=["body", "items"])
+    images = {r.name: r for r in s.scalars(select(Image).where(Image.project_id == project_id))}
+    points = {r.name: r for r in s.scalars(select(Point).where(Point.project_id == project_id))}
+    seen: set[tuple[str, str]] = set()
+    for i, o in enumerate(items):
+        where = f"{_at(source, i, o.line)} (image {o.image!r}, point {o.point!r})"
+        loc: list[str | int] = ["body", "items", i]
+        img = images.get(o.image)
+        if img is None:
+            raise InvalidInput(f"{where}: no image {o.image!r} in the project", loc=[*loc, "image"])
+        if o.point not in points:
+            raise InvalidInput(
+                f"{where}: no point {o.point!r} in the project (add the points first)",
+                loc=[*loc, "point"],
+            )
+        col, row = finite(o.col, [*loc, "col"]), finite(o.row, [*loc, "row"])
+        if not (0 <= col <= img.width and 0 <= row <= img.height):
+            raise InvalidInput(
+                f"{where}: ({col}, {row}) is outside the image of {img.width} x {img.height} px",
+                loc=[*loc, "col"],
+            )
+        if not (math.isfinite(o.sigma_px) and o.sigma_px > 0):
+            raise InvalidInput(f"{where}: sigma_px must be > 0", loc=[*loc, "sigma_px"])
+        if (o.image, o.point) in seen:
+            raise InvalidInput(f"{where}: measured twice in this request", loc=loc)
+        seen.add((o.image, o.point))
+    existing = {
+        (r.image_id, r.point_id): r
+        for r in s.scalars(select(Observation).where(Observation.project_id == project_id))
+    }
+    obs_rows: list[Observation] = []
+    for o in items:
+        key = (images[o.image].id, points[o.point].id)
+        ob = existing.get(key) or Observation(
+            id=new_id(),
+            project_id=project_id,
+            image_id=key[0],
+            point_id=key[1],
+            created_at=utcnow(),
+        )
+        ob.col, ob.row, ob.sigma_px = o.col, o.row, o.sigma_px
+        s.add(ob)
+        obs_rows.append(ob)
+    commit_or_conflict(s, "an observation was added concurrently")
+    return obs_rows
+
+
+def observations_from_csv(text: str) -> list[ImageObservation]:
+    try:
+        return read_observations_csv(text=text, source="observations CSV")
+    except TableError as exc:
+        raise InvalidInput(str(exc), loc=["body", f"line {exc.line}"]) from exc
+
+
+def list_observations(
+    s: Session, project_id: str, *, limit: int, cursor: str | None
+) -> Page[Observation]:
+    get_project(s, project_id)
+    return page(s, Observation, [Observation.project_id == project_id], limit, cursor)
+
+
+def delete_observation(s: Session, project_id: str, observation_id: str) -> None:
+    s.delete(get_row(s, Observation, "observation", observation_id, project_id))
+    s.commit()
+
+
+def names_of(s: Session, ids: Iterable[str], model: Any) -> dict[str, str]:
+    ids = list(set(ids))
+    if not ids:
+        return {}
+    return dict(s.execute(select(model.id, model.name).where(model.id.in_(ids))).all())
+
+
+def import_gcp_list(
+    s: Session,
+    project_id: str,
+    text: str,
+    *,
+    sigma_xy_m: float | None = None,
+    sigma_z_m: float | None = None,
+    role: str | None = None,
+) -> tuple[int, int, list[str]]:
+    """Create control points and their measurements from an OpenDroneMap gcp_list.txt; the
+    numbers of points and observations, and warnings. Coordinates in another CRS than the
+    project's are transformed into it (horizontally; heights are kept).
+
+    A file whose heights are all zero has none (ODM writes 0 for unknown heights): its new
+    points are planimetric (components ``xy``, no Z) and the answer warns; a point already in
+    the project keeps its height and components. ``sigma_xy_m``, ``sigma_z_m`` and ``role``
+    apply to every point of the file (default: :data:`service.defaults.POINT_SIGMA_M` and
+    control for a new point; a point already in the project keeps its own)."""
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError as ProjCRSError
+
+    from service.formats.gcp_list import read_gcp_list
+
+    p = get_project(s, project_id)
+    try:
+        gcp = read_gcp_list(text=text)
+    except TableError as exc:
+        raise InvalidInput(str(exc), loc=["body", f"line {exc.line}"]) from exc
+    try:
+        src = CRS.from_user_input(gcp.crs)
+    except ProjCRSError as exc:
+        raise InvalidInput(
+            f"gcp_list.txt line 1: PROJ cannot read the CRS {gcp.crs!r}", loc=["body", "line 1"]
+        ) from exc
+    if src.is_geocentric:
+        raise InvalidInput(
+            f"gcp_list.txt line 1: the CRS {gcp.crs!r} is geocentric; give the points in a "
+            "projected or geographic CRS",
+            loc=["body", "line 1"],
+        )
+    for key, val in (("sigma_xy_m", sigma_xy_m), ("sigma_z_m", sigma_z_m)):
+        if val is not None and not (math.isfinite(val) and 0 < val <= 1000):
+            raise InvalidInput(f"{key}: must be > 0 and at most 1000 m", loc=["query", key])
+    if role is not None and role not in ("control", "check"):
+        raise InvalidInput("role: must be control or check", loc=["query", "role"])
+    dst = CRS.from_user_input(p.crs_horizontal)
+    warnings: list[str] = []
+    no_heights = all(m.Z == 0.0 for m in gcp.measurements)
+    if no_heights:
+        warnings.append(
+            "gcp_list.txt: every height is 0, i.e. the heights are unknown: the points are "
+            "imported as planimetric control (components 'xy', no Z); give heights (or "
+            "height points, components 'z') or GNSS positions of the images, otherwise the "
+            "block's vertical datum is undetermined"
+        )
+    coords: dict[str, tuple[float, float, float, int]] = {}
+    for m in gcp.measurements:
+        old = coords.get(m.point)
+        if old is not None and max(abs(old[0] - m.X), abs(old[1] - m.Y), abs(old[2] - m.Z)) > 1e-6:
+            raise InvalidInput(
+                f"gcp_list.txt line {m.line}: point {m.point!r} has other "
+                f"coordinates than on line {old[3]}",
+                loc=["body", f"line {m.line}"],
+            )
+        coords.setdefault(m.point, (m.X, m.Y, m.Z, m.line))
+    names = list(coords)
+    xyz = [coords[n][:3] for n in names]
+    if not src.equals(dst, ignore_axis_order=False) and src.to_2d() != dst.to_2d():
+        t = Transformer.from_crs(
+            src.to_2d() if len(src.axis_info) > 2 else src, dst, always_xy=True
+        )
+        moved = []
+        for x, y, z in xyz:
+            e, n = t.transform(x, y)
+            if not (math.isfinite(e) and math.isfinite(n)):
+                raise InvalidInput(
+                    f"gcp_list.txt: point ({x}, {y}) cannot be transformed from "
+                    f"{gcp.crs} into {p.crs_horizontal}",
+                    loc=["body"],
+                )
+            moved.append((float(e), float(n), z))
+        xyz = moved
+        warnings.append(
+            f"coordinates transformed from {gcp.crs} into {p.crs_horizontal} "
+            "(horizontal only: heights are used as given)"
+        )
+    # The file has no roles: a new point is a control point, one already in the project keeps
+    # its role (a check point stays one), components and sigmas; its coordinates are the file's.
+    known = {
+        r.name: r
+        for r in s.scalars(select(Point).where(Point.project_id == p.id, Point.name.in_(names)))
+    }
+    points = []
+    for n, (x, y, z) in zip(names, xyz, strict=True):
+        old_pt = known.get(n)
+        sxy = sigma_xy_m or (
+            old_pt.sigma_xy_m
+            if old_pt is not None and old_pt.sigma_xy_m is not None
+            else POINT_SIGMA_M
+        )
+        sz = sigma_z_m or (
+            old_pt.sigma_z_m
+            if old_pt is not None and old_pt.sigma_z_m is not None
+            else POINT_SIGMA_M
+        )
+        new_role = role or (old_pt.role if old_pt is not None else "control")
+        comps = old_pt.components if old_pt is not None else "xyz"
+        zz: float | None = z
+        if no_heights:
+            zz = old_pt.Z if old_pt is not None else None
+            comps = old_pt.components if old_pt is not None else "xy"
+        points.append(
+            PointRecord(n, new_role, x, y, zz, comps, sxy, sz)  # type: ignore[arg-type]
+        )
+    obs = [ImageObservation(m.image, m.point, m.col, m.row) for m in gcp.measurements]
+    # Both in one transaction: check the observations against the points before writing.
+    images = set(s.scalars(select(Image.name).where(Image.project_id == p.id)))
+    for m in gcp.measurements:
+        if m.image not in images:
+            raise InvalidInput(
+                f"gcp_list.txt line {m.line}: no image {m.image!r} in the "
+                "project (upload the images first)",
+                loc=["body", f"line {m.line}"],
+            )
+    try:  # one transaction: a rejected file changes nothing
+        upsert_points(s, p.id, points, source="gcp_list.txt", commit=False)
+        upsert_observations(s, p.id, obs, source="gcp_list.txt")
+    except BaseException:
+        s.rollback()
+        raise
+    return len(points), len(obs), warnings
