@@ -38,7 +38,7 @@ EO_COLUMNS = ("X", "Y", "Z", "omega", "phi", "kappa")
 
 
 def _exterior(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     items = [
         {
             "image": r.image,
@@ -106,7 +106,7 @@ def exterior_orientation(
 
 
 def _points(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     items = [
         {
             "name": p.name,
@@ -134,7 +134,7 @@ def points(job_id: str, s: SessionDep) -> Any:
 @router.get("/interior-orientation", response_model=InteriorResult, responses=problems(404, 409))
 def interior_orientation(job_id: str, s: SessionDep) -> Any:
     """Per image: pixel -> image mm transform, its parameters and each fiducial's residual."""
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     return {
         "items": [
             {"image": name, **entry} for name, entry in sorted(res.interior["images"].items())
@@ -256,7 +256,7 @@ def tie_points(
     ] = "json",
 ) -> Any:
     """The adjusted tie points in the project CRS, with the images that see each."""
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     tp = _tie_points(storage, res)
     xyz, counts = tp["xyz"], tp["images"]
     if format == "csv":

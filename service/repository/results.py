@@ -8,20 +8,21 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.db.models import Job, Result, ResultExterior, ResultPoint
+from service.db.models import Result, ResultExterior, ResultPoint
 from service.errors import Conflict, NotFound
 from service.jobs import partial_report
 from service.repository.jobs import get_job
 
 
-def get_result(s: Session, job_id: str) -> tuple[Job, Result]:
+def get_result(s: Session, job_id: str) -> Result:
+    """The results of a succeeded job; another status is a conflict."""
     job = get_job(s, job_id)
     if job.status != "succeeded":
         raise Conflict(f"job {job.id} is {job.status}: results come with a succeeded job")
     res = s.get(Result, job.id)
     if res is None:  # pragma: no cover - written in the same transaction as the status
         raise NotFound(f"results of job {job.id} not found")
-    return job, res
+    return res
 
 
 def get_partial_report(s: Session, job_id: str) -> dict[str, Any] | None:
