@@ -16,10 +16,11 @@ from fastapi.responses import HTMLResponse, PlainTextResponse
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from service import repository as repo
 from service.db import Project, Result
 from service.errors import InvalidInput
 from service.formats import exports
+from service.repository import results as repo
+from service.repository.jobs import get_job
 
 from ..deps import DatabaseDep, Limit, SessionDep, StorageDep
 from ..schemas import (
@@ -37,7 +38,7 @@ EO_COLUMNS = ("X", "Y", "Z", "omega", "phi", "kappa")
 
 
 def _exterior(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     items = [
         {
             "image": r.image,
@@ -105,7 +106,7 @@ def exterior_orientation(
 
 
 def _points(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     items = [
         {
             "name": p.name,
@@ -133,7 +134,7 @@ def points(job_id: str, s: SessionDep) -> Any:
 @router.get("/interior-orientation", response_model=InteriorResult, responses=problems(404, 409))
 def interior_orientation(job_id: str, s: SessionDep) -> Any:
     """Per image: pixel -> image mm transform, its parameters and each fiducial's residual."""
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     return {
         "items": [
             {"image": name, **entry} for name, entry in sorted(res.interior["images"].items())
@@ -204,7 +205,7 @@ async def report(
             from service.formats.report_html import render_report_html
 
             _, pts = _points(s, job_id)
-            job = repo.get_job(s, job_id)
+            job = get_job(s, job_id)
             project = s.get(Project, job.project_id)
             return render_report_html(
                 project_name=project.name if project else job.project_id,
@@ -255,7 +256,7 @@ def tie_points(
     ] = "json",
 ) -> Any:
     """The adjusted tie points in the project CRS, with the images that see each."""
-    _, res = repo.get_result(s, job_id)
+    res = repo.get_result(s, job_id)
     tp = _tie_points(storage, res)
     xyz, counts = tp["xyz"], tp["images"]
     if format == "csv":
