@@ -63,11 +63,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-<<<<<<< HEAD
 from service.options import JobOptions
-=======
 from service.versions import package_version
->>>>>>> wip/repo
 
 from .block import BlockInputs
 
