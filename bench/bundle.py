@@ -40,7 +40,7 @@ def _worker(kind: str, n_images: int, seed: int) -> dict[str, float]:
     sys.path.insert(0, str(ROOT))
     from bench.ceres_baseline import solve_ceres
     from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
-    from service.photogrammetry.simulate import large_block
+    from service.synthetic.simulate import large_block
 
     def ours(p, ftol: float, cov: bool):  # type: ignore[no-untyped-def]
         g = int(np.argmax(np.abs(p.position[1] - p.position[0])))

@@ -39,16 +39,15 @@ from pathlib import Path
 
 import numpy as np
 
-LMK = {
-    "1": (110.033, 0.011),
-    "2": (-109.968, 0.024),
-    "3": (0.030, 110.017),
-    "4": (0.043, -109.998),
-    "5": (110.036, 109.998),
-    "6": (-109.958, -109.981),
-    "7": (-109.969, 110.022),
-    "8": (110.039, -109.998),
-}
+
+def _lmk() -> dict[str, tuple[float, float]]:
+    """The seed's LMK 15 fiducials (mm), from its protocol (service/formats/data)."""
+    from service.formats.protocol_text import lmk15_protocol_text, read_protocol_text
+
+    cal = read_protocol_text(text=lmk15_protocol_text())
+    return {k: (float(v[0]), float(v[1])) for k, v in cal.fiducials_mm.items()}
+
+
 EXTENT_MM = 250.0
 
 
@@ -73,7 +72,7 @@ def build(folder: Path, size: int) -> tuple[Path, Path, Path, float, np.ndarray]
     import cv2
 
     from service.photogrammetry.interior import FiducialMark
-    from service.photogrammetry.synthetic_scan import render_film_scan, scan_geometry
+    from service.synthetic.scan import render_film_scan, scan_geometry
 
     pixel = EXTENT_MM / size
     shape = (size, size)
@@ -93,7 +92,7 @@ def build(folder: Path, size: int) -> tuple[Path, Path, Path, float, np.ndarray]
         out[r0:r1] = render_film_scan(
             shape=shape,
             pixel_from_film=P,
-            fiducials_mm=LMK,
+            fiducials_mm=_lmk(),
             mark=mark,
             polarity="dark",
             window=(r0, r1, 0, size),
@@ -135,7 +134,7 @@ def child(mode: str, path: str, runs: int, pixel: float | None) -> None:
             t0 = time.perf_counter()
             det = detect_fiducials(
                 ArrayWindowReader(mm),
-                fiducials_mm=LMK,
+                fiducials_mm=_lmk(),
                 pixel_size_mm=pixel,
                 mark=FiducialMark(kind="dot", diameter_mm=1.2),
             )
@@ -179,7 +178,7 @@ def _run_marks(
 def marks_table(sizes: list[float], resolutions: list[int], old: bool) -> None:
     """Print the kind x size x resolution table of the template-free detection."""
     from service.photogrammetry.interior import FiducialMark
-    from service.photogrammetry.synthetic_scan import SyntheticScanReader, scan_geometry
+    from service.synthetic.scan import SyntheticScanReader, scan_geometry
 
     priors = {"max_offset_mm": 1.0, "max_rotation_deg": 1.0, "max_border_mm": 8.0}
     print(
@@ -264,7 +263,7 @@ def main() -> None:
             f"{pixel * 1000:.2f} um/px, built in {time.perf_counter() - t0:.1f} s; "
             f"TIFF LZW {lzw.stat().st_size / 1e6:.0f} MB, raw {raw.stat().st_size / 1e6:.0f} MB"
         )
-        truth = {k: (P @ [*v, 1.0])[:2] for k, v in LMK.items()}
+        truth = {k: (P @ [*v, 1.0])[:2] for k, v in _lmk().items()}
         base = {
             name: _run("decode", path, args.runs, None)
             for name, path in (("cv2.imread TIFF LZW", lzw), ("cv2.imread TIFF raw", raw))

@@ -1,13 +1,13 @@
-"""The seed's LMK 15 no. 263790 A protocol (tests/data/lmk15_263790A.txt) for the tests."""
+"""The seed's LMK 15 no. 263790 A protocol (service/formats/data/lmk15_protocol.txt) for the
+tests."""
 
 from __future__ import annotations
 
-from pathlib import Path
+from service.formats.protocol_text import lmk15_protocol_text, read_protocol_text
 
-from service.formats.protocol_text import read_protocol_text
-
-PROTOCOL = Path(__file__).resolve().parent / "data" / "lmk15_263790A.txt"
-CALIBRATION = read_protocol_text(text=PROTOCOL.read_text("utf-8"))
+#: The protocol's text, as in the seed.
+TEXT = lmk15_protocol_text()
+CALIBRATION = read_protocol_text(text=TEXT)
 
 #: "Souřadnice rámových značek": fiducial id -> (x, y) mm.
 LMK: dict[str, tuple[float, float]] = {k: (v[0], v[1]) for k, v in CALIBRATION.fiducials_mm.items()}

@@ -15,15 +15,17 @@ def test_import_contracts_hold() -> None:
     assert exe, "import-linter is not installed in this environment"
     proc = subprocess.run([exe], cwd=ROOT, capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "Contracts: 5 kept, 0 broken" in proc.stdout, proc.stdout
+    assert "Contracts: 6 kept, 0 broken" in proc.stdout, proc.stdout
 
 
 def test_photogrammetry_imports_no_heavy_packages() -> None:
-    """Importing the core must not pull in pycolmap, pyproj, cv2, web or database packages."""
+    """Importing the core (and the synthetic data built on it) must not pull in pycolmap,
+    pyproj, cv2, web or database packages."""
     code = (
-        "import sys, importlib, pkgutil, service.photogrammetry as p\n"
-        "for m in pkgutil.walk_packages(p.__path__, p.__name__ + '.'):\n"
-        "    importlib.import_module(m.name)\n"
+        "import sys, importlib, pkgutil, service.photogrammetry, service.synthetic\n"
+        "for p in (service.photogrammetry, service.synthetic):\n"
+        "    for m in pkgutil.walk_packages(p.__path__, p.__name__ + '.'):\n"
+        "        importlib.import_module(m.name)\n"
         "heavy = ('pycolmap', 'pyproj', 'cv2', 'fastapi', 'sqlalchemy')\n"
         "bad = [n for n in heavy if n in sys.modules]\n"
         "print(bad); raise SystemExit(1 if bad else 0)\n"

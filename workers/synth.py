@@ -1,6 +1,6 @@
 """``aerotri synth``: write a synthetic aerial block folder with known truth.
 
-The geometry is :func:`service.photogrammetry.simulate.simulate_block`'s (flight plan, terrain,
+The geometry is :func:`service.synthetic.simulate.simulate_block`'s (flight plan, terrain,
 control and check points, true exterior orientation), in its own frame: a local east-north-up
 frame whose origin is moved to the block centre at the mean terrain height. That frame is the
 adjustment frame of :class:`service.crs.LocalFrame` at ``centre`` (E, N, H in the project CRS),
@@ -9,12 +9,12 @@ so every coordinate written is ``LocalFrame.from_local(simulate - shift)`` with
 rotation carried to the station's grid east/north/up axes (``station_rotation``,
 CONVENTIONS.md "Rotation", last bullet).
 
-Images are rendered by :func:`service.photogrammetry.render.render_image`: film scans through a
-random per-scan affine (rotation of a few tenths of a degree, film shrinkage, offset;
-``synthetic_scan.scan_geometry``) and the seed's LMK 15 no. 263790 A protocol (fiducials, PPA,
-mean distortion row, cubic interpolation); digital frames through the sensor formula and a
-small Brown distortion. Control and check point measurements are the exact projections of the
-true points through each image's interior orientation plus Gaussian noise.
+Images are rendered by :func:`service.synthetic.render.render_image`: film scans through a random
+per-scan affine (rotation of a few tenths of a degree, film shrinkage, offset;
+``service.synthetic.scan.scan_geometry``) and the seed's LMK 15 no. 263790 A protocol (fiducials,
+PPA, mean distortion row, cubic interpolation); digital frames through the sensor formula and a
+small Brown distortion. Control and check point measurements are the exact projections of the true
+points through each image's interior orientation plus Gaussian noise.
 
 The folder (input of ``aerotri process``)::
 
@@ -54,22 +54,31 @@ from numpy.typing import NDArray
 
 from service.crs import LocalFrame, ProjectCRS
 from service.formats.exif import exif_bytes, with_exif
-from service.formats.protocol_text import read_protocol_text, write_protocol_text
+from service.formats.protocol_text import lmk15_protocol_text, read_protocol_text
 from service.formats.tables import (
     ImageObservation,
     PointRecord,
-    write_observations_csv,
-    write_points_csv,
 )
 from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.calibration import CameraCalibration, Decentring, RadialCoefficients
 from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.errors import ShapeMismatch
 from service.photogrammetry.interior import FiducialMark, InteriorOrientation
-from service.photogrammetry.render import FilmFrame, ground_texture, render_image
 from service.photogrammetry.rotation import rotation_matrix
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
-from service.photogrammetry.synthetic_scan import scan_geometry
+from service.synthetic.render import FilmFrame, ground_texture, render_image
+from service.synthetic.scan import scan_geometry
+from service.synthetic.simulate import SyntheticBlock, simulate_block
+
+from .block import (
+    SINGLE_CAMERA,
+    add_image,
+    camera_json,
+    write_cameras,
+    write_observations,
+    write_points,
+    write_project,
+)
+from .store import atomic_write_text
 
 __all__ = [
     "DEFAULT_CENTRES",
@@ -89,37 +98,6 @@ DEFAULT_CENTRES: dict[str, tuple[float, float]] = {
     "EPSG:5514": (-743000.0, -1043000.0),  # S-JTSK / Krovak East North, near Prague
 }
 
-#: The seed's calibration protocol (LMK 15 no. 263790 A, 08.12.2003), as in the seed.
-_LMK15_PROTOCOL = """kalibrace dne 08.12.2003
-
-Základní údaje:
-
-Typ kamery\tČíslo kamery\tČíslo objektivu\tKonstanta kamery
-LMK 15\t263790 A\t7381668C\t152,135
-
-Souřadnice rámových značek:
-
-Číslo RZ\t1\t2\t3\t4\t5\t6\t7\t8
-X\t+110,033\t-109,968\t+0,030\t+0,043\t+110,036\t-109,958\t-109,969\t+110,039
-Y\t+0,011\t+0,024\t+110,017\t-109,998\t+109,998\t-109,981\t+110,022\t-109,998
-
-Souřadnice středů:
-
-\t\tx/mm\ty/mm
-Hlavní bod autokolimace\tPPA\t+0,015\t+0,006
-Předpokládaný střed\tFC\t+0,036\t+0,018
-Průsečík spojnic rohových RZ\tFCC\t+0,039\t+0,008
-
-Radiální zkreslení:
-
-s./mm\t0\t20\t40\t60\t80\t100\t120\t140
-5\t0\t1\t1\t-2\t-7\t-4\t1\t5
-6\t0\t1\t1\t2\t0\t2\t5\t1
-7\t0\t2\t1\t0\t-3\t-2\t2\t3
-8\t0\t1\t1\t0\t-2\t-1\t3\t2
-průměr\t0\t1\t1\t0\t-3\t-1\t3\t3
-"""
-
 _FILM_FORMAT_MM = 230.0  # exposed format of the LMK 15 (23 x 23 cm)
 _SCAN_EXTENT_MM = 240.0  # the scan covers the format and a 5 mm border on each side
 # Digital: x' (along the flight) and y' extent of the sensor; a 35 mm lens with the long side
@@ -132,7 +110,7 @@ _MIN_SIGMA_PX = 0.1
 
 def lmk15_calibration() -> CameraCalibration:
     """The seed's LMK 15 no. 263790 A protocol, read by the project's protocol reader."""
-    return read_protocol_text(text=_LMK15_PROTOCOL)
+    return read_protocol_text(text=lmk15_protocol_text())
 
 
 def _digital_calibration(pixel_mm: float) -> CameraCalibration:
@@ -884,20 +862,19 @@ def _write(
             noise_dn=float(opts.image_noise_dn),
             seed=int(opts.seed) * 100_003 + i,
         )
+        ok, buf = cv2.imencode(f".{opts.format}", img, params)
+        if not ok:
+            raise OSError(f"images/{plan.image_names[i]}: OpenCV could not encode the image")
+        data = bytes(buf)
         if opts.camera != "film" and opts.format == "jpg":
-            ok, buf = cv2.imencode(".jpg", img, params)
-            if not ok:
-                raise OSError(f"images/{plan.image_names[i]}: OpenCV could not encode the image")
             if plan.cameras:
                 key = plan.image_camera[i]
                 exif = _exif_payload(plan.cameras[key], model=f"synth {key}")
             else:
                 # what the camera knows of itself: a protocol-less camera's nominal values
                 exif = _exif_payload(plan.given_calibration or plan.calibration, model="synth")
-            data = with_exif(bytes(buf), exif)
-            (out / "images" / plan.image_names[i]).write_bytes(data)
-        elif not cv2.imwrite(str(out / "images" / plan.image_names[i]), img, params):
-            raise OSError(f"images/{plan.image_names[i]}: OpenCV could not write the image")
+            data = with_exif(data, exif)
+        add_image(out, plan.image_names[i], data)
         render_s.append(time.perf_counter() - t0)
         if progress is not None:
             progress(i + 1, k_images, plan.image_names[i])
@@ -940,7 +917,7 @@ def _write(
                 sigma_z_m=float(s[2]) if np.isfinite(s[2]) else _CONTROL_SIGMA_M,
             )
         )
-    (out / "points.csv").write_text(write_points_csv(records), "utf-8")
+    write_points(out, records)
 
     # ---- observations: exact projection through the interior orientation, plus noise
     obs_point = np.asarray(prob.obs_point)
@@ -970,37 +947,28 @@ def _write(
         if inside[o]
     ]
     mislabelled = _mislabel(measured, int(opts.mislabelled), ctl, names, true_pts)
-    (out / "observations.csv").write_text(write_observations_csv(measured), "utf-8")
+    write_observations(out, measured)
 
     # ---- camera, project, block.json
+    image_camera = (
+        {plan.image_names[i]: plan.image_camera[i] for i in range(k_images)}
+        if plan.cameras
+        else None
+    )
     if not opts.protocol:  # the cameras come from EXIF; the truth is kept aside
         if plan.cameras:
-            (out / "truth" / "cameras").mkdir()
             for cam_name, cal in plan.cameras.items():
-                body = json.dumps(cal.to_dict(), indent=2) + "\n"
-                (out / "truth" / "cameras" / f"{cam_name}.json").write_text(body, "utf-8")
+                atomic_write_text(out / "truth" / "cameras" / f"{cam_name}.json", camera_json(cal))
         else:
-            body = json.dumps(plan.calibration.to_dict(), indent=2) + "\n"
-            (out / "truth" / "camera.json").write_text(body, "utf-8")
+            atomic_write_text(out / "truth" / "camera.json", camera_json(plan.calibration))
     elif plan.cameras:
-        (out / "cameras").mkdir()
-        for cam_name, cal in plan.cameras.items():
-            body = json.dumps(cal.to_dict(), indent=2) + "\n"
-            (out / "cameras" / f"{cam_name}.json").write_text(body, "utf-8")
-        _csv(
-            out / "image_cameras.csv",
-            ["image", "camera"],
-            [[plan.image_names[i], plan.image_camera[i]] for i in range(k_images)],
-        )
+        write_cameras(out, plan.cameras, image_camera)
     elif opts.camera == "film":
-        text = write_protocol_text(calibration=plan.calibration)
-        (out / "camera.txt").write_text(text, "utf-8")
+        write_cameras(out, {SINGLE_CAMERA: plan.calibration}, protocol_text=True)
     else:
-        written = plan.given_calibration or plan.calibration
-        body = json.dumps(written.to_dict(), indent=2) + "\n"
-        (out / "camera.json").write_text(body, "utf-8")
+        write_cameras(out, {SINGLE_CAMERA: plan.given_calibration or plan.calibration})
     project = {"crs": {"horizontal": opts.crs, "vertical": opts.vertical}, "angle_unit": "deg"}
-    (out / "project.json").write_text(json.dumps(project, indent=2) + "\n", "utf-8")
+    write_project(out, horizontal=opts.crs, vertical=opts.vertical, angle_unit="deg")
     row_of = {int(p): j for j, p in enumerate(marked)}
     wrong = [
         {

@@ -19,9 +19,7 @@ keeps them, with what the failing stage was doing in its error (``context``).
 
 from __future__ import annotations
 
-import csv
 import io
-import json
 import logging
 import os
 import shutil
@@ -39,16 +37,21 @@ from service import jobs as joblife
 from service import repository as repo
 from service.config import Settings
 from service.db import Camera, Database, Image, Job, Observation, Point, Project, open_database
-from service.formats.tables import (
-    ImageObservation,
-    PointRecord,
-    write_observations_csv,
-    write_points_csv,
-)
+from service.formats.tables import ImageObservation, PointRecord
 from service.options import JobOptions
 from service.storage import Storage
 
-from .block import read_block
+from .block import (
+    ApproximateOrientation,
+    add_image,
+    read_block,
+    write_approximate,
+    write_cameras,
+    write_fiducials,
+    write_observations,
+    write_points,
+    write_project,
+)
 from .cache import StageCache
 from .errors import Cancelled, PipelineError
 from .options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
@@ -78,15 +81,10 @@ def pipeline_options(options: dict[str, Any]) -> PipelineOptions:
 # ----------------------------------------------------------------------------- the block
 
 
-def _link(src: Path, dest: Path) -> None:
-    try:
-        os.link(src, dest)
-    except OSError:
-        shutil.copyfile(src, dest)
-
-
-def write_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
-    """Write the project's inputs as a block folder (once; ``.complete`` marks it whole)."""
+def write_job_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
+    """Write the project's inputs as a block folder (once; ``.complete`` marks it whole),
+    through the block folder's writers (:mod:`workers.block.writer`); the images are hard
+    links to the stored files."""
     if (folder / ".complete").exists():
         return
     if folder.exists():
@@ -101,87 +99,74 @@ def write_block(db: Database, storage: Storage, job: Job, folder: Path) -> None:
         }
         points = list(s.scalars(select(Point).where(Point.project_id == project.id)))
         obs = list(s.scalars(select(Observation).where(Observation.project_id == project.id)))
-    atomic_write_text(
-        folder / "project.json",
-        json.dumps(
-            {
-                "crs": {"horizontal": project.crs_horizontal, "vertical": project.crs_vertical},
-                "angle_unit": project.angle_unit,
-                "allow_ballpark_vertical": project.allow_ballpark_vertical,
-            }
-        ),
+    write_project(
+        folder,
+        horizontal=project.crs_horizontal,
+        vertical=project.crs_vertical,
+        angle_unit=project.angle_unit,
+        allow_ballpark_vertical=project.allow_ballpark_vertical,
     )
     used = sorted({i.camera_id for i in images})
-    if len(used) == 1:
-        atomic_write_text(folder / "camera.json", json.dumps(cameras[used[0]].body))
-    else:
-        (folder / "cameras").mkdir()
-        for cid in used:
-            atomic_write_text(folder / "cameras" / f"{cid}.json", json.dumps(cameras[cid].body))
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["image", "camera"])
-        for im in images:
-            w.writerow([im.name, im.camera_id])
-        atomic_write_text(folder / "image_cameras.csv", buf.getvalue())
+    write_cameras(
+        folder,
+        {cid: cameras[cid].body for cid in used},
+        {im.name: im.camera_id for im in images},
+    )
     for im in images:
-        _link(storage.path(im.path), folder / "images" / im.name)
+        add_image(folder, im.name, storage.path(im.path))
     image_name = {i.id: i.name for i in images}
     point_name = {p.id: p.name for p in points}
-    atomic_write_text(
-        folder / "points.csv",
-        write_points_csv(
-            [
-                PointRecord(
-                    p.name,
-                    p.role,  # type: ignore[arg-type]
-                    p.X,
-                    p.Y,
-                    p.Z,
-                    p.components,  # type: ignore[arg-type]
-                    p.sigma_xy_m if p.sigma_xy_m is not None else 0.02,
-                    p.sigma_z_m if p.sigma_z_m is not None else 0.02,
-                )
-                for p in points
-            ]
-        ),
+    write_points(
+        folder,
+        [
+            PointRecord(
+                p.name,
+                p.role,  # type: ignore[arg-type]
+                p.X,
+                p.Y,
+                p.Z,
+                p.components,  # type: ignore[arg-type]
+                p.sigma_xy_m if p.sigma_xy_m is not None else 0.02,
+                p.sigma_z_m if p.sigma_z_m is not None else 0.02,
+            )
+            for p in points
+        ],
     )
-    atomic_write_text(
-        folder / "observations.csv",
-        write_observations_csv(
-            [
-                ImageObservation(
-                    image_name[o.image_id],
-                    point_name[o.point_id],
-                    o.col,
-                    o.row,
-                    o.sigma_px if o.sigma_px is not None else 0.5,
-                )
-                for o in obs
-            ]
-        ),
+    write_observations(
+        folder,
+        [
+            ImageObservation(
+                image_name[o.image_id],
+                point_name[o.point_id],
+                o.col,
+                o.row,
+                o.sigma_px if o.sigma_px is not None else 0.5,
+            )
+            for o in obs
+        ],
     )
-    fid = [(im.name, m, xy) for im in images if im.fiducials for m, xy in im.fiducials.items()]
-    if fid:
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["image", "mark", "col", "row"])
-        for name, mark, xy in fid:
-            w.writerow([name, mark, repr(float(xy[0])), repr(float(xy[1]))])
-        atomic_write_text(folder / "fiducials.csv", buf.getvalue())
-    approx = [im for im in images if im.approximate]
-    if approx:
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        cols = ["X", "Y", "Z", "sigma_position_m", "omega", "phi", "kappa", "sigma_angle"]
-        w.writerow(["image", *cols])
-        default_sigma = JobOptions.model_validate(job.options).default_gnss_sigma_m
-        for im in approx:
-            a = dict(im.approximate or {})
-            a.setdefault("sigma_position_m", default_sigma)
-            w.writerow([im.name, *("" if a.get(c) is None else repr(float(a[c])) for c in cols)])
-        atomic_write_text(folder / "approximate.csv", buf.getvalue())
+    write_fiducials(folder, {im.name: im.fiducials for im in images if im.fiducials})
+    default_sigma = JobOptions.model_validate(job.options).default_gnss_sigma_m
+    write_approximate(
+        folder,
+        {im.name: _approximate(im.approximate, default_sigma) for im in images if im.approximate},
+    )
     atomic_write_text(folder / ".complete", "")
+
+
+def _approximate(a: dict[str, Any], default_sigma_m: float) -> ApproximateOrientation:
+    """An image's stored approximate orientation (API.md "approximate-orientation": the
+    three angles come together or not at all), its sigma defaulting to the job's."""
+    angles = tuple(a.get(k) for k in ("omega", "phi", "kappa"))
+    sigma = a.get("sigma_position_m")
+    return ApproximateOrientation(
+        X=float(a["X"]),
+        Y=float(a["Y"]),
+        Z=float(a["Z"]),
+        sigma_position_m=float(default_sigma_m if sigma is None else sigma),
+        angles=None if None in angles else tuple(float(v) for v in angles),  # type: ignore[arg-type]
+        sigma_angle=None if a.get("sigma_angle") is None else float(a["sigma_angle"]),
+    )
 
 
 # ----------------------------------------------------------------------------- results
@@ -371,7 +356,7 @@ def run_job(
         beat.update("ingest", 0.0)
         try:
             options = pipeline_options(job.options)
-            write_block(db, storage, job, WorkDir(workdir).block)
+            write_job_block(db, storage, job, WorkDir(workdir).block)
             inputs = read_block(WorkDir(workdir).block)
             result = run_pipeline(
                 inputs,

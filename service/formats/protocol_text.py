@@ -21,7 +21,9 @@ the "průměr" row of "Radiální zkreslení")::
     průměr  0   1   1 ...        (the mean)
 
 Read with :func:`read_protocol_text`, written with :func:`write_protocol_text`; writing then
-reading gives an equal :class:`~service.photogrammetry.calibration.CameraCalibration`.
+reading gives an equal :class:`~service.photogrammetry.calibration.CameraCalibration`. The seed's
+protocol itself, as it stands in the seed, is :func:`lmk15_protocol_text` (the package data file
+``service/formats/data/lmk15_protocol.txt``).
 
 What the reader accepts:
 
@@ -47,6 +49,7 @@ import re
 import unicodedata
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from importlib import resources
 
 import numpy as np
 
@@ -57,7 +60,23 @@ from service.photogrammetry.calibration import (
     DistortionTable,
 )
 
-__all__ = ["ProtocolSyntaxError", "read_protocol_text", "write_protocol_text"]
+__all__ = [
+    "LMK15_PROTOCOL_FILE",
+    "ProtocolSyntaxError",
+    "lmk15_protocol_text",
+    "read_protocol_text",
+    "write_protocol_text",
+]
+
+#: The seed's LMK 15 no. 263790 A protocol (08.12.2003), relative to this package.
+LMK15_PROTOCOL_FILE = "data/lmk15_protocol.txt"
+
+
+def lmk15_protocol_text() -> str:
+    """The seed's calibration protocol of the LMK 15 no. 263790 A (08.12.2003), verbatim from
+    the seed (section "Určení prvků vnitřní orientace"): the one copy, read by everything that
+    needs it (``aerotri synth``, the tests, the benchmarks)."""
+    return resources.files("service.formats").joinpath(LMK15_PROTOCOL_FILE).read_text("utf-8")
 
 
 class ProtocolSyntaxError(CalibrationError):

@@ -1,5 +1,6 @@
 """aerotri's photogrammetry core: pure numpy/scipy (numba for compiled kernels), no storage,
-no web, no pycolmap.
+no web, no pycolmap. The synthetic blocks and scans built on it are in
+:mod:`service.synthetic`.
 
 - :mod:`.rotation`, :mod:`.collinearity`: the conventions of CONVENTIONS.md (shared docs).
 - :mod:`.transforms2d`, :mod:`.similarity3d`: plane and spatial transforms by least squares.
@@ -7,6 +8,5 @@ no web, no pycolmap.
 - :mod:`.calibration`, :mod:`.distortion`, :mod:`.interior`: calibration protocols, lens
   distortion, fiducial detection and the per-image interior orientation.
 - :mod:`.bundle`: the bundle block adjustment (problem, solver, statistics).
-- :mod:`.simulate`, :mod:`.synthetic_scan`: seeded synthetic blocks and film scans with truth.
 - :mod:`.errors`: the one error tree of the library.
 """

@@ -7,7 +7,9 @@ and the 2D transform from the scan to the calibrated fiducial frame is fitted fo
 equivalent:
 
 1. :func:`detect_fiducials` finds the marks in a scan to sub-pixel, reading only windows of
-   the image (a :class:`WindowReader`), so that a 15000 x 15000 scan is never decoded whole.
+   the image through a :class:`WindowReader` (the pipeline's stage decodes each scan whole
+   with OpenCV and reads windows of that array; a reader that decodes windows only, such as
+   the benchmarks' synthetic scans, works unchanged).
 2. :func:`fit_interior` fits the transform pixel -> image mm (affine by default) with the
    residual of every mark and names the marks it rejects.
 3. :class:`InteriorOrientation` maps pixels to ideal image coordinates (transform, then the
@@ -136,9 +138,10 @@ class WindowReader(Protocol):
 
     ``shape`` is ``(rows, cols)`` or ``(rows, cols, channels)``; ``read(row0, row1, col0, col1)``
     returns the pixels ``[row0:row1, col0:col1]`` (``0 <= row0 < row1 <= rows``, likewise for
-    the columns) as an array of shape ``(row1 - row0, col1 - col0[, channels])``. The pipeline
-    provides one over TIFF tiles or strips; :class:`ArrayWindowReader` wraps an array or a
-    ``numpy.memmap``.
+    the columns) as an array of shape ``(row1 - row0, col1 - col0[, channels])``.
+    :class:`ArrayWindowReader` wraps an array or a ``numpy.memmap``; the pipeline uses it over
+    the whole scan decoded by OpenCV (workers/stages/interior.py), there is no TIFF tile or
+    strip reader. The synthetic scans of the tests and benchmarks render windows on demand.
     """
 
     @property

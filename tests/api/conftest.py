@@ -28,7 +28,7 @@ from api.app import create_app
 from service import repository as repo
 from service.config import Settings
 from service.db import Base, Database
-from tests.lmk15 import CALIBRATION, PROTOCOL
+from tests.lmk15 import CALIBRATION, TEXT
 from tests.postgres import pg_database
 
 with warnings.catch_warnings():
@@ -193,7 +193,7 @@ def digital_camera(name: str = "DSC 64x48") -> dict[str, Any]:
 
 
 def protocol_text() -> str:
-    return PROTOCOL.read_text("utf-8")
+    return TEXT
 
 
 PROJECT_BODY: dict[str, Any] = {

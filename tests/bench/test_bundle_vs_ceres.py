@@ -12,7 +12,7 @@ import pytest
 
 from bench.ceres_baseline import align_scale, solve_ceres
 from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
-from service.photogrammetry.simulate import large_block
+from service.synthetic.simulate import large_block
 
 pytestmark = pytest.mark.slow
 

@@ -19,7 +19,7 @@ from service.photogrammetry.rotation import (
     rotation_derivatives,
     rotation_matrix,
 )
-from service.photogrammetry.simulate import simulate_block
+from service.synthetic.simulate import simulate_block
 
 pytestmark = pytest.mark.slow
 

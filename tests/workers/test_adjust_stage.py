@@ -20,7 +20,7 @@ from service.photogrammetry.calibration import RadialCoefficients
 from service.photogrammetry.distortion import distortion_from_calibration
 from service.photogrammetry.interior import InteriorOrientation
 from service.photogrammetry.rotation import rotation_matrix
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from service.synthetic.simulate import SyntheticBlock, simulate_block
 from tests.service.photogrammetry.bundle.test_self_calibration import _camera
 from workers.block import BlockInputs
 from workers.options import PipelineOptions

@@ -1,7 +1,9 @@
-"""Reading a block folder: every error names the file, line, image or point."""
+"""Reading a block folder: every error names the file, line, image or point; writing one
+(workers.block.writer) gives a folder that reads back the same."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -10,18 +12,17 @@ import cv2
 import numpy as np
 import pytest
 
-from workers.block import read_block
+from service.formats.protocol_text import lmk15_protocol_text
+from tests.synth_cache import SynthCache
+from workers.block import read_block, write_block
 from workers.errors import InputError
-
-ROOT = Path(__file__).resolve().parents[1]
-PROTOCOL = ROOT / "data" / "lmk15_263790A.txt"
 
 
 def _block(tmp: Path) -> Path:
     (tmp / "images").mkdir(parents=True)
     for name in ("a.tif", "b.tif"):
         cv2.imwrite(str(tmp / "images" / name), np.zeros((20, 30), np.uint8))
-    shutil.copy(PROTOCOL, tmp / "camera.txt")
+    (tmp / "camera.txt").write_text(lmk15_protocol_text(), "utf-8")
     (tmp / "project.json").write_text(
         json.dumps({"crs": {"horizontal": "EPSG:25833", "vertical": "ellipsoidal"}})
     )
@@ -167,3 +168,69 @@ def test_bad_camera_folders_are_named(tmp_path: Path, change, message: str) -> N
     change(d)
     with pytest.raises(InputError, match=message):
         read_block(d)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def _with_extras(tmp: Path) -> Path:
+    """The block of _block in gon, with measured fiducials, GNSS/IMU and a ballpark datum."""
+    d = _block(tmp)
+    (d / "project.json").write_text(
+        json.dumps(
+            {
+                "crs": {"horizontal": "EPSG:25833", "vertical": "ellipsoidal"},
+                "angle_unit": "gon",
+                "allow_ballpark_vertical": True,
+            }
+        )
+    )
+    (d / "fiducials.csv").write_text("image,mark,col,row\na.tif,1,3.25,4.5\na.tif,2,7,8.125\n")
+    (d / "approximate.csv").write_text(
+        "image,X,Y,Z,sigma_position_m,omega,phi,kappa,sigma_angle\n"
+        "a.tif,460001.5,5550002.25,1800,0.1,0.5,-0.25,100,0.01\n"
+        "b.tif,460500,5550000,1801.125,0.05,,,,\n"
+    )
+    return d
+
+
+def _same_block(a: Path, b: Path) -> None:
+    x, y = read_block(a), read_block(b)
+    assert dataclasses.replace(y, root=x.root) == x
+
+
+@pytest.mark.parametrize("protocol_text", [False, True])
+@pytest.mark.parametrize("make", [_block, _with_extras, _two_cameras])
+def test_a_written_block_reads_back_the_same(tmp_path: Path, make, protocol_text: bool) -> None:  # type: ignore[no-untyped-def]
+    """write_block(read_block(x)) reads back equal to x, and writing that again gives the
+    same files (the writer's layout is a fixed point)."""
+    src = make(tmp_path / "src")
+    if protocol_text and (src / "cameras").exists():
+        # a digital camera has no protocol text: only film cameras are written as .txt
+        (src / "cameras" / "dmc.json").unlink()
+        (src / "image_cameras.csv").write_text("image,camera\na.tif,rmk\nb.tif,rmk\n")
+    once = write_block(tmp_path / "once", read_block(src), protocol_text=protocol_text)
+    _same_block(src, once)
+    twice = write_block(tmp_path / "twice", read_block(once), protocol_text=protocol_text)
+    _same_block(src, twice)
+    files = sorted(p.relative_to(once).as_posix() for p in once.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(twice).as_posix() for p in twice.rglob("*") if p.is_file())
+    for rel in files:
+        assert (once / rel).read_bytes() == (twice / rel).read_bytes(), rel
+    assert (once / "images" / "a.tif").read_bytes() == (src / "images" / "a.tif").read_bytes()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"seed": 3, "strips": 1, "images_per_strip": 2, "camera": "film", "scan_px": 300},
+        {"seed": 3, "camera": "digital", "scan_px": 300, "second_camera_px": 240},
+    ],
+    ids=["film", "two-cameras"],
+)
+def test_a_synthetic_block_reads_back_the_same(
+    tmp_path: Path, synth_blocks: SynthCache, options: dict[str, object]
+) -> None:
+    """The folder of ``aerotri synth`` (written by the same writers) round-trips too."""
+    src = synth_blocks.tables(**options)
+    _same_block(src, write_block(tmp_path / "copy", read_block(src)))

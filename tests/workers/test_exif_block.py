@@ -173,7 +173,7 @@ def test_submit_without_camera_and_the_worker_block_keep_approximate(
     from service.ids import new_id, utcnow
     from service.storage import Storage
     from tests.api.conftest import TestClient
-    from workers.worker import write_block as worker_block
+    from workers.worker import write_job_block as worker_block
 
     settings = Settings(data_dir=tmp_path / "data")
     app = create_app(settings)

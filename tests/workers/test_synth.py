@@ -21,7 +21,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from service.crs import LocalFrame, ProjectCRS
-from service.formats.protocol_text import read_protocol_text
+from service.formats.protocol_text import lmk15_protocol_text, read_protocol_text
 from service.photogrammetry.calibration import CameraCalibration
 from service.photogrammetry.collinearity import project
 from service.photogrammetry.distortion import distortion_from_calibration
@@ -31,7 +31,6 @@ from service.photogrammetry.rotation import rotation_matrix
 from workers.block import read_block
 from workers.synth import SynthOptions, plan_block, write_block
 
-DATA = Path(__file__).resolve().parents[1] / "data"
 FILM = dict(seed=3, strips=2, images_per_strip=3, scan_px=600, wrong_control=1)
 DIGITAL = dict(seed=4, strips=2, images_per_strip=3, scan_px=600, camera="digital")
 
@@ -145,7 +144,7 @@ def observation_residuals(folder: Path) -> np.ndarray:
 
 def test_protocol_text_reads_back_as_the_seed(film_dir: Path) -> None:
     written = read_protocol_text(text=(film_dir / "camera.txt").read_text(encoding="utf-8"))
-    seed = read_protocol_text(text=(DATA / "lmk15_263790A.txt").read_text(encoding="utf-8"))
+    seed = read_protocol_text(text=lmk15_protocol_text())
     assert written == seed
     assert written.focal_mm == 152.135
     assert written.principal_point_mm == (0.015, 0.006)

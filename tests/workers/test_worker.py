@@ -56,7 +56,7 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
     from service.storage import Storage
     from tests.lmk15 import CALIBRATION
     from workers.block import read_block
-    from workers.worker import write_block
+    from workers.worker import write_job_block
 
     db = open_database(f"sqlite:///{tmp_path / 'a.db'}")
     storage = Storage(tmp_path / "data")
@@ -131,7 +131,7 @@ def test_the_block_written_for_a_job_reads_back_as_the_project(tmp_path) -> None
         )
         s.add(job)
         s.commit()
-    write_block(db, storage, job, tmp_path / "block")
+    write_job_block(db, storage, job, tmp_path / "block")
     b = read_block(tmp_path / "block")
     assert (b.crs_horizontal, b.angle_unit) == ("EPSG:5514", "gon")
     assert b.images == ("d1.png", "f1.tif", "f2.tif")

@@ -93,6 +93,8 @@ def sfm_interior_orientations(
 
 
 def _read_gray(ctx: StageContext, name: str) -> np.ndarray:
+    """The whole image, decoded grey by OpenCV (the fiducial search then reads windows of
+    this array through ``as_window_reader``; no part of the file is read on its own)."""
     img = cv2.imread(str(ctx.inputs.image_dir / name), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise StageFailed(f"images/{name}: not readable", stage="interior")

@@ -10,6 +10,7 @@ from hypothesis import given
 
 from service.formats.protocol_text import (
     ProtocolSyntaxError,
+    lmk15_protocol_text,
     read_protocol_text,
     write_protocol_text,
 )
@@ -25,7 +26,7 @@ from ..photogrammetry.test_calibration import DIGITAL, LMK15, film_calibrations
 
 DATA = Path(__file__).resolve().parents[2] / "data"
 # Lines 181-210 of the seed, copied as they stand (tabs included).
-FIXTURE = (DATA / "lmk15_263790A.txt").read_text(encoding="utf-8")
+FIXTURE = lmk15_protocol_text()
 # The whole seed file (Czech lecture notes with the protocol in the middle).
 SEED_TEXT = (DATA / "seed_002_037342b321ca046f.txt").read_text(encoding="utf-8")
 

@@ -1,7 +1,7 @@
 """Fiducial detection and the per-image interior orientation, on synthetic scans with known truth.
 
 The scans are rendered through a known scan transform (rotation, film shrinkage, offset; see
-service.photogrammetry.synthetic_scan): the true pixel position of every mark is
+service.synthetic.scan): the true pixel position of every mark is
 ``pixel_from_film @ (x, y, 1)``, independent of the detector. Windows are rendered on demand
 (SyntheticScanReader), so a 20 um scan of 12500 x 12500 px costs only what the detector reads.
 JPEG is OpenCV's encoder and decoder applied to 8-aligned windows, which for a grey baseline
@@ -40,7 +40,7 @@ from service.photogrammetry.interior import (
     fit_interior,
     learn_mark,
 )
-from service.photogrammetry.synthetic_scan import (
+from service.synthetic.scan import (
     SyntheticScanReader,
     render_film_scan,
     scan_geometry,

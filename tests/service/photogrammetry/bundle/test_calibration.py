@@ -24,7 +24,7 @@ from service.photogrammetry.errors import (
     ShapeMismatch,
 )
 from service.photogrammetry.rotation import rotation_matrix
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from service.synthetic.simulate import SyntheticBlock, simulate_block
 
 ALL = ("focal", "principal_point", "radial", "decentring")
 PIXEL = 0.006  # mm: 4000 x 3000 px on 24 x 18 mm, a 12 MP frame

@@ -12,7 +12,7 @@ import pytest
 from service.photogrammetry.bundle.self_calibration import calibration_setup, calibration_table
 from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
 from service.photogrammetry.calibration import CameraCalibration
-from service.photogrammetry.simulate import simulate_block
+from service.synthetic.simulate import simulate_block
 
 
 def _camera(**extra: object) -> CameraCalibration:

@@ -10,7 +10,7 @@ from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
 from service.photogrammetry.bundle.solver import AdjustmentOptions, BundleResult, adjust
 from service.photogrammetry.errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
 from service.photogrammetry.similarity3d import fit_similarity3d
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from service.synthetic.simulate import SyntheticBlock, simulate_block
 
 NO_SNOOP = AdjustmentOptions(blunder_detection=False)
 
@@ -339,7 +339,7 @@ def _subset(p, keep):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize("method", ["banded", "sparse_lu", "pcg"])
 def test_linear_solvers_agree(method: str) -> None:
-    from service.photogrammetry.simulate import large_block
+    from service.synthetic.simulate import large_block
 
     p = large_block(n_images=60, rng_seed=1).problem
     g = int(np.argmax(np.abs(p.position[1] - p.position[0])))

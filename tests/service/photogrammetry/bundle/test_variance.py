@@ -2,7 +2,7 @@
 
 References: linear models with known group sigmas (closed-form least squares), a Gaussian
 leave-one-out on plain arrays, scipy's truncated normal distribution, and seeded synthetic
-blocks (service.photogrammetry.simulate) whose truth and noise are known.
+blocks (service.synthetic.simulate) whose truth and noise are known.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from service.photogrammetry.bundle.variance import (
     variance_factor,
 )
 from service.photogrammetry.errors import ShapeMismatch
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from service.synthetic.simulate import SyntheticBlock, simulate_block
 
 # ----------------------------------------------------------------------------------------------
 # Plain arrays.

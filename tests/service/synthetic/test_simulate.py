@@ -18,7 +18,7 @@ from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.collinearity import image_to_object
 from service.photogrammetry.errors import ShapeMismatch
 from service.photogrammetry.rotation import cam_from_world_from_rotation, rotation_matrix
-from service.photogrammetry.simulate import USABLE, large_block, simulate_block
+from service.synthetic.simulate import USABLE, large_block, simulate_block
 
 
 def _cv2_project(X: np.ndarray, C: np.ndarray, angles: np.ndarray, f: float, pp) -> np.ndarray:  # type: ignore[no-untyped-def]

@@ -27,9 +27,9 @@ from typing import Any, Literal, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validate import FloatArray, as_float_array, as_points, positive_scalar
-from .errors import DegenerateConfiguration, ShapeMismatch
-from .interior import FiducialMark
+from service.photogrammetry._validate import FloatArray, as_float_array, as_points, positive_scalar
+from service.photogrammetry.errors import DegenerateConfiguration, ShapeMismatch
+from service.photogrammetry.interior import FiducialMark
 
 __all__ = ["SyntheticScanReader", "render_film_scan", "scan_geometry"]
 
@@ -283,7 +283,8 @@ def _thinnest_mm(mark: FiducialMark) -> float:
 
 @dataclass(frozen=True, eq=False)
 class SyntheticScanReader:
-    """A :class:`~.interior.WindowReader` that renders each requested window on demand.
+    """A :class:`~service.photogrammetry.interior.WindowReader` that renders each requested
+    window on demand.
 
     ``render`` holds the keyword arguments of :func:`render_film_scan` except ``shape`` and
     ``window``. Reading a window costs rendering it only, so a 20 um scan of 12000 x 12000 px

@@ -26,16 +26,16 @@ from service.photogrammetry.errors import (
     ShapeMismatch,
 )
 from service.photogrammetry.interior import FiducialMark, InteriorOrientation, detect_fiducials
-from service.photogrammetry.render import (
+from service.photogrammetry.rotation import rotation_matrix
+from service.synthetic.render import (
     FilmFrame,
     GroundTexture,
     ground_texture,
     render_image,
     terrain_intersection,
 )
-from service.photogrammetry.rotation import rotation_matrix
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
-from service.photogrammetry.synthetic_scan import scan_geometry
+from service.synthetic.scan import scan_geometry
+from service.synthetic.simulate import SyntheticBlock, simulate_block
 
 # The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
 from tests.lmk15 import LMK, PPA

@@ -61,7 +61,7 @@ from service.formats.tables import (
 )
 from service.photogrammetry.calibration import CalibrationError, CameraCalibration
 
-from .errors import InputError
+from ..errors import InputError
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
 

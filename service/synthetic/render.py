@@ -3,11 +3,12 @@
 Every pixel is traced backwards (the inverse of the observation model, CONVENTIONS.md):
 
 1. pixel (col, row) -> ideal image coordinates (mm) by the image's
-   :class:`~.interior.InteriorOrientation` (film: the scan's 2D transform, then the camera's
-   distortion correction ``to_ideal``; digital: ``x' = (col - w/2) p``, ``y' = (h/2 - row) p``);
-   pixel centres at ``(j + 0.5, i + 0.5)`` (the top-left pixel's centre is (0.5, 0.5));
+   :class:`~service.photogrammetry.interior.InteriorOrientation` (film: the scan's 2D
+   transform, then the camera's distortion correction ``to_ideal``; digital:
+   ``x' = (col - w/2) p``, ``y' = (h/2 - row) p``); pixel centres at ``(j + 0.5, i + 0.5)``
+   (the top-left pixel's centre is (0.5, 0.5));
 2. ideal image point -> object-space ray ``R (x' - x0, y' - y0, -f)``
-   (:func:`.collinearity.image_rays`);
+   (:func:`service.photogrammetry.collinearity.image_rays`);
 3. ray -> terrain: the height of the intersection by the fixed-point iteration
    ``Z <- h(X(Z), Y(Z))`` with ``(X, Y)(Z) = C + (Z - Z0) d_xy / d_z`` (the iterative
    intersection of a ray with a DTM of monoplotting and orthophoto production, Kraus,
@@ -20,11 +21,11 @@ Every pixel is traced backwards (the inverse of the observation model, CONVENTIO
    pixel centre alone already matches SIFT features between images to 0.2 px RMS, the same as
    2 x 2 sub-samples, so the default is 1);
 5. film scans: the dark border outside the format, the data strip and the fiducial marks come
-   from :func:`.synthetic_scan.render_film_scan` through the same scan transform; then a mild
+   from :func:`.scan.render_film_scan` through the same scan transform; then a mild
    Gaussian blur (optics), Gaussian noise, rounding to uint8.
 
 The result is consistent with the forward model by construction: a ground point's
-collinearity projection (:func:`.collinearity.project`), taken to pixels by
+collinearity projection (:func:`service.photogrammetry.collinearity.project`), taken to pixels by
 ``InteriorOrientation.ideal_mm_to_pixel``, lands where the image shows that ground point.
 
 :class:`GroundTexture` is a deterministic, unbounded, procedural ground texture: lattice value
@@ -57,12 +58,13 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import RectBivariateSpline
 from scipy.ndimage import gaussian_filter
 
-from ._validate import FloatArray, as_float_array, as_points, positive_scalar
-from .collinearity import image_rays
-from .errors import DegenerateConfiguration, NoConvergence, ShapeMismatch
-from .interior import FiducialMark, InteriorOrientation
+from service.photogrammetry._validate import FloatArray, as_float_array, as_points, positive_scalar
+from service.photogrammetry.collinearity import image_rays
+from service.photogrammetry.errors import DegenerateConfiguration, NoConvergence, ShapeMismatch
+from service.photogrammetry.interior import FiducialMark, InteriorOrientation
+
+from .scan import render_film_scan
 from .simulate import Terrain
-from .synthetic_scan import render_film_scan
 
 __all__ = [
     "FilmFrame",
@@ -77,7 +79,7 @@ F32 = NDArray[np.float32]
 IntArray = NDArray[np.int64]
 U64 = NDArray[np.uint64]
 
-#: Radius of the uniform surround of a fiducial mark in :func:`.synthetic_scan.render_film_scan`
+#: Radius of the uniform surround of a fiducial mark in :func:`.scan.render_film_scan`
 #: (``1.6 d + 0.5`` mm for a mark of diameter ``d``): the scan's pixels there are kept.
 _SURROUND_DIAMETERS, _SURROUND_MM = 1.6, 0.5
 _TILE = 512  # texture tile: (_TILE + 1)^2 nodes, the last row/column shared with the neighbour
@@ -523,7 +525,7 @@ def terrain_intersection(
 @dataclass(frozen=True)
 class FilmFrame:
     """What a film scan shows besides the terrain (drawn by
-    :func:`.synthetic_scan.render_film_scan`).
+    :func:`.scan.render_film_scan`).
 
     Attributes
     ----------
@@ -694,7 +696,7 @@ def _film_composite(
     seed: int,
 ) -> F32:
     """Rows ``r0:r1`` of the terrain ``val`` with the scan's border, data strip and marks
-    (:func:`.synthetic_scan.render_film_scan`, noise-free) where the film shows them."""
+    (:func:`.scan.render_film_scan`, noise-free) where the film shows them."""
     cols = shape[1]
     scan = render_film_scan(
         shape=shape,

@@ -12,9 +12,10 @@ gets small random omega, phi and kappa deviations. The ground sampling distance 
 The terrain is a smooth analytic surface (a few plane waves and Gaussian hills, scaled to the
 requested peak-to-valley relief), so the height of every ground point is known exactly. Tie,
 control and check points lie on it; their image coordinates are the collinearity projections
-(:func:`.collinearity.project`, CONVENTIONS.md "Rotation") into every image whose usable format
-contains them. Tie point tracks can be shortened to a chosen length by keeping a random subset
-of the images that see the point. Noise, blunders and perturbed start values are then added.
+(:func:`service.photogrammetry.collinearity.project`, CONVENTIONS.md "Rotation") into every
+image whose usable format contains them. Tie point tracks can be shortened to a chosen length by
+keeping a random subset of the images that see the point. Noise, blunders and perturbed start
+values are then added.
 
 Every random part draws from its own stream of ``numpy.random.SeedSequence(rng_seed)``, so that
 switching one option (say, adding a blunder) leaves the others unchanged: the same seed with
@@ -30,11 +31,11 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validate import FloatArray, as_float_array, positive_scalar, readonly
-from .bundle.problem import BundleProblem, PointRole, problem_from_arrays
-from .collinearity import project
-from .errors import ShapeMismatch, TooFewPoints
-from .rotation import rotation_matrix
+from service.photogrammetry._validate import FloatArray, as_float_array, positive_scalar, readonly
+from service.photogrammetry.bundle.problem import BundleProblem, PointRole, problem_from_arrays
+from service.photogrammetry.collinearity import project
+from service.photogrammetry.errors import ShapeMismatch, TooFewPoints
+from service.photogrammetry.rotation import rotation_matrix
 
 __all__ = ["SyntheticBlock", "Terrain", "large_block", "simulate_block"]
 
@@ -896,7 +897,7 @@ def simulate_block(
     A0 = lay.angles + irng.normal(0.0, 1.0, (k, 3)) * np.deg2rad(initial_angle_sigma_deg)
     X0 = X_true + irng.normal(0.0, 1.0, (n, 3)) * float(initial_point_sigma_m)
     if initial_points == "intersect":
-        from .intersection import intersect
+        from service.photogrammetry.intersection import intersect
 
         X0 = np.array(
             intersect(
