@@ -46,7 +46,7 @@ from service.synthetic.scan import (
     scan_geometry,
 )
 
-# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
+# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (service/formats/data).
 from tests.lmk15 import LMK, PPA
 
 # Seed, "Radiální zkreslení", the mean row ("průměr"): r (mm), dr (um).

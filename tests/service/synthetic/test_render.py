@@ -37,7 +37,7 @@ from service.synthetic.render import (
 from service.synthetic.scan import scan_geometry
 from service.synthetic.simulate import SyntheticBlock, simulate_block
 
-# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
+# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (service/formats/data).
 from tests.lmk15 import LMK, PPA
 
 F_FILM = 152.135
