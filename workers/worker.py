@@ -19,7 +19,6 @@ keeps them, with what the failing stage was doing in its error (``context``).
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 import shutil
@@ -56,7 +55,8 @@ from .cache import StageCache
 from .errors import Cancelled, PipelineError
 from .options import AdjustmentSettings, InteriorOptions, MatchingOptions, PipelineOptions
 from .pipeline import PipelineStatus, run_pipeline
-from .store import StageStore, WorkDir, atomic_write_bytes, atomic_write_text
+from .stages.report import write_tie_points
+from .store import StageStore, WorkDir, atomic_write_text
 
 log = logging.getLogger("aerotri.worker")
 
@@ -175,30 +175,19 @@ def _approximate(a: dict[str, Any], default_sigma_m: float) -> ApproximateOrient
 def collect_results(
     workdir: Path, crs: dict[str, Any], angle_unit: str, data_root: Path
 ) -> joblife.JobResults:
-    """The finished pipeline's output as result rows, and the tie points file."""
+    """The finished pipeline's output as result rows, and the tie points file (written by the
+    report stage, as for ``aerotri process``; again here for a work folder whose report stage
+    ran before the stage wrote it)."""
     store = StageStore(workdir)
-    adj, arrays = store.load("adjust")
+    adj, _ = store.load("adjust")
     rep, _ = store.load("report")
     interior = store.load("interior")[0]["images"]
-    names = [e["image"] for e in adj["exterior"]]
-    xyz = arrays.get("tie_points", np.zeros((0, 3)))
-    tp = arrays.get("tie_obs_point", np.zeros(0, np.int64))
-    ti = arrays.get("tie_obs_image", np.zeros(0, np.int64))
-    counts = np.bincount(tp, minlength=len(xyz)) if len(xyz) else np.zeros(0, np.int64)
-    keep = counts >= 2
-    new_index = np.cumsum(keep) - 1
-    sel = keep[tp] if len(tp) else np.zeros(0, bool)
-    buf = io.BytesIO()
-    np.savez(
-        buf,
-        xyz=xyz[keep],
-        images=counts[keep].astype(np.int64),
-        obs_point=new_index[tp[sel]].astype(np.int64),
-        obs_image=ti[sel].astype(np.int64),
-        image_names=np.array(names, dtype=str),
-    )
     tie_file = WorkDir(workdir).tie_points
-    atomic_write_bytes(tie_file, buf.getvalue())
+    if tie_file.is_file():
+        with np.load(tie_file) as npz:
+            tie_count = int(npz["images"].shape[0])
+    else:
+        tie_count = write_tie_points(store, tie_file)
     report = {k: v for k, v in rep.items() if not k.startswith("_")}
     return joblife.JobResults(
         crs=crs,
@@ -208,7 +197,7 @@ def collect_results(
         exterior=adj["exterior"],
         points=adj["points"],
         tie_points_file=str(tie_file.relative_to(data_root)),
-        tie_points_count=int(keep.sum()),
+        tie_points_count=tie_count,
     )
 
 

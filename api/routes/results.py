@@ -4,10 +4,8 @@ and the error)"""
 
 from __future__ import annotations
 
-import csv
 import functools
 import html
-import io
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -33,8 +31,6 @@ from ._common import problems
 
 router = APIRouter(prefix="/v1/jobs/{job_id}/results", tags=["results"])
 
-EO_COLUMNS = ("X", "Y", "Z", "omega", "phi", "kappa")
-
 
 def _exterior(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
     _, res = repo.get_result(s, job_id)
@@ -53,10 +49,6 @@ def _exterior(s: Session, job_id: str) -> tuple[Result, list[dict[str, Any]]]:
         for r in repo.result_exterior(s, job_id)
     ]
     return res, items
-
-
-def _csv_cell(v: Any) -> str:
-    return "" if v is None else repr(float(v)) if isinstance(v, float) else str(v)
 
 
 @router.get(
@@ -78,22 +70,11 @@ def exterior_orientation(
     """One item per oriented image, in the project CRS and angle unit, with sigmas."""
     res, items = _exterior(s, job_id)
     if format == "csv":
-        head = ["image", "image_id", *EO_COLUMNS, *(f"sigma_{c}" for c in EO_COLUMNS)]
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")  # quotes an image name with a comma
-        w.writerow(head)
-        for e in items:
-            w.writerow(
-                [
-                    e["image"],
-                    e["image_id"] or "",
-                    *(_csv_cell(e[c]) for c in EO_COLUMNS),
-                    *(_csv_cell(e["sigma"][c]) for c in EO_COLUMNS),
-                ]
-            )
-        return PlainTextResponse(buf.getvalue(), media_type="text/csv")
+        return PlainTextResponse(
+            exports.exterior_csv(exterior=items, image_ids=True), media_type="text/csv"
+        )
     if format == "opk":
-        note = f"{res.crs['horizontal']} + {res.crs['vertical']}"
+        note = exports.crs_note(res.crs)
         return PlainTextResponse(
             exports.exterior_opk(exterior=items, angle_unit=res.angle_unit, note=note)
         )

@@ -1,8 +1,16 @@
-"""Tie points of an adjusted block as CSV, LAS 1.4 and PLY (API.md ``results/tie-points``).
+"""The result files of an adjusted block: the exterior orientation as CSV and OPK, the control
+and check point residuals as CSV, the tie points as CSV, LAS 1.4 and PLY. One exporter per
+format, used by the report stage (the files of ``results/`` that the worker and ``aerotri
+process`` write) and by the API's result routes (API.md ``results/...``).
 
-All three take the adjusted tie point coordinates ``xyz`` (``(n, 3)``, columns X, Y, Z in the
-project CRS, metres for a projected CRS) and ``images``, the number of images that observe each
-point (``(n,)``, integers >= 0). They return the file's content and do no IO.
+Exterior orientation (:func:`exterior_csv`, :func:`exterior_opk`): one row per oriented image,
+X, Y, Z in the project CRS, omega, phi, kappa in the project's angle unit (OPK: in degrees), and
+the CSV with their standard deviations; the API's CSV has the image's id after its name. The OPK
+comment line names the CRS (:func:`crs_note`).
+
+The tie point exporters take the adjusted tie point coordinates ``xyz`` (``(n, 3)``, columns X,
+Y, Z in the project CRS, metres for a projected CRS) and ``images``, the number of images that
+observe each point (``(n,)``, integers >= 0). They return the file's content and do no IO.
 
 - CSV: ``id,X,Y,Z,images``, coordinates written with Python's ``repr`` (the shortest text that
   reads back to the same double, so nothing is lost).
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import laspy
@@ -33,7 +42,21 @@ from pyproj.exceptions import CRSError
 
 from service.photogrammetry.rotation import AngleUnit, from_radians, to_radians
 
-__all__ = ["LAS_SCALE_M", "tie_points_csv", "tie_points_las", "tie_points_ply"]
+__all__ = [
+    "EO_COLUMNS",
+    "LAS_SCALE_M",
+    "RESULT_POINT_COLUMNS",
+    "crs_note",
+    "exterior_csv",
+    "exterior_opk",
+    "result_points_csv",
+    "tie_points_csv",
+    "tie_points_las",
+    "tie_points_ply",
+]
+
+#: The exterior orientation's columns after the image (and, from the API, its id).
+EO_COLUMNS = ("X", "Y", "Z", "omega", "phi", "kappa")
 
 #: LAS coordinate resolution in metres (for a projected or vertical CRS in metres).
 LAS_SCALE_M = 0.001
@@ -242,7 +265,7 @@ def tie_points_ply(*, xyz: np.ndarray, images: np.ndarray) -> bytes:
     return header.encode("ascii") + body.tobytes()
 
 
-def exterior_opk(*, exterior: list[dict[str, Any]], angle_unit: str, note: str = "") -> str:
+def exterior_opk(*, exterior: Sequence[Mapping[str, Any]], angle_unit: str, note: str = "") -> str:
     """The ``imageName X Y Z Omega Phi Kappa`` text that Pix4D and Metashape read.
 
     ``exterior`` holds the angles in ``angle_unit`` (the project's); the file has them in
@@ -259,3 +282,78 @@ def exterior_opk(*, exterior: list[dict[str, Any]], angle_unit: str, note: str =
             f"{e['image']} {e['X']:.4f} {e['Y']:.4f} {e['Z']:.4f} {om:.8f} {ph:.8f} {ka:.8f}"
         )
     return "\n".join(lines) + "\n"
+
+
+def crs_note(crs: Mapping[str, Any]) -> str:
+    """``"<horizontal> + <vertical>"``: the CRS as the OPK comment line names it."""
+    return f"{crs['horizontal']} + {crs['vertical']}"
+
+
+def _csv_cell(v: Any) -> str:
+    """A CSV cell: floats by ``repr`` (they read back to the same double), None empty."""
+    return "" if v is None else repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def exterior_csv(*, exterior: Sequence[Mapping[str, Any]], image_ids: bool = False) -> str:
+    """The exterior orientation as CSV: ``image[,image_id],X,Y,Z,omega,phi,kappa,sigma_X,...,
+    sigma_kappa``, one row per item of ``exterior`` (image, X, Y, Z, omega, phi, kappa and their
+    ``sigma``; ``image_id`` with ``image_ids``, empty where it is None). An image name with a
+    comma is quoted."""
+    head = ["image", *(["image_id"] if image_ids else []), *EO_COLUMNS]
+    head += [f"sigma_{c}" for c in EO_COLUMNS]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(head)
+    for e in exterior:
+        w.writerow(
+            [
+                e["image"],
+                *([e["image_id"] or ""] if image_ids else []),
+                *(_csv_cell(e[c]) for c in EO_COLUMNS),
+                *(_csv_cell(e["sigma"][c]) for c in EO_COLUMNS),
+            ]
+        )
+    return buf.getvalue()
+
+
+#: The columns of :func:`result_points_csv`.
+RESULT_POINT_COLUMNS = (
+    "name",
+    "role",
+    "used_as_control",
+    "X",
+    "Y",
+    "Z",
+    "adj_X",
+    "adj_Y",
+    "adj_Z",
+    "dX",
+    "dY",
+    "dZ",
+    "images",
+)
+
+
+def result_points_csv(points: Sequence[Mapping[str, Any]]) -> str:
+    """Control and check points after the adjustment as CSV (:data:`RESULT_POINT_COLUMNS`):
+    the given coordinates, the adjusted ones and the residual adjusted - given (empty when the
+    point was not adjusted), and the number of images that measured it."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(RESULT_POINT_COLUMNS)
+    for p in points:
+        a, r, g = p["adjusted"], p["residual"], p["given"]
+        w.writerow(
+            [
+                p["name"],
+                p["role"],
+                p["used_as_control"],
+                g["X"],
+                g["Y"],
+                g["Z"],
+                *(["", "", ""] if a is None else [a["X"], a["Y"], a["Z"]]),
+                *(["", "", ""] if r is None else [r["dX"], r["dY"], r["dZ"]]),
+                p["images"],
+            ]
+        )
+    return buf.getvalue()

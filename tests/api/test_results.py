@@ -1,5 +1,6 @@
 """Results of a succeeded job, written by service.jobs.claim + succeed with hand-made
-JobResults and a tie points file laid out as workers/worker.py collect_results writes it."""
+JobResults and a tie points file laid out as the report stage writes it
+(workers/stages/report.py write_tie_points)."""
 
 from __future__ import annotations
 

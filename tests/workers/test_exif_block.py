@@ -226,6 +226,14 @@ def test_exif_block_end_to_end_with_aerotri_process(tmp_path: Path) -> None:
         app, ["process", str(block), "--out", str(out), "--max-features", "3000"]
     )
     assert r.exit_code == 0, r.output
+    # the result files of a worker's job (the report stage writes them for both)
+    assert sorted(p.name for p in (out / "results").iterdir()) == [
+        "exterior.csv",
+        "exterior.opk",
+        "points.csv",
+        "report.json",
+        "tie_points.npz",
+    ]
     rep = json.loads((out / "results/report.json").read_text())
     assert rep["oriented_images"] == rep["images"] == 8
     assert any("comes from EXIF" in w and "approximate" in w for w in rep["warnings"])

@@ -1,8 +1,15 @@
-"""The report's RMSE per role skips a component that was not given (workers.stages.report)."""
+"""The report's RMSE per role skips a component that was not given (workers.stages.report), and
+the points CSV leaves it empty (service.formats.exports)."""
 
 from __future__ import annotations
 
-from workers.stages.report import points_csv, summary
+from pathlib import Path
+
+import numpy as np
+
+from service.formats.exports import result_points_csv
+from workers.stages.report import summary, write_tie_points
+from workers.store import StageStore
 
 
 def test_rmse_skips_components_not_given() -> None:
@@ -17,7 +24,7 @@ def test_rmse_skips_components_not_given() -> None:
     s = summary(pts)["control"]
     assert (s["rmse_X"], s["rmse_Y"], s["rmse_Z"], s["count"]) == (0.5, 1.0, 0.02, 2)
     assert summary(pts)["check"]["rmse_X"] is None
-    lines = points_csv(pts).splitlines()
+    lines = result_points_csv(pts).splitlines()
     assert lines[1].split(",")[5] == ""  # the Z not given is an empty cell
 
 
@@ -39,3 +46,26 @@ def test_two_points_at_the_same_spot_of_an_image_are_named() -> None:
     assert len(ctx.warnings) == 1
     assert "'A' and 'B'" in ctx.warnings[0]
     assert "'i1.tif'" in ctx.warnings[0]
+
+
+def test_tie_points_file_keeps_the_points_of_two_or_more_images(tmp_path: Path) -> None:
+    """results/tie_points.npz (written by the report stage for the worker and aerotri process
+    alike): the points seen in 2+ images, renumbered, with their observations."""
+    store = StageStore(tmp_path)
+    store.save(
+        "adjust",
+        {"exterior": [{"image": "a.tif"}, {"image": "b.tif"}, {"image": "c.tif"}]},
+        {
+            "tie_points": np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]),
+            "tie_obs_point": np.array([0, 0, 1, 2, 2, 2]),
+            "tie_obs_image": np.array([0, 1, 0, 0, 1, 2]),
+        },
+    )
+    path = tmp_path / "results" / "tie_points.npz"
+    assert write_tie_points(store, path) == 2
+    with np.load(path) as npz:
+        assert npz["xyz"].tolist() == [[0.0, 0.0, 0.0], [2.0, 2.0, 2.0]]
+        assert npz["images"].tolist() == [2, 3]
+        assert npz["obs_point"].tolist() == [0, 0, 1, 1, 1]
+        assert npz["obs_image"].tolist() == [0, 1, 0, 1, 2]
+        assert npz["image_names"].tolist() == ["a.tif", "b.tif", "c.tif"]

@@ -1,19 +1,23 @@
-"""Stage 8, report: the statistics and the exports (exterior orientation CSV and OPK, point
-residuals CSV, the JSON report)."""
+"""Stage 8, report: the statistics and the result files of ``results/``, the same for the
+worker and ``aerotri process``: exterior.csv and exterior.opk (the exterior orientation),
+points.csv (control and check point residuals), tie_points.npz (the tie points for the API's
+exports) and report.json (the report, written here only; the API serves the same report from
+the job's result and renders its HTML page from it on request). The exporters are
+service.formats.exports, the API's too."""
 
 from __future__ import annotations
 
-import csv
 import io
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from service.formats.exports import exterior_opk
+from service.formats.exports import crs_note, exterior_csv, exterior_opk, result_points_csv
 
 from ..pipeline import StageContext
-from ..store import atomic_write_text
+from ..store import StageStore, atomic_write_bytes, atomic_write_text
 
 
 def _rmse(values: list[dict[str, float]], key: str) -> float | None:
@@ -40,52 +44,30 @@ def summary(points: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def exterior_csv(exterior: list[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    cols = ["X", "Y", "Z", "omega", "phi", "kappa"]
-    w.writerow(["image", *cols, *[f"sigma_{c}" for c in cols]])
-    for e in exterior:
-        w.writerow([e["image"], *[repr(e[c]) for c in cols], *[repr(e["sigma"][c]) for c in cols]])
-    return buf.getvalue()
-
-
-def points_csv(points: list[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(
-        [
-            "name",
-            "role",
-            "used_as_control",
-            "X",
-            "Y",
-            "Z",
-            "adj_X",
-            "adj_Y",
-            "adj_Z",
-            "dX",
-            "dY",
-            "dZ",
-            "images",
-        ]
+def write_tie_points(store: StageStore, path: Path) -> int:
+    """The adjusted tie points seen in 2 or more images, with their observations and the image
+    names, as ``path`` (``results/tie_points.npz``: xyz, images, obs_point, obs_image,
+    image_names; read by the API's tie point exports). Returns the number of points."""
+    adj, arrays = store.load("adjust")
+    names = [e["image"] for e in adj["exterior"]]
+    xyz = arrays.get("tie_points", np.zeros((0, 3)))
+    tp = arrays.get("tie_obs_point", np.zeros(0, np.int64))
+    ti = arrays.get("tie_obs_image", np.zeros(0, np.int64))
+    counts = np.bincount(tp, minlength=len(xyz)) if len(xyz) else np.zeros(0, np.int64)
+    keep = counts >= 2
+    new_index = np.cumsum(keep) - 1
+    sel = keep[tp] if len(tp) else np.zeros(0, bool)
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        xyz=xyz[keep],
+        images=counts[keep].astype(np.int64),
+        obs_point=new_index[tp[sel]].astype(np.int64),
+        obs_image=ti[sel].astype(np.int64),
+        image_names=np.array(names, dtype=str),
     )
-    for p in points:
-        a, r, g = p["adjusted"], p["residual"], p["given"]
-        w.writerow(
-            [
-                p["name"],
-                p["role"],
-                p["used_as_control"],
-                g["X"],
-                g["Y"],
-                g["Z"],
-                *(["", "", ""] if a is None else [a["X"], a["Y"], a["Z"]]),
-                *(["", "", ""] if r is None else [r["dX"], r["dY"], r["dZ"]]),
-                p["images"],
-            ]
-        )
-    return buf.getvalue()
+    atomic_write_bytes(path, buf.getvalue())
+    return int(keep.sum())
 
 
 def report(ctx: StageContext) -> None:
@@ -131,11 +113,15 @@ def report(ctx: StageContext) -> None:
         "warnings": warnings,
     }
     out = ctx.paths.results
-    atomic_write_text(out / "exterior.csv", exterior_csv(adj["exterior"]))
+    crs = {"horizontal": ctx.inputs.crs_horizontal, "vertical": ctx.inputs.crs_vertical}
+    atomic_write_text(out / "exterior.csv", exterior_csv(exterior=adj["exterior"]))
     atomic_write_text(
         out / "exterior.opk",
-        exterior_opk(exterior=adj["exterior"], angle_unit=ctx.inputs.angle_unit),
+        exterior_opk(
+            exterior=adj["exterior"], angle_unit=ctx.inputs.angle_unit, note=crs_note(crs)
+        ),
     )
-    atomic_write_text(out / "points.csv", points_csv(adj["points"]))
+    atomic_write_text(out / "points.csv", result_points_csv(adj["points"]))
+    write_tie_points(ctx.store, ctx.paths.tie_points)
     atomic_write_text(out / "report.json", json.dumps(rep, indent=1))
     ctx.save(rep)

@@ -1,4 +1,5 @@
-"""Tie point exports: each file read back by an independent reader.
+"""Result exports: the tie points, each file read back by an independent reader; the exterior
+orientation CSV and OPK of the report stage and of the API (one exporter for both).
 
 LAS is read with laspy (coordinates within 0.5 mm, the rounding bound of scale 0.001 m);
 PLY is parsed with numpy from the PLY specification (doubles bit for bit); CSV with the csv
@@ -15,7 +16,14 @@ import numpy as np
 import pyproj
 import pytest
 
-from service.formats.exports import tie_points_csv, tie_points_las, tie_points_ply
+from service.formats.exports import (
+    crs_note,
+    exterior_csv,
+    exterior_opk,
+    tie_points_csv,
+    tie_points_las,
+    tie_points_ply,
+)
 
 
 def _block(n: int = 500, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
@@ -184,3 +192,54 @@ def test_ply_and_csv_refuse_nan() -> None:
         tie_points_csv(ids=np.array([1, 2]), xyz=bad, images=np.array([2, 2]))
     with pytest.raises(ValueError, match=r"^ids: "):
         tie_points_csv(ids=np.array([1]), xyz=bad[:1].repeat(2, 0), images=np.array([2, 2]))
+
+
+EXTERIOR = [
+    {
+        "image": 'strip 1, "west".tif',
+        "image_id": "img_1",
+        "X": 460100.125,
+        "Y": 5550000.1,
+        "Z": 1800.0,
+        "omega": 0.1,
+        "phi": -0.2,
+        "kappa": 100.0,
+        "sigma": {"X": 0.05, "Y": 0.05, "Z": 0.04, "omega": 1e-3, "phi": 1e-3, "kappa": 5e-4},
+    },
+    {
+        "image": "b.tif",
+        "image_id": None,
+        "X": 460700.123456,
+        "Y": 5550110.5,
+        "Z": 1801.25,
+        "omega": -0.25,
+        "phi": 0.5,
+        "kappa": 99.75,
+        "sigma": {"X": 0.1, "Y": 0.1, "Z": 0.2, "omega": 2e-3, "phi": 2e-3, "kappa": 1e-3},
+    },
+]
+
+
+@pytest.mark.parametrize("image_ids", [False, True])
+def test_exterior_csv_round_trip_exact(image_ids: bool) -> None:
+    """The results/ file (no ids) and the API's CSV (image_id after the image) are the same
+    exporter: every value by repr, a name with a comma quoted, a missing id empty."""
+    rows = list(csv.DictReader(io.StringIO(exterior_csv(exterior=EXTERIOR, image_ids=image_ids))))
+    cols = ["X", "Y", "Z", "omega", "phi", "kappa"]
+    head = ["image", *(["image_id"] if image_ids else []), *cols, *[f"sigma_{c}" for c in cols]]
+    assert list(rows[0]) == head
+    for row, e in zip(rows, EXTERIOR, strict=True):
+        assert row["image"] == e["image"]
+        assert all(float(row[c]) == e[c] for c in cols)
+        assert all(float(row[f"sigma_{c}"]) == e["sigma"][c] for c in cols)
+    if image_ids:
+        assert [r["image_id"] for r in rows] == ["img_1", ""]
+
+
+def test_exterior_opk_names_the_crs() -> None:
+    note = crs_note({"horizontal": "EPSG:25833", "vertical": "EPSG:7837"})
+    text = exterior_opk(exterior=EXTERIOR[1:], angle_unit="deg", note=note)
+    assert text.splitlines()[0] == (
+        "# imageName X Y Z Omega Phi Kappa (EPSG:25833 + EPSG:7837, angles in degrees)"
+    )
+    assert text.splitlines()[1].split()[0] == "b.tif"
