@@ -107,11 +107,12 @@ def write_job_block(db: Database, storage: Storage, job: Job, folder: Path) -> N
         allow_ballpark_vertical=project.allow_ballpark_vertical,
     )
     used = sorted({i.camera_id for i in images})
-    write_cameras(
-        folder,
-        {cid: cameras[cid].body for cid in used},
-        {im.name: im.camera_id for im in images},
-    )
+    if used:  # a project without images: read_block names that (images/: 0 image(s))
+        write_cameras(
+            folder,
+            {cid: cameras[cid].body for cid in used},
+            {im.name: im.camera_id for im in images},
+        )
     for im in images:
         add_image(folder, im.name, storage.path(im.path))
     image_name = {i.id: i.name for i in images}

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
+
 from service.options import JobOptions
 from workers.options import PipelineOptions
 from workers.worker import pipeline_options
@@ -251,3 +253,40 @@ def test_opk_files_are_in_degrees_whatever_the_project_unit() -> None:
             round(-50.0 * scale, 8),
             round(200.0 * scale, 8),
         ]
+
+
+def test_the_block_of_a_project_without_images_is_refused_by_the_reader(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """No image, so no camera file: read_block names what is missing (as before the writers)."""
+    from service import repository as repo
+    from service.db import Job, open_database
+    from service.ids import new_id, utcnow
+    from service.storage import Storage
+    from workers.block import read_block
+    from workers.errors import InputError
+    from workers.worker import write_job_block
+
+    db = open_database(f"sqlite:///{tmp_path / 'a.db'}")
+    storage = Storage(tmp_path / "data")
+    storage.ensure()
+    with db.session() as s:
+        p = repo.create_project(
+            s,
+            name="p",
+            horizontal="EPSG:5514",
+            vertical="ellipsoidal",
+            angle_unit="deg",
+            allow_ballpark_vertical=False,
+        )
+        job = Job(
+            id=new_id(),
+            project_id=p.id,
+            options={},
+            created_at=utcnow(),
+            timings={},
+            workdir=storage.job_rel(p.id, "j"),
+        )
+        s.add(job)
+        s.commit()
+    write_job_block(db, storage, job, tmp_path / "block")
+    with pytest.raises(InputError, match=r"images/: 0 image\(s\)"):
+        read_block(tmp_path / "block")
