@@ -2,8 +2,10 @@
 
 The first step of a film scan's interior orientation (CONVENTIONS.md, "Coordinate systems":
 pixel to image coordinates, film camera): :func:`detect_fiducials` finds the marks in a scan,
-reading only windows of the image (a :class:`WindowReader`), so that a 15000 x 15000 scan is
-never decoded whole; :mod:`.interior` then fits the transform pixel -> image mm from them
+reading only windows of the image through a :class:`WindowReader` (the pipeline's stage
+decodes each scan whole with OpenCV and reads windows of that array; a reader that decodes
+windows only, such as the benchmarks' synthetic scans, works unchanged); :mod:`.interior` then
+fits the transform pixel -> image mm from them
 (:func:`~.interior.fit_interior`).
 
 Pixel convention (CONVENTIONS.md): ``(col, row)``, col right, row down, the centre of the
@@ -119,9 +121,10 @@ class WindowReader(Protocol):
 
     ``shape`` is ``(rows, cols)`` or ``(rows, cols, channels)``; ``read(row0, row1, col0, col1)``
     returns the pixels ``[row0:row1, col0:col1]`` (``0 <= row0 < row1 <= rows``, likewise for
-    the columns) as an array of shape ``(row1 - row0, col1 - col0[, channels])``. The pipeline
-    provides one over TIFF tiles or strips; :class:`ArrayWindowReader` wraps an array or a
-    ``numpy.memmap``.
+    the columns) as an array of shape ``(row1 - row0, col1 - col0[, channels])``.
+    :class:`ArrayWindowReader` wraps an array or a ``numpy.memmap``; the pipeline uses it over
+    the whole scan decoded by OpenCV (workers/stages/interior.py), there is no TIFF tile or
+    strip reader. The synthetic scans of the tests and benchmarks render windows on demand.
     """
 
     @property

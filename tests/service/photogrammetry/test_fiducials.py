@@ -25,7 +25,7 @@ from service.photogrammetry.fiducials import (
     learn_mark,
 )
 from service.photogrammetry.interior import fit_interior
-from service.photogrammetry.synthetic_scan import (
+from service.synthetic.scan import (
     SyntheticScanReader,
     render_film_scan,
     scan_geometry,

@@ -21,9 +21,9 @@ from service.photogrammetry.errors import (
 )
 from service.photogrammetry.fiducials import detect_fiducials
 from service.photogrammetry.interior import InteriorOrientation, feature_mask, fit_interior
-from service.photogrammetry.synthetic_scan import scan_geometry
+from service.synthetic.scan import scan_geometry
 
-# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
+# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (service/formats/data).
 from tests.lmk15 import LMK, PPA
 from tests.service.photogrammetry.scans import DOT, JpegReader, errors_px, make_scan, truth_px
 

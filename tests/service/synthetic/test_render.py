@@ -27,18 +27,18 @@ from service.photogrammetry.errors import (
 )
 from service.photogrammetry.fiducials import FiducialMark, detect_fiducials
 from service.photogrammetry.interior import InteriorOrientation
-from service.photogrammetry.render import (
+from service.photogrammetry.rotation import rotation_matrix
+from service.synthetic.render import (
     FilmFrame,
     GroundTexture,
     ground_texture,
     render_image,
     terrain_intersection,
 )
-from service.photogrammetry.rotation import rotation_matrix
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
-from service.photogrammetry.synthetic_scan import scan_geometry
+from service.synthetic.scan import scan_geometry
+from service.synthetic.simulate import SyntheticBlock, simulate_block
 
-# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (tests/data).
+# The seed's LMK 15 no. 263790 A protocol: fiducials and PPA (service/formats/data).
 from tests.lmk15 import LMK, PPA
 
 F_FILM = 152.135

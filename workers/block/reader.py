@@ -62,7 +62,7 @@ from service.formats.tables import (
 )
 from service.photogrammetry.calibration import CalibrationError, CameraCalibration
 
-from .errors import InputError
+from ..errors import InputError
 
 
 @dataclass(frozen=True)
