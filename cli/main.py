@@ -43,12 +43,12 @@ def main(
 @app.command()
 def info() -> None:
     """Print the versions of aerotri and of the numeric libraries it uses."""
-    import pyproj
+    from service.crs import proj_versions
 
     v = {d: package_version(d) for d in ("aerotri", "numpy", "scipy", "pyproj")}
     typer.echo(f"aerotri {v['aerotri']}")
     typer.echo(f"numpy {v['numpy']}, scipy {v['scipy']}")
-    typer.echo(f"pyproj {v['pyproj']}, PROJ {pyproj.proj_version_str}")
+    typer.echo(f"pyproj {v['pyproj']}, PROJ {proj_versions()['proj']}")
 
 
 @app.command()

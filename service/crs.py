@@ -36,6 +36,7 @@ import math
 import os
 import re
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -813,3 +814,95 @@ def _geographic(
     out = np.column_stack([lon, lat])
     _check(name, np.where(np.isfinite(out), 0.0, np.inf), "to geographic coordinates")
     return out[:, 0], out[:, 1]
+
+
+# ------------------------------------------------------------------ small questions about CRSs
+# The rest of the service asks these instead of importing pyproj (an import-linter contract
+# keeps pyproj in this module).
+
+
+def proj_versions() -> dict[str, str]:
+    """The versions of PROJ and of pyproj (for ``/v1/info`` and ``aerotri info``)."""
+    import pyproj
+
+    return {"proj": str(pyproj.proj_version_str), "pyproj": str(pyproj.__version__)}
+
+
+def crs_name(definition: str) -> str | None:
+    """PROJ's name of a CRS definition (``"EPSG:25833"`` -> ``"ETRS89 / UTM zone 33N"``), None
+    when PROJ does not know it."""
+    try:
+        return str(CRS(definition).name) or None
+    except _PyprojCRSError:
+        return None
+
+
+def crs_wkt(definition: str) -> str:
+    """The WKT of a CRS definition (for a LAS file's coordinate system record).
+
+    Raises
+    ------
+    ValueError
+        Naming ``crs``: not a string, or a definition PROJ does not accept.
+    """
+    return str(_parse_definition(definition).to_wkt())
+
+
+def _parse_definition(definition: str) -> CRS:
+    if not isinstance(definition, str) or not definition.strip():
+        raise ValueError(f"crs: expected a CRS definition string, got {definition!r}")
+    try:
+        return CRS(definition)
+    except _PyprojCRSError as exc:
+        raise ValueError(f"crs: pyproj does not accept {definition!r}: {exc}") from None
+
+
+def is_geographic(definition: str) -> bool:
+    """Whether a CRS definition's horizontal part (of a compound CRS: the first) is geographic
+    (longitude, latitude in degrees).
+
+    Raises
+    ------
+    ValueError
+        Naming ``crs``: not a string, or a definition PROJ does not accept.
+    """
+    crs = _parse_definition(definition)
+    horizontal = crs.sub_crs_list[0] if crs.is_compound and crs.sub_crs_list else crs
+    return bool(horizontal.is_geographic)
+
+
+def horizontal_transform(
+    source: str, target: str
+) -> Callable[[float, float], tuple[float, float]] | None:
+    """The transform of horizontal coordinates (x, y in the axis order east/longitude first)
+    from the CRS ``source`` (projected or geographic; of a 3D CRS its 2D part) into the
+    horizontal CRS ``target``; None when the two are the same CRS (nothing to transform).
+    Heights are not transformed (a gcp_list.txt gives them in its own vertical datum).
+
+    Raises
+    ------
+    CRSError
+        ``source`` or ``target`` is not a CRS PROJ can read, or ``source`` is geocentric
+        (the message says which).
+    """
+    try:
+        src = CRS.from_user_input(source)
+    except _PyprojCRSError as exc:
+        raise CRSError(f"PROJ cannot read the CRS {source!r}") from exc
+    if src.is_geocentric:
+        raise CRSError(
+            f"the CRS {source!r} is geocentric; give the points in a projected or geographic CRS"
+        )
+    try:
+        dst = CRS.from_user_input(target)
+    except _PyprojCRSError as exc:
+        raise CRSError(f"PROJ cannot read the CRS {target!r}") from exc
+    if src.equals(dst, ignore_axis_order=False) or src.to_2d() == dst.to_2d():
+        return None
+    t = Transformer.from_crs(src.to_2d() if len(src.axis_info) > 2 else src, dst, always_xy=True)
+
+    def transform(x: float, y: float) -> tuple[float, float]:
+        e, n = t.transform(x, y)
+        return float(e), float(n)
+
+    return transform

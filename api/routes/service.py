@@ -44,14 +44,13 @@ def readyz(db: DatabaseDep, storage: StorageDep) -> Any:
 )
 def info(db: DatabaseDep) -> Info:
     """Versions of aerotri, pycolmap, COLMAP and PROJ; queue depth; workers seen."""
-    import pyproj
+    from service.crs import proj_versions
 
     versions = {
         "aerotri": package_version("aerotri"),
         "pycolmap": package_version("pycolmap"),
         "colmap": UNKNOWN,
-        "proj": pyproj.proj_version_str,
-        "pyproj": pyproj.__version__,
+        **proj_versions(),
     }
     with db.session() as s:
         queue = repo.queue_depth(s)

@@ -36,10 +36,9 @@ from typing import Any
 
 import laspy
 import numpy as np
-import pyproj
 from numpy.typing import NDArray
-from pyproj.exceptions import CRSError
 
+from service.crs import crs_wkt, is_geographic
 from service.photogrammetry.rotation import AngleUnit, from_radians, to_radians
 
 __all__ = [
@@ -132,20 +131,6 @@ def tie_points_csv(*, ids: np.ndarray, xyz: np.ndarray, images: np.ndarray) -> s
     return buf.getvalue()
 
 
-def _parse_crs(crs: str) -> pyproj.CRS:
-    if not isinstance(crs, str) or not crs.strip():
-        raise ValueError(f"crs: expected a CRS definition string, got {crs!r}")
-    try:
-        return pyproj.CRS(crs)
-    except CRSError as exc:
-        raise ValueError(f"crs: pyproj does not accept {crs!r}: {exc}") from None
-
-
-def _is_geographic(crs: pyproj.CRS) -> bool:
-    horizontal = crs.sub_crs_list[0] if crs.is_compound and crs.sub_crs_list else crs
-    return bool(horizontal.is_geographic)
-
-
 def tie_points_las(*, xyz: np.ndarray, images: np.ndarray, crs: str | None) -> bytes:
     """Tie points as a LAS 1.4 file, point data format 6.
 
@@ -180,9 +165,9 @@ def tie_points_las(*, xyz: np.ndarray, images: np.ndarray, crs: str | None) -> b
     """
     pts = _check_xyz(xyz)
     counts = _check_images(images, pts.shape[0], maximum=np.iinfo(np.uint16).max)
-    pcrs = None if crs is None else _parse_crs(crs)
+    wkt = None if crs is None else crs_wkt(crs)  # ValueError naming crs for a bad one
     scales = np.full(3, LAS_SCALE_M)
-    if pcrs is not None and _is_geographic(pcrs):
+    if crs is not None and is_geographic(crs):
         scales[:2] = _LAS_SCALE_DEG
     if pts.shape[0]:
         offsets = np.floor(pts.min(axis=0))
@@ -205,8 +190,11 @@ def tie_points_las(*, xyz: np.ndarray, images: np.ndarray, crs: str | None) -> b
             name="images", type=np.uint16, description="images observing the point"
         )
     )
-    if pcrs is not None:
-        header.add_crs(pcrs)
+    if wkt is not None:
+        # The coordinate system as OGC WKT, as LAS 1.4 wants for point format 6 (R15, 2.5;
+        # what laspy's add_crs writes for it).
+        header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(wkt))
+        header.global_encoding.wkt = True
     las = laspy.LasData(header)
     las.x = pts[:, 0]
     las.y = pts[:, 1]

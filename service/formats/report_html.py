@@ -30,12 +30,12 @@ from typing import Any, TypeGuard
 
 import jinja2
 import numpy as np
-import pyproj
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from pyproj.exceptions import CRSError
+
+from service.crs import crs_name, is_geographic
 
 __all__ = ["render_report_html"]
 
@@ -83,10 +83,7 @@ def _crs_label(value: Any) -> str:
     text = str(value)
     if text.lower() == "ellipsoidal":
         return "ellipsoidal heights"
-    try:
-        name = pyproj.CRS(text).name
-    except CRSError:
-        return text
+    name = crs_name(text)
     return text if not name or name == text else f"{text} ({name})"
 
 
@@ -94,12 +91,9 @@ def _is_geographic(value: Any) -> bool:
     if value is None:
         return False
     try:
-        crs = pyproj.CRS(str(value))
-    except CRSError:
+        return is_geographic(str(value))
+    except ValueError:
         return False
-    if crs.is_compound and crs.sub_crs_list:
-        crs = crs.sub_crs_list[0]
-    return bool(crs.is_geographic)
 
 
 # ----------------------------------------------------------------------------------------------

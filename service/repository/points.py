@@ -204,9 +204,7 @@ def import_gcp_list(
     the project keeps its height and components. ``sigma_xy_m``, ``sigma_z_m`` and ``role``
     apply to every point of the file (default: :data:`service.defaults.POINT_SIGMA_M` and
     control for a new point; a point already in the project keeps its own)."""
-    from pyproj import CRS, Transformer
-    from pyproj.exceptions import CRSError as ProjCRSError
-
+    from service.crs import CRSError, horizontal_transform
     from service.formats.gcp_list import read_gcp_list
 
     p = get_project(s, project_id)
@@ -215,23 +213,14 @@ def import_gcp_list(
     except TableError as exc:
         raise InvalidInput(str(exc), loc=["body", f"line {exc.line}"]) from exc
     try:
-        src = CRS.from_user_input(gcp.crs)
-    except ProjCRSError as exc:
-        raise InvalidInput(
-            f"gcp_list.txt line 1: PROJ cannot read the CRS {gcp.crs!r}", loc=["body", "line 1"]
-        ) from exc
-    if src.is_geocentric:
-        raise InvalidInput(
-            f"gcp_list.txt line 1: the CRS {gcp.crs!r} is geocentric; give the points in a "
-            "projected or geographic CRS",
-            loc=["body", "line 1"],
-        )
+        transform = horizontal_transform(gcp.crs, p.crs_horizontal)
+    except CRSError as exc:
+        raise InvalidInput(f"gcp_list.txt line 1: {exc}", loc=["body", "line 1"]) from exc
     for key, val in (("sigma_xy_m", sigma_xy_m), ("sigma_z_m", sigma_z_m)):
         if val is not None and not (math.isfinite(val) and 0 < val <= 1000):
             raise InvalidInput(f"{key}: must be > 0 and at most 1000 m", loc=["query", key])
     if role is not None and role not in ("control", "check"):
         raise InvalidInput("role: must be control or check", loc=["query", "role"])
-    dst = CRS.from_user_input(p.crs_horizontal)
     warnings: list[str] = []
     no_heights = all(m.Z == 0.0 for m in gcp.measurements)
     if no_heights:
@@ -253,20 +242,17 @@ def import_gcp_list(
         coords.setdefault(m.point, (m.X, m.Y, m.Z, m.line))
     names = list(coords)
     xyz = [coords[n][:3] for n in names]
-    if not src.equals(dst, ignore_axis_order=False) and src.to_2d() != dst.to_2d():
-        t = Transformer.from_crs(
-            src.to_2d() if len(src.axis_info) > 2 else src, dst, always_xy=True
-        )
+    if transform is not None:
         moved = []
         for x, y, z in xyz:
-            e, n = t.transform(x, y)
-            if not (math.isfinite(e) and math.isfinite(n)):
+            east, north = transform(x, y)
+            if not (math.isfinite(east) and math.isfinite(north)):
                 raise InvalidInput(
                     f"gcp_list.txt: point ({x}, {y}) cannot be transformed from "
                     f"{gcp.crs} into {p.crs_horizontal}",
                     loc=["body"],
                 )
-            moved.append((float(e), float(n), z))
+            moved.append((east, north, z))
         xyz = moved
         warnings.append(
             f"coordinates transformed from {gcp.crs} into {p.crs_horizontal} "

@@ -585,3 +585,52 @@ def test_exterior_covariance_to_the_crs_matches_a_monte_carlo() -> None:
     assert sd[4] > 1.3 * sd0[4]
     with pytest.raises(ShapeMismatch, match="covariance"):
         f.exterior_covariance_to_crs(xyz=xyz, angles=ang, covariance=cov)
+
+
+# ----------------------------------------------------------------- the small CRS questions
+
+
+def test_the_small_crs_questions_agree_with_pyproj() -> None:
+    """proj_versions, crs_name, crs_wkt, is_geographic: what pyproj itself says (the rest of
+    the service asks service.crs instead of importing pyproj)."""
+    import pyproj
+
+    from service.crs import crs_name, crs_wkt, is_geographic, proj_versions
+
+    assert proj_versions() == {"proj": pyproj.proj_version_str, "pyproj": pyproj.__version__}
+    assert crs_name("EPSG:25833") == pyproj.CRS("EPSG:25833").name == "ETRS89 / UTM zone 33N"
+    assert crs_name("not a crs") is None
+    assert crs_wkt("EPSG:5514") == pyproj.CRS("EPSG:5514").to_wkt()
+    assert is_geographic("EPSG:4326")
+    assert is_geographic("EPSG:4326+3855")  # compound: its horizontal part
+    assert not is_geographic("EPSG:5514+8357")
+    for bad in ("", "not a crs"):
+        with pytest.raises(ValueError, match="crs: "):
+            is_geographic(bad)
+        with pytest.raises(ValueError, match="crs: "):
+            crs_wkt(bad)
+
+
+def test_horizontal_transform_is_pyprojs_always_xy_transform() -> None:
+    """WGS 84 lon/lat -> UTM 33N against pyproj's transformer (1e-6 m); the same CRS (also as
+    its 3D or compound form) needs none; a geocentric or unreadable CRS is named."""
+    import pyproj
+
+    from service.crs import CRSError, horizontal_transform
+
+    t = horizontal_transform("EPSG:4326", "EPSG:25833")
+    assert t is not None
+    ref = pyproj.Transformer.from_crs("EPSG:4326", "EPSG:25833", always_xy=True)
+    for lon, lat in ((14.42, 50.08), (15.0, 49.0), (13.1, 51.2)):
+        e, n = t(lon, lat)
+        e0, n0 = ref.transform(lon, lat)
+        assert (e, n) == pytest.approx((e0, n0), abs=1e-6)
+    # A 3D geographic source is used through its 2D part.
+    t3 = horizontal_transform("EPSG:4979", "EPSG:25833")
+    assert t3 is not None
+    assert t3(14.42, 50.08) == pytest.approx(ref.transform(14.42, 50.08), abs=1e-6)
+    assert horizontal_transform("EPSG:25833", "EPSG:25833") is None
+    with pytest.raises(CRSError, match="geocentric"):
+        horizontal_transform("EPSG:4978", "EPSG:25833")
+    with pytest.raises(CRSError, match="PROJ cannot read the CRS 'nope'"):
+        horizontal_transform("nope", "EPSG:25833")
