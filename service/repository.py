@@ -38,6 +38,7 @@ from service.formats.tables import (
 )
 from service.photogrammetry.calibration import CalibrationError, CameraCalibration
 
+from .datum import datum_of, datum_refusal
 from .db.models import (
     ApiKey,
     Camera,
@@ -831,14 +832,12 @@ def create_job(
             f"project {p.name!r} has {n_images} image(s): at least 2 needed",
             loc=["project", "images"],
         )
-    control = (
-        s.scalar(
-            select(func.count(func.distinct(Observation.point_id)))
-            .join(Point, Point.id == Observation.point_id)
-            .where(Point.project_id == p.id, Point.role == "control")
-        )
-        or 0
-    )
+    control = s.scalars(
+        select(Point)
+        .where(Point.project_id == p.id, Point.role == "control")
+        .where(Point.id.in_(select(Observation.point_id)))
+        .order_by(Point.name)
+    ).all()
     gnss = (
         s.scalar(
             select(func.count())
@@ -847,10 +846,10 @@ def create_job(
         )
         or 0
     )
-    if control < 3 and gnss < 3:
+    verdict = datum_of(control, gnss)  # the datum rule, as at ingest and in absolute
+    if verdict.source is None:
         raise InvalidInput(
-            f"project {p.name!r} has {control} measured control point(s) and {gnss} image(s) "
-            "with GNSS positions: at least 3 control points, or GNSS positions, are needed",
+            f"project {p.name!r}: {datum_refusal(verdict, 'measured')}",
             loc=["project", "points"],
         )
     job_id = new_id()

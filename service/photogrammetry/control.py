@@ -22,12 +22,17 @@ Control points come with any mix of components (full ``xyz``, planimetric ``xy``
   tilt when heights are few, the rotation about the vertical or the scale when the control
   covers one corner (Foerstner & Wrobel, sec. 4.5, "datum and gauge"; Kraus,
   "Photogrammetry", vol. 2, sec. 4.5 on control distribution).
-:func:`control_geometry_defect` names a datum that control cannot fix at all.
+:func:`control_geometry_defect` names a datum that control cannot fix at all;
+:func:`datum_verdict` is the service's one datum rule (enough control, or else GNSS);
+:func:`place_by_control` puts a model into the target frame by its control (the robust
+similarity with the missing heights from the model, then the datum judged).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -39,12 +44,18 @@ from .rotation import skew
 from .similarity3d import Similarity3DFit, fit_similarity3d
 
 __all__ = [
+    "MIN_CONTROL_POINTS",
+    "MIN_GNSS_POSITIONS",
     "DatumAssessment",
+    "DatumVerdict",
+    "Placement",
     "RobustSimilarity",
     "WeakDirection",
     "assess_datum",
     "control_geometry_defect",
+    "datum_verdict",
     "fit_similarity_robust",
+    "place_by_control",
 ]
 
 BoolArray = NDArray[np.bool_]
@@ -82,10 +93,11 @@ def control_geometry_defect(*, target: ArrayLike, target_sigma: ArrayLike) -> st
             "not on one line (components 'xyz' or 'z'), or GNSS positions of the images"
         )
     if plan.sum() < 2:
+        free = "the plan position, " if not plan.any() else ""
         return (
-            f"{int(plan.sum())} control point(s) with planimetric coordinates: the rotation "
-            "about the vertical and the scale are undetermined; at least 2 are needed (3 or "
-            "more, spread over the block, for a check)"
+            f"{int(plan.sum())} control point(s) with planimetric coordinates: {free}the "
+            "rotation about the vertical and the scale are undetermined; at least 2 are needed "
+            "(3 or more, spread over the block, for a check)"
         )
 
     # Every point with a plan position (a height point's X, Y are its approximate position).
@@ -500,3 +512,188 @@ def assess_datum(
         tolerance_m=float(tolerance_m),
         collinearity=col,
     )
+
+
+# -- the datum rule ------------------------------------------------------------------------------
+
+#: The fewest control points that can fix a 7-parameter datum (3 not on one line, with heights).
+MIN_CONTROL_POINTS = 3
+#: The fewest GNSS positions of images that can fix it instead.
+MIN_GNSS_POSITIONS = 3
+
+
+@dataclass(frozen=True)
+class DatumVerdict:
+    """Whether control or GNSS can fix the datum (:func:`datum_verdict`).
+
+    Attributes
+    ----------
+    source : {"control", "gnss"} or None
+        What fixes the datum: the control when it can, else the GNSS positions when there
+        are enough; None when neither can.
+    control_defect : str or None
+        Why the control cannot fix the datum (None: it can).
+    n_control, n_gnss : int
+        The control points and GNSS positions counted.
+    """
+
+    source: Literal["control", "gnss"] | None
+    control_defect: str | None
+    n_control: int
+    n_gnss: int
+
+
+def datum_verdict(*, target: ArrayLike, target_sigma: ArrayLike, n_gnss: int) -> DatumVerdict:
+    """The datum rule: can this control, or else these GNSS positions, fix the datum?
+
+    The one rule of the service, asked at the job's submission, at ingest and in the
+    absolute stage (each with the control and GNSS it knows there: measured points, then
+    points intersected in the oriented images). The control fixes the datum with at least
+    :data:`MIN_CONTROL_POINTS` points and no defect of :func:`control_geometry_defect`
+    (heights at one point or more, 2 or more planimetric points, not all on one line in
+    plan); else :data:`MIN_GNSS_POSITIONS` GNSS positions of images fix it. A 7-parameter
+    similarity (3 shifts, 3 rotations, scale) needs plan coordinates at 2 points (plan shift,
+    rotation about the vertical, scale) and heights for the vertical shift and the tilts
+    (Kraus, "Photogrammetry", vol. 2, sec. 4.5); height-only control (components 'z') fixes
+    none of the plan parameters, so 3 height points alone are refused. How well a datum
+    that passes is fixed (e.g. heights at 2 points, control nearly on a line) is judged from
+    the fit by :func:`assess_datum`.
+
+    Parameters
+    ----------
+    target : (n, 3), target_sigma : (n,) or (n, 3)
+        As :func:`control_geometry_defect` (``inf`` sigma: the component is not given).
+    n_gnss : int
+        GNSS positions of images.
+    """
+    xt = np.asarray(target, dtype=np.float64).reshape(-1, 3)
+    n = xt.shape[0]
+    if n == 0:
+        defect: str | None = "no control point"
+    else:
+        defect = control_geometry_defect(target=xt, target_sigma=target_sigma)
+    if defect is None and n < MIN_CONTROL_POINTS:
+        defect = f"{n} control point(s), at least {MIN_CONTROL_POINTS} needed"
+    source: Literal["control", "gnss"] | None = None
+    if defect is None:
+        source = "control"
+    elif n_gnss >= MIN_GNSS_POSITIONS:
+        source = "gnss"
+    return DatumVerdict(source, defect, n, int(n_gnss))
+
+
+# -- placing a model by its control --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Placement:
+    """A model placed in the target frame by its control (:func:`place_by_control`).
+
+    Attributes
+    ----------
+    robust : RobustSimilarity
+        The tested similarity model -> target frame (its ``fit``, ``kept``, ``excluded``).
+    target : (n, 3)
+        The given coordinates in the target frame; a component not given holds the
+        model's value (heights) or the start's, so it is finite.
+    assessment : DatumAssessment
+        The datum judged on the kept points at the model's extent.
+    """
+
+    robust: RobustSimilarity
+    target: FloatArray
+    assessment: DatumAssessment
+
+
+def _identity(xyz: FloatArray) -> FloatArray:
+    return xyz
+
+
+def place_by_control(
+    *,
+    source: ArrayLike,
+    source_sigma: ArrayLike,
+    given: ArrayLike,
+    given_sigma: ArrayLike,
+    extent: ArrayLike,
+    source_gsd: float,
+    up: ArrayLike | None = None,
+    height_start: float = 0.0,
+    to_target: Callable[[FloatArray], FloatArray] = _identity,
+    from_target: Callable[[FloatArray], FloatArray] = _identity,
+) -> Placement:
+    """Put a model (its own arbitrary frame) into the target frame by its control.
+
+    The robust similarity (:func:`fit_similarity_robust`: each point tested by leaving it
+    out, against its stated sigma and the model point's precision) maps the model points
+    ``source`` onto their given coordinates, converted to the target frame by
+    ``to_target``. A height not given (planimetric control) starts at ``height_start`` and
+    is then taken from the model (the fit's prediction, back through ``from_target``) and
+    the similarity fitted once more: the target frame may be curved against the given one
+    (a local ENU frame against a projected CRS), so a planimetric point's target position
+    depends on its height. The datum is then judged (:func:`assess_datum`) at the model's
+    ``extent`` with the tolerance ``max(3 median stated sigma, 3 GSD)``.
+
+    Parameters
+    ----------
+    source : (n, 3), source_sigma : (n,) or (n, 3)
+        The control points in the model and their standard deviations (model units).
+    given : (n, 3), given_sigma : (n,) or (n, 3)
+        Their given coordinates (NaN where not given) and standard deviations (``inf``
+        where not given), in the frame of ``to_target``.
+    extent : (p, 3)
+        Points spanning the model (e.g. projection centres and tie points), model frame.
+    source_gsd : float
+        The model's ground sample distance (model units).
+    up : (3,), optional
+        The model's approximate up direction.
+    height_start : float
+        The height of a planimetric point before the first fit (given frame).
+    to_target, from_target : callable
+        ``(n, 3) -> (n, 3)``: the given frame to the target frame and back (default: the
+        same frame).
+
+    Returns
+    -------
+    Placement
+        ``assessment.undetermined`` says that the control does not fix the datum.
+
+    Raises
+    ------
+    TooFewPoints, DegenerateConfiguration, NoConvergence
+        From :func:`fit_similarity_robust`.
+    """
+    src = as_points("source", source, 3)
+    xyz = np.asarray(given, dtype=np.float64)
+    if xyz.shape != src.shape:
+        raise ShapeMismatch(f"given: expected shape {src.shape}, got {xyz.shape}")
+    ts = _sigmas("given_sigma", given_sigma, xyz.shape[0])
+
+    def target_of(z_fill: FloatArray) -> FloatArray:
+        filled = xyz.copy()
+        filled[:, 2] = np.where(np.isfinite(filled[:, 2]), filled[:, 2], z_fill)
+        return np.asarray(to_target(filled), dtype=np.float64)
+
+    def fit(target: FloatArray) -> RobustSimilarity:
+        return fit_similarity_robust(
+            source=src, target=target, target_sigma=ts, source_sigma=source_sigma, up=up
+        )
+
+    target = target_of(np.full(len(xyz), height_start))
+    rob = fit(target)
+    if not np.all(np.isfinite(xyz[:, 2])):
+        # the missing heights from the model, then once more (the frame's curvature)
+        target = target_of(np.asarray(from_target(rob.fit.apply(src)))[:, 2])
+        rob = fit(target)
+    f, kept = rob.fit, rob.kept
+    x = as_points("extent", extent, 3, minimum=1)
+    ext = f.translation + f.scale * x @ f.rotation.T
+    tk = ts[kept]
+    assessment = assess_datum(
+        fit=f,
+        target=np.where(np.isfinite(ts), target, np.nan)[kept],
+        target_sigma=tk,
+        extent=ext,
+        tolerance_m=max(3.0 * float(np.median(tk[np.isfinite(tk)])), 3.0 * (source_gsd * f.scale)),
+    )
+    return Placement(rob, readonly(target), assessment)

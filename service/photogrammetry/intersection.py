@@ -11,6 +11,8 @@ point, no Python loop per point).
 :func:`intersect_consensus` finds, for one point, the largest set of rays that agree by
 their own precision (all pairs as RANSAC hypotheses) and names the rays outside it, or says
 that there is no consensus (two rays that disagree: no test can say which one is wrong).
+:func:`intersect_measured` builds on it for a measured (control or check) point: the rays
+outside the consensus dropped unless within a floor, the kept rays intersected.
 """
 
 from __future__ import annotations
@@ -27,7 +29,14 @@ from . import _kernels
 from ._validate import FloatArray, as_float_array, as_points, readonly, weights_for
 from .errors import DegenerateConfiguration, NoConvergence, ShapeMismatch, TooFewPoints
 
-__all__ = ["IntersectionResult", "RayConsensus", "intersect", "intersect_consensus"]
+__all__ = [
+    "IntersectionResult",
+    "MeasuredPoint",
+    "RayConsensus",
+    "intersect",
+    "intersect_consensus",
+    "intersect_measured",
+]
 
 IntArray = NDArray[np.int64]
 
@@ -448,4 +457,122 @@ def intersect_consensus(
         readonly(stat),
         readonly(dist),
         crit2,
+    )
+
+
+# -- a measured point: consensus, a floor for dropping, the intersection of the kept rays ----
+
+
+@dataclass(frozen=True)
+class MeasuredPoint:
+    """One measured point's rays tested and the kept ones intersected
+    (:func:`intersect_measured`).
+
+    Attributes
+    ----------
+    consensus : RayConsensus
+        The consensus test of all its rays (status, per-ray statistic and residual).
+    kept : (m,) bool
+        The rays used: the consensus set and the rays outside it within ``floor_mm``; all
+        False when the rays have no consensus (``status`` ``no_consensus`` or
+        ``ambiguous``: the point cannot be intersected without a guess).
+    dropped : (k,) int
+        The rays left out (indices), each farther than the floor from the intersection of
+        the consensus rays and failing its test.
+    point : (3,) or None
+        The intersection of the kept rays (None without consensus).
+    cofactor : (3, 3) or None
+        Its a-priori covariance ``(J'PJ)^-1`` from the rays' sigmas.
+    """
+
+    consensus: RayConsensus
+    kept: NDArray[np.bool_]
+    dropped: IntArray
+    point: FloatArray | None
+    cofactor: FloatArray | None
+
+    @property
+    def status(self) -> ConsensusStatus:
+        return self.consensus.status
+
+
+def intersect_measured(
+    *,
+    image_mm: ArrayLike,
+    image_index: ArrayLike,
+    position: ArrayLike,
+    rotation: ArrayLike,
+    focal_mm: ArrayLike,
+    principal_point_mm: ArrayLike = (0.0, 0.0),
+    sigma_mm: ArrayLike,
+    floor_mm: ArrayLike = 0.0,
+    alpha: float = 0.001,
+) -> MeasuredPoint:
+    """Test one measured point's rays, drop the wrong ones and intersect the rest.
+
+    The rays' consensus (:func:`intersect_consensus`: the largest set that agrees by the
+    rays' own precision, so that a wrong ray cannot pull the intersection towards itself and
+    make a good one look worst) decides which rays are wrong; a ray outside the consensus
+    whose residual against the intersection of the consensus rays is within ``floor_mm`` is
+    kept all the same (a floor: a measurement is never dropped for less, e.g. when the
+    stated sigmas are optimistic). The kept rays are intersected with the weights
+    ``1 / sigma_mm**2`` (:func:`intersect`) when they differ from the consensus set.
+
+    Parameters
+    ----------
+    image_mm, image_index, position, rotation, focal_mm, principal_point_mm, sigma_mm, alpha
+        As :func:`intersect_consensus`.
+    floor_mm : scalar or (m,)
+        The residual (mm) up to which a ray is never dropped.
+
+    Returns
+    -------
+    MeasuredPoint
+
+    Raises
+    ------
+    TooFewPoints
+        Fewer than two rays from different images.
+    DegenerateConfiguration, NoConvergence
+        The kept rays cannot be intersected (from :func:`intersect`).
+    """
+    xy = as_points("image_mm", image_mm, 2)
+    m = xy.shape[0]
+    cons = intersect_consensus(
+        image_mm=xy,
+        image_index=image_index,
+        position=position,
+        rotation=rotation,
+        focal_mm=focal_mm,
+        principal_point_mm=principal_point_mm,
+        sigma_mm=sigma_mm,
+        alpha=alpha,
+    )
+    if cons.status in ("no_consensus", "ambiguous"):
+        none = np.zeros(0, dtype=np.int64)
+        return MeasuredPoint(cons, np.zeros(m, dtype=bool), none, None, None)
+    floor = np.broadcast_to(as_float_array("floor_mm", floor_mm), (m,))
+    # a NaN residual (not computed) is not within the floor
+    kept = cons.inliers | (np.nan_to_num(cons.residual_mm, nan=np.inf) <= floor)
+    point, cof = cons.point, cons.covariance
+    if point is None or cof is None or not np.array_equal(kept, cons.inliers):
+        sel = np.flatnonzero(kept)
+        sig = np.broadcast_to(as_float_array("sigma_mm", sigma_mm), (m,))
+        res = intersect(
+            image_mm=xy[sel],
+            point_index=np.zeros(sel.size, dtype=np.int64),
+            image_index=np.asarray(image_index)[sel],
+            position=position,
+            rotation=rotation,
+            focal_mm=focal_mm,
+            principal_point_mm=principal_point_mm,
+            weights=1.0 / sig[sel] ** 2,
+        )
+        point, cof = res.points[0], res.cofactor[0]
+    return MeasuredPoint(
+        cons,
+        kept,
+        np.flatnonzero(~kept).astype(np.int64),
+        readonly(np.asarray(point)),
+        readonly(np.asarray(cof)),
     )

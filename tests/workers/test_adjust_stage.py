@@ -1,9 +1,10 @@
 """The adjust stage (workers.stages.adjust) on hand-made outputs of the earlier stages: the
 self-calibration of an approximate camera from the SfM's refined camera, a calibrated camera
-kept fixed, the control measurements through the refined camera. The library pieces it calls
-are tested on plain arrays beside them (tests/service/photogrammetry/bundle/: the tie group's
-variance factor in test_variance.py, the calibration set-up and table in
-test_self_calibration.py)."""
+kept fixed, the control measurements through the refined camera (absolute converts them to
+ideal mm once, ``image_mm`` of ``control_observations``; adjust takes them as they are). The
+library pieces it calls are tested on plain arrays beside them
+(tests/service/photogrammetry/bundle/: the tie group's variance factor in test_variance.py, the
+calibration set-up and table in test_self_calibration.py)."""
 
 from __future__ import annotations
 
@@ -87,6 +88,7 @@ def _stage_inputs(
         for j, g in zip(ctrl, given, strict=True)
     )
     is_ctrl = np.isin(p.obs_point, ctrl)
+    sfm_io = io_ref if refined else io  # the SfM's camera: the tie and control pixels to mm
     control_obs = [
         {
             "image": names[p.obs_image[o]],
@@ -94,13 +96,15 @@ def _stage_inputs(
             "col": float(pix[o, 0]),
             "row": float(pix[o, 1]),
             "sigma_px": 0.25,
+            "image_mm": sfm_io.pixel_to_ideal_mm(pix[o : o + 1])[0].tolist(),
+            "sigma_mm": 0.25 * _P,
         }
         for o in np.flatnonzero(is_ctrl)
     ]
     tie = ~is_ctrl
     tie_pts = np.unique(p.obs_point[tie])
     local_index = np.searchsorted(tie_pts, p.obs_point[tie])
-    tie_mm = (io_ref if refined else io).pixel_to_ideal_mm(pix[tie])
+    tie_mm = sfm_io.pixel_to_ideal_mm(pix[tie])
     store = StageStore(tmp_path)
     store.save(
         "interior", {"images": {n: {"mm_per_px": _P, "interior": io.to_dict()} for n in names}}

@@ -1,45 +1,43 @@
 """Stage 6, absolute: the control points into the model, the model into the adjustment frame.
 
-1. Each control and check point's rays (pixels -> ideal mm by stage 2, with the SfM poses)
-   are tested for their consensus (service.photogrammetry.intersection.intersect_consensus:
-   every pair, then the largest set consistent by the rays' own precision, ``sigma_px`` of the
-   measurement and ``MODEL_PX`` of the SfM poses). Rays outside the consensus are dropped and
-   named (PITFALLS.md: mislabelled measurements are common) unless they are within
+1. Each control and check point's measurements (pixels -> ideal mm here, once, through the
+   SfM's cameras: the unit of ``control_observations`` that adjust reads) are tested and
+   intersected in the SfM model (service.photogrammetry.intersection.intersect_measured: the
+   consensus of its rays by their own precision, ``sigma_px`` of the measurement and
+   ``MODEL_PX`` of the SfM poses). Rays outside the consensus are dropped and named
+   (PITFALLS.md: mislabelled measurements are common) unless they are within
    ``control_observation_tolerance_px`` (a floor: a ray is never dropped for less). A point
    whose rays have no consensus (two rays that disagree: no test can say which is wrong;
    several equal sets) is left out and named with its images. Two points measured at the same
    spot of one image are named.
-2. The 7-parameter similarity model -> adjustment frame
-   (service.photogrammetry.control.fit_similarity_robust): closed-form start, any mix of
-   components, each point tested against the others with its stated sigma, its model point's
-   precision and a model deformation of one GSD; no fixed distance. Missing heights of
-   planimetric points (and the local frame's curvature for them) come from the model.
-3. The control's geometry is judged (service.photogrammetry.control.assess_datum): weak
-   directions are named in the warnings with their sigmas; a datum the control cannot fix
-   refuses the job with the reason.
+2. The datum rule (service.photogrammetry.control.datum_verdict, as at submission and
+   ingest): the control intersected here when it can fix the datum, else GNSS positions of 3
+   or more oriented images (the model's projection centres mapped onto them), else the job is
+   refused with the reason.
+3. The model is placed by it (service.photogrammetry.control.place_by_control): the robust
+   7-parameter similarity, each point tested against the others with its stated sigma, its
+   model point's precision and a model deformation of one GSD, no fixed distance; missing
+   heights of planimetric points (and the local frame's curvature for them) from the model;
+   then the control's geometry judged: weak directions are named in the warnings with their
+   sigmas; a datum the control cannot fix refuses the job with the reason.
 4. The adjustment frame is a local ENU frame at the control's centre (service.crs.LocalFrame).
-
-With fewer than 3 usable control points, or control that cannot fix the datum (e.g. no
-heights), and GNSS positions of 3 or more oriented images, the same robust similarity maps
-the model's projection centres onto the GNSS positions instead.
-
 5. Separate models of the SfM (``parts`` of the sfm stage: images that share no usable tie
-   points with the block, each model in its own arbitrary frame) are each put into the
+   points with the block, each model in its own arbitrary frame) are each placed in the
    adjustment frame by their own control (:func:`_place_part`): the control points measured in
-   at least 2 of its images are intersected in its frame as in step 1, the same robust
-   similarity maps them onto their given coordinates and the datum is judged as in step 3; at
-   least 3 control points that fix the datum are needed. A placed part is named ("joined to the
+   at least 2 of its images are intersected in its frame as in step 1, and the same rule and
+   placing as in steps 2 and 3 (no GNSS) put it there. A placed part is named ("joined to the
    block through control points ...") and adjusted with the block (its tie points separate
    points, the control tying it to the frame); a part its control cannot place is named with
    the reason and left out.
 
 Output keys read by adjust: ``images`` (the block's and the joined parts' images, in the order
-of the arrays), ``excluded_control``, ``dropped_observations``, ``control_observations``,
-``points_initial``, ``frame_centre``, ``control_given_local`` (the given coordinates in the
-adjustment frame; a component not given holds the model's value, so it is finite, and its
-sigma in adjust is infinite); arrays ``C``, ``R``, ``points`` (tie points) and the tie
-observations ``obs_image``, ``obs_point``, ``obs_mm`` (the sfm stage's, the parts' appended
-with their image and point indices shifted).
+of the arrays), ``excluded_control``, ``dropped_observations``, ``control_observations`` (each
+with ``image_mm`` and ``sigma_mm``: the measurement in ideal mm and its own sigma, besides
+the pixels), ``points_initial``, ``frame_centre``, ``control_given_local`` (the given
+coordinates in the adjustment frame; a component not given holds the model's value, so it is
+finite, and its sigma in adjust is infinite); arrays ``C``, ``R``, ``points`` (tie points)
+and the tie observations ``obs_image``, ``obs_point``, ``obs_mm`` (the sfm stage's, the
+parts' appended with their image and point indices shifted).
 """
 
 from __future__ import annotations
@@ -51,13 +49,16 @@ from typing import Any
 import numpy as np
 
 from service.crs import LocalFrame
+from service.datum import datum_of, datum_refusal
 from service.photogrammetry.control import (
-    assess_datum,
-    control_geometry_defect,
-    fit_similarity_robust,
+    MIN_CONTROL_POINTS,
+    DatumAssessment,
+    Placement,
+    RobustSimilarity,
+    place_by_control,
 )
 from service.photogrammetry.errors import PhotogrammetryError
-from service.photogrammetry.intersection import intersect, intersect_consensus
+from service.photogrammetry.intersection import intersect_measured
 from service.photogrammetry.rotation import rotation_from_cam_from_world
 
 from ..errors import InputError, StageFailed
@@ -77,11 +78,63 @@ def model_poses(arrays: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return C, rotation_from_cam_from_world(R_cw)
 
 
-def _target_sigma(p: Any) -> list[float]:
-    """Per-component sigma of a point's given coordinates, inf where not given."""
-    sxy = p.sigma_xy_m if "x" in p.components else np.inf
-    sz = p.sigma_z_m if "z" in p.components else np.inf
-    return [sxy, sxy, sz]
+def control_target(points: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Given coordinates ``(n, 3)`` (NaN for a height not given) and per-component sigmas
+    (inf where not given) of control points, as the datum rule and the placing take them."""
+    xyz = np.array(
+        [[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in points], dtype=float
+    ).reshape(-1, 3)
+    sig = np.array(
+        [
+            [p.sigma_xy_m if "x" in p.components else np.inf] * 2
+            + [p.sigma_z_m if "z" in p.components else np.inf]
+            for p in points
+        ],
+        dtype=float,
+    ).reshape(-1, 3)
+    return xyz, sig
+
+
+@dataclass(frozen=True)
+class _Model:
+    """One SfM model (the block's or a separate part's), model units."""
+
+    names: list[str]
+    C: np.ndarray
+    R: np.ndarray
+    f: np.ndarray
+    pp: np.ndarray
+    gsd: float  # the median depth of the tie points times pixel / focal length
+    arrays: dict[str, Any]
+
+    @property
+    def index(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self.names)}
+
+    @property
+    def extent(self) -> np.ndarray:
+        """The projection centres and (up to about 2000) tie points."""
+        pts = self.arrays["points"]
+        return np.vstack([self.C, pts[:: max(1, len(pts) // 2000)]])
+
+
+def _model(
+    ctx: StageContext,
+    names: list[str],
+    arr: dict[str, Any],
+    refined: dict[str, Any] | None,
+    mm_px: dict[str, float],
+) -> _Model:
+    C, R = model_poses(arr)
+    f = np.array([sfm_camera(ctx, n, refined).focal_mm for n in names])
+    pp = np.array([sfm_camera(ctx, n, refined).principal_point_mm for n in names])
+    oi, op = arr["obs_image"], arr["obs_point"]
+    gsd = 1.0
+    if len(oi):
+        depth = np.einsum("kji,kj->ki", R[oi], arr["points"][op] - C[oi])[:, 2]
+        px_f = np.array([mm_px[n] for n in names]) / f
+        gsd = float(np.median(np.abs(depth) * px_f[oi]))
+    return _Model(list(names), C, R, f, pp, gsd, arr)
 
 
 def _angle(rad: float) -> str:
@@ -102,163 +155,27 @@ def _weak_messages(assessment: Any, lead: str, whose: str) -> list[str]:
     return out
 
 
-def absolute(ctx: StageContext) -> None:
-    inputs = ctx.inputs
-    meta, arr = ctx.load("sfm")
-    names: list[str] = meta["images"]
-    index = {n: i for i, n in enumerate(names)}
-    C, R = model_poses(arr)
-    refined = meta.get("refined_cameras")
-    f = np.array([sfm_camera(ctx, n, refined).focal_mm for n in names])
-    pp = np.array([sfm_camera(ctx, n, refined).principal_point_mm for n in names])
-    ios = sfm_interior_orientations(ctx, refined)
-    interior_meta = ctx.load("interior")[0]["images"]
-    mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in interior_meta}
-    # GSD in model units: the median depth of the tie points times pixel / focal length.
-    oi, op = arr["obs_image"], arr["obs_point"]
-    px_f = np.array([mm_px[n] for n in names]) / f
-    gsd_model = 1.0
-    if len(oi):
-        depth = np.einsum("kji,kj->ki", R[oi], arr["points"][op] - C[oi])[:, 2]
-        gsd_model = float(np.median(np.abs(depth) * px_f[oi]))
-
-    # 1. The consensus of each point's rays.
-    by_point: dict[str, list[Any]] = {}
-    for o in inputs.observations:
-        if o.image in index:
-            by_point.setdefault(o.point, []).append(o)
-    _same_spot(ctx, by_point)
-    in_parts = {n for part in meta.get("parts", []) for n in part["images"]}
-    rays = _intersect_points(
-        ctx,
-        by_point,
-        index,
-        (C, R, f, pp),
-        ios,
-        mm_px,
-        gsd_model,
-        missing=lambda name: (
-            not any(o.image in in_parts for o in inputs.observations if o.point == name)
-        ),
-    )
-    dropped, ray_tests, model_xyz, model_sigma, used_obs = (
-        rays.dropped,
-        rays.ray_tests,
-        rays.model_xyz,
-        rays.model_sigma,
-        rays.used_obs,
-    )
-
-    # 2. The datum: control, or GNSS positions of the projection centres.
-    control = [p for p in inputs.points if p.role == "control" and p.name in model_xyz]
-    ts = np.array([_target_sigma(p) for p in control]).reshape(-1, 3)
-    approx_given = np.array(
-        [[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in control], dtype=float
-    ).reshape(-1, 3)
-    defect = (
-        control_geometry_defect(target=approx_given, target_sigma=ts)
-        if len(control) >= 2
-        else f"only {len(control)} control point(s) can be intersected in the oriented images"
-    )
-    gnss = [n for n in names if n in inputs.approximate]
-    use_gnss = (len(control) < 3 or defect is not None) and len(gnss) >= 3
-    if (len(control) < 3 or defect is not None) and not use_gnss:
-        why = defect or f"only {len(control)} usable control point(s)"
-        raise InputError(
-            f"control: {why} (points {', '.join(repr(p.name) for p in control) or 'none'}), "
-            f"and {len(gnss)} oriented image(s) have GNSS positions; at least 3 control "
-            "points that fix the datum, or GNSS positions of 3 images, are needed",
-            stage="absolute",
-            code="too_few_control",
-        )
-    crs = inputs.project_crs()
-    up = R[:, :, 2].mean(axis=0)  # image +z' (towards the sky for an aerial image)
-    if use_gnss:
-        if control:
-            ctx.warnings.append(f"control not used for the datum: {defect}; GNSS positions used")
-        apx = [inputs.approximate[n] for n in gnss]
-        given = np.array([[a.X, a.Y, a.Z] for a in apx])
-        src = C[[index[n] for n in gnss]]
-        ts = np.array([[a.sigma_position_m] * 3 for a in apx])
-        src_sigma = np.full(len(gnss), gsd_model)
-        labels = [f"GNSS position of image '{n}'" for n in gnss]
-        keys = list(gnss)
-        centre = given.mean(axis=0)
-    else:
-        given = approx_given
-        src = np.array([model_xyz[p.name] for p in control])
-        src_sigma = np.array([model_sigma[p.name] for p in control])
-        labels = [f"control point '{p.name}'" for p in control]
-        keys = [p.name for p in control]
-        hz = np.isfinite(given[:, 2])
-        centre = np.array(
-            [given[:, 0].mean(), given[:, 1].mean(), given[hz, 2].mean() if hz.any() else 0.0]
-        )
-    frame = LocalFrame.create(crs=crs, centre=centre)
-    if frame.ballpark_vertical:
-        ctx.warnings.extend(frame.notes)
-
-    def local_of(z_fill: np.ndarray) -> np.ndarray:
-        xyz = given.copy()
-        xyz[:, 2] = np.where(np.isfinite(xyz[:, 2]), xyz[:, 2], z_fill)
-        return frame.to_local(xyz=xyz)
-
-    try:
-        local = local_of(np.full(len(given), centre[2]))
-        rob = fit_similarity_robust(
-            source=src, target=local, target_sigma=ts, source_sigma=src_sigma, up=up
-        )
-        if not use_gnss and not np.all(np.isfinite(given[:, 2])):
-            # The missing heights from the model, then once more (the frame's curvature).
-            z_model = frame.from_local(enu=rob.fit.apply(src))[:, 2]
-            local = local_of(z_model)
-            rob = fit_similarity_robust(
-                source=src, target=local, target_sigma=ts, source_sigma=src_sigma, up=up
-            )
-    except PhotogrammetryError as exc:
-        raise StageFailed(
-            f"control ({', '.join(labels)}): {exc}", stage="absolute", code="absolute_failed"
-        ) from exc
-    fit = rob.fit
-    excluded: list[dict[str, Any]] = []
+def _excluded(rob: RobustSimilarity, keys: list[str], gnss: bool) -> list[dict[str, Any]]:
+    """The points the robust similarity excluded, with their leave-one-out test."""
+    out = []
     for e in (int(x) for x in rob.excluded):
         d = rob.residual[e]
-        dist = float(np.linalg.norm(np.nan_to_num(d)))
-        sd = float(np.sqrt(np.nansum(rob.sigma_residual[e] ** 2)))
-        excluded.append(
+        out.append(
             {
                 "point": keys[e],
-                "gnss": use_gnss,
-                "loo_residual_m": dist,
+                "gnss": gnss,
+                "loo_residual_m": float(np.linalg.norm(np.nan_to_num(d))),
                 "residual_m": [None if not np.isfinite(v) else float(v) for v in d],
-                "sigma_m": sd,
+                "sigma_m": float(np.sqrt(np.nansum(rob.sigma_residual[e] ** 2))),
                 "statistic": float(rob.statistic[e]),
                 "p_value": float(rob.p_value[e]),
             }
         )
-        ctx.warnings.append(
-            f"{labels[e]} excluded from the datum: its given coordinates are {dist:.2f} m "
-            f"from where the others put it (expected within about {sd:.2f} m from its stated "
-            f"sigma and the model's precision; test statistic {rob.statistic[e]:.1f}, "
-            f"p = {rob.p_value[e]:.1e})"
-        )
+    return out
 
-    # 3. The control's geometry.
-    s, Rs, T = fit.scale, fit.rotation, fit.translation
-    C_local = T + s * C @ Rs.T
-    pts_local = T + s * arr["points"] @ Rs.T
-    step = max(1, len(pts_local) // 2000)
-    extent = np.vstack([C_local, pts_local[::step]])
-    gsd = gsd_model * s
-    kept = rob.kept
-    assessment = assess_datum(
-        fit=fit,
-        target=np.where(np.isfinite(ts), local, np.nan)[kept],
-        target_sigma=ts[kept],
-        extent=extent,
-        tolerance_m=max(3.0 * float(np.median(ts[kept][np.isfinite(ts[kept])])), 3.0 * gsd),
-    )
-    datum_report = {
+
+def _datum_report(assessment: DatumAssessment) -> dict[str, Any]:
+    return {
         "weak": [
             {
                 "kind": w.kind,
@@ -276,6 +193,111 @@ def absolute(ctx: StageContext) -> None:
         "collinearity": assessment.collinearity,
         "undetermined": assessment.undetermined,
     }
+
+
+def _place(
+    model: _Model,
+    src: np.ndarray,
+    src_sigma: np.ndarray,
+    given: np.ndarray,
+    ts: np.ndarray,
+    frame: LocalFrame,
+    height_start: float,
+) -> Placement:
+    return place_by_control(
+        source=src,
+        source_sigma=src_sigma,
+        given=given,
+        given_sigma=ts,
+        extent=model.extent,
+        source_gsd=model.gsd,
+        up=model.R[:, :, 2].mean(axis=0),  # image +z' (towards the sky for an aerial image)
+        height_start=height_start,
+        to_target=lambda xyz: frame.to_local(xyz=xyz),
+        from_target=lambda enu: frame.from_local(enu=enu),
+    )
+
+
+def absolute(ctx: StageContext) -> None:
+    inputs = ctx.inputs
+    meta, arr = ctx.load("sfm")
+    refined = meta.get("refined_cameras")
+    ios = sfm_interior_orientations(ctx, refined)
+    interior_meta = ctx.load("interior")[0]["images"]
+    mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in interior_meta}
+    block = _model(ctx, meta["images"], arr, refined, mm_px)
+    names, index, C, R = block.names, block.index, block.C, block.R
+
+    # 1. Each point's rays tested and intersected.
+    in_parts = {n for part in meta.get("parts", []) for n in part["images"]}
+    rays = _intersect_points(
+        ctx,
+        block,
+        ios,
+        mm_px,
+        missing=lambda name: (
+            not any(o.image in in_parts for o in inputs.observations if o.point == name)
+        ),
+    )
+    dropped, ray_tests, used_obs = rays.dropped, rays.ray_tests, rays.used_obs
+
+    # 2. The datum rule: control, or GNSS positions of the projection centres.
+    control = [p for p in inputs.points if p.role == "control" and p.name in rays.model_xyz]
+    approx_given, ts = control_target(control)
+    gnss = [n for n in names if n in inputs.approximate]
+    verdict = datum_of(control, len(gnss))  # the datum rule, as at submission and ingest
+    if verdict.source is None:
+        raise InputError(
+            f"control: {datum_refusal(verdict, 'intersected', ' in the oriented images')} "
+            f"(points: {', '.join(repr(p.name) for p in control) or 'none'})",
+            stage="absolute",
+            code="too_few_control",
+        )
+    use_gnss = verdict.source == "gnss"
+    if use_gnss:
+        if control:
+            ctx.warnings.append(
+                f"control not used for the datum: {verdict.control_defect}; GNSS positions used"
+            )
+        apx = [inputs.approximate[n] for n in gnss]
+        given = np.array([[a.X, a.Y, a.Z] for a in apx])
+        src = C[[index[n] for n in gnss]]
+        ts = np.array([[a.sigma_position_m] * 3 for a in apx])
+        src_sigma = np.full(len(gnss), block.gsd)
+        labels = [f"GNSS position of image '{n}'" for n in gnss]
+        keys = list(gnss)
+        centre = given.mean(axis=0)
+    else:
+        given = approx_given
+        src = np.array([rays.model_xyz[p.name] for p in control])
+        src_sigma = np.array([rays.model_sigma[p.name] for p in control])
+        labels = [f"control point '{p.name}'" for p in control]
+        keys = [p.name for p in control]
+        hz = np.isfinite(given[:, 2])
+        centre = np.array(
+            [given[:, 0].mean(), given[:, 1].mean(), given[hz, 2].mean() if hz.any() else 0.0]
+        )
+    frame = LocalFrame.create(crs=inputs.project_crs(), centre=centre)
+    if frame.ballpark_vertical:
+        ctx.warnings.extend(frame.notes)
+
+    # 3. The similarity and the control's geometry.
+    try:
+        placed = _place(block, src, src_sigma, given, ts, frame, float(centre[2]))
+    except PhotogrammetryError as exc:
+        raise StageFailed(
+            f"control ({', '.join(labels)}): {exc}", stage="absolute", code="absolute_failed"
+        ) from exc
+    rob, assessment, local = placed.robust, placed.assessment, placed.target
+    fit, kept = rob.fit, rob.kept
+    excluded = _excluded(rob, keys, use_gnss)
+    for e, x in zip(rob.excluded, excluded, strict=True):
+        ctx.warnings.append(
+            f"{labels[e]} excluded from the datum: its given coordinates are "
+            f"{x['loo_residual_m']:.2f} m from where the others put it (expected within about "
+            f"{x['sigma_m']:.2f} m from its stated sigma and the model's precision; test "
+            f"statistic {rob.statistic[e]:.1f}, p = {rob.p_value[e]:.1e})"
+        )
     what = "GNSS positions" if use_gnss else "control"
     if assessment.undetermined:
         raise InputError(
@@ -285,43 +307,43 @@ def absolute(ctx: StageContext) -> None:
             code="weak_control",
         )
     ctx.warnings.extend(_weak_messages(assessment, f"weak datum from the {what}", "the block's"))
+    s, Rs, T = fit.scale, fit.rotation, fit.translation
+    C_local = T + s * C @ Rs.T
+    pts_local = T + s * arr["points"] @ Rs.T
     R_local = np.einsum("ij,kjl->kil", Rs, R)
-    ctrl_model = {n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in model_xyz.items()}
+    ctrl_model = {n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in rays.model_xyz.items()}
     given_local: dict[str, list[float]] = {}
     if not use_gnss:
         for p, row in zip(control, local, strict=True):
             given_local[p.name] = row.tolist()
+
     # 5. The separate models of the SfM, each placed by its own control.
     all_names = list(names)
     C_all, R_all, pts_all = [C_local], [R_local], [pts_local]
     obs_image, obs_point, obs_mm = [arr["obs_image"]], [arr["obs_point"]], [arr["obs_mm"]]
     for k, part in enumerate(meta.get("parts", []), start=1):
-        placed = _place_part(
-            ctx,
-            part["images"],
-            {key[len(f"part{k}_") :]: v for key, v in arr.items() if key.startswith(f"part{k}_")},
-            frame,
-            ios,
-            mm_px,
-            refined,
+        prefix = f"part{k}_"
+        part_arr = {key[len(prefix) :]: v for key, v in arr.items() if key.startswith(prefix)}
+        placed_part = _place_part(
+            ctx, _model(ctx, part["images"], part_arr, refined, mm_px), frame, ios, mm_px
         )
-        if placed is None:
+        if placed_part is None:
             continue
-        obs_image.append(placed.obs_image + len(all_names))
-        obs_point.append(placed.obs_point + sum(len(x) for x in pts_all))
-        obs_mm.append(placed.obs_mm)
-        all_names += placed.names
-        C_all.append(placed.C)
-        R_all.append(placed.R)
-        pts_all.append(placed.points)
-        excluded += placed.excluded
-        dropped += placed.rays.dropped
-        used_obs += placed.rays.used_obs
-        for name, test in placed.rays.ray_tests.items():
+        obs_image.append(placed_part.obs_image + len(all_names))
+        obs_point.append(placed_part.obs_point + sum(len(x) for x in pts_all))
+        obs_mm.append(placed_part.obs_mm)
+        all_names += placed_part.names
+        C_all.append(placed_part.C)
+        R_all.append(placed_part.R)
+        pts_all.append(placed_part.points)
+        excluded += placed_part.excluded
+        dropped += placed_part.rays.dropped
+        used_obs += placed_part.rays.used_obs
+        for name, test in placed_part.rays.ray_tests.items():
             ray_tests.setdefault(name, test)
-        for name, row in placed.ctrl_model.items():
+        for name, row in placed_part.ctrl_model.items():
             ctrl_model.setdefault(name, row)
-        for name, row in placed.given_local.items():
+        for name, row in placed_part.given_local.items():
             given_local.setdefault(name, row)
     # Check points (and control left out above) in the adjustment frame; a missing
     # component from the model point.
@@ -348,7 +370,7 @@ def absolute(ctx: StageContext) -> None:
                 for i, key in enumerate(keys)
             },
             "datum": "gnss" if use_gnss else "control",
-            "datum_assessment": datum_report,
+            "datum_assessment": _datum_report(assessment),
             "excluded_control": excluded,
             "dropped_observations": dropped,
             "control_observations": used_obs,
@@ -387,118 +409,56 @@ class _Placed:
 
 def _place_part(
     ctx: StageContext,
-    names: list[str],
-    arr: dict[str, Any],
+    model: _Model,
     frame: LocalFrame,
     ios: dict[str, Any],
     mm_px: dict[str, float],
-    refined: dict[str, Any] | None,
 ) -> _Placed | None:
     """A separate model (its own arbitrary frame, no usable tie points with the block) put
     into the adjustment frame by its own control, as the block in steps 1-3: the control
-    points measured in at least 2 of its images intersected in its frame, the robust
-    similarity to their given coordinates, the datum judged; at least 3 control points that
-    fix the datum (:func:`~service.photogrammetry.control.control_geometry_defect`,
-    :func:`~service.photogrammetry.control.assess_datum`). Returns None, with the part named
-    and the reason in the warnings, when its control cannot place it."""
+    points measured in at least 2 of its images intersected in its frame, the datum rule
+    (no GNSS), the placing. Returns None, with the part named and the reason in the
+    warnings, when its control cannot place it."""
     inputs = ctx.inputs
-    index = {n: i for i, n in enumerate(names)}
-    C, R = model_poses(arr)
-    f = np.array([sfm_camera(ctx, n, refined).focal_mm for n in names])
-    pp = np.array([sfm_camera(ctx, n, refined).principal_point_mm for n in names])
-    oi, op = arr["obs_image"], arr["obs_point"]
-    gsd_model = 1.0
-    if len(oi):
-        depth = np.einsum("kji,kj->ki", R[oi], arr["points"][op] - C[oi])[:, 2]
-        px_f = np.array([mm_px[n] for n in names]) / f
-        gsd_model = float(np.median(np.abs(depth) * px_f[oi]))
+    names = model.names
     label = f"a separate model of {len(names)} images ({', '.join(names)})"
-    by_point: dict[str, list[Any]] = {}
-    for o in inputs.observations:
-        if o.image in index:
-            by_point.setdefault(o.point, []).append(o)
-    _same_spot(ctx, by_point)
-    rays = _intersect_points(
-        ctx, by_point, index, (C, R, f, pp), ios, mm_px, gsd_model, missing=lambda name: False
-    )
+    rays = _intersect_points(ctx, model, ios, mm_px, missing=lambda name: False)
     control = [p for p in inputs.points if p.role == "control" and p.name in rays.model_xyz]
     listed = ", ".join(p.name for p in control) or "none"
 
     def left_out(why: str) -> None:
         ctx.warnings.append(f"{label} was left out: {why}")
 
-    if len(control) < 3:
-        left_out(
-            f"{len(control)} control point(s) measured in at least 2 of its images "
-            f"({listed}), 3 needed to place it"
-        )
-        return None
-    ts = np.array([_target_sigma(p) for p in control]).reshape(-1, 3)
-    given = np.array(
-        [[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in control], dtype=float
-    ).reshape(-1, 3)
-    defect = control_geometry_defect(target=given, target_sigma=ts)
-    if defect is not None:
-        left_out(f"its control ({listed}) cannot place it: {defect}")
+    given, ts = control_target(control)
+    verdict = datum_of(control, 0)
+    if verdict.source is None:
+        if len(control) < MIN_CONTROL_POINTS:
+            left_out(
+                f"{len(control)} control point(s) measured in at least 2 of its images "
+                f"({listed}), {MIN_CONTROL_POINTS} needed to place it"
+            )
+        else:
+            left_out(f"its control ({listed}) cannot place it: {verdict.control_defect}")
         return None
     src = np.array([rays.model_xyz[p.name] for p in control])
     src_sigma = np.array([rays.model_sigma[p.name] for p in control])
-    up = R[:, :, 2].mean(axis=0)
     z0 = float(frame.from_local(enu=np.zeros((1, 3)))[0, 2])
-
-    def local_of(z_fill: np.ndarray) -> np.ndarray:
-        xyz = given.copy()
-        xyz[:, 2] = np.where(np.isfinite(xyz[:, 2]), xyz[:, 2], z_fill)
-        return frame.to_local(xyz=xyz)
-
     try:
-        local = local_of(np.full(len(given), z0))
-        rob = fit_similarity_robust(
-            source=src, target=local, target_sigma=ts, source_sigma=src_sigma, up=up
-        )
-        if not np.all(np.isfinite(given[:, 2])):
-            local = local_of(frame.from_local(enu=rob.fit.apply(src))[:, 2])
-            rob = fit_similarity_robust(
-                source=src, target=local, target_sigma=ts, source_sigma=src_sigma, up=up
-            )
+        placed = _place(model, src, src_sigma, given, ts, frame, z0)
     except PhotogrammetryError as exc:
         left_out(f"no similarity from its control ({listed}): {exc}")
         return None
+    rob, assessment, local = placed.robust, placed.assessment, placed.target
     fit, kept = rob.fit, rob.kept
-    s, Rs, T = fit.scale, fit.rotation, fit.translation
-    C_local = T + s * C @ Rs.T
-    pts_local = T + s * arr["points"] @ Rs.T
-    step = max(1, len(pts_local) // 2000)
-    given_sig = ts[kept][np.isfinite(ts[kept])]
-    assessment = assess_datum(
-        fit=fit,
-        target=np.where(np.isfinite(ts), local, np.nan)[kept],
-        target_sigma=ts[kept],
-        extent=np.vstack([C_local, pts_local[::step]]),
-        tolerance_m=max(3.0 * float(np.median(given_sig)), 3.0 * gsd_model * s),
-    )
     used = [p.name for p, u in zip(control, kept, strict=True) if u]
     if assessment.undetermined:
         left_out(f"its control ({', '.join(used)}) cannot place it: {assessment.reason}")
         return None
-    excluded: list[dict[str, Any]] = []
-    for e in (int(x) for x in rob.excluded):
-        d = rob.residual[e]
-        dist = float(np.linalg.norm(np.nan_to_num(d)))
-        excluded.append(
-            {
-                "point": control[e].name,
-                "gnss": False,
-                "loo_residual_m": dist,
-                "residual_m": [None if not np.isfinite(v) else float(v) for v in d],
-                "sigma_m": float(np.sqrt(np.nansum(rob.sigma_residual[e] ** 2))),
-                "statistic": float(rob.statistic[e]),
-                "p_value": float(rob.p_value[e]),
-            }
-        )
+    excluded = _excluded(rob, [p.name for p in control], False)
+    for x in excluded:
         ctx.warnings.append(
-            f"control point '{control[e].name}' excluded from the placing of {label}: its "
-            f"given coordinates are {dist:.2f} m from where the others put it"
+            f"control point '{x['point']}' excluded from the placing of {label}: its "
+            f"given coordinates are {x['loo_residual_m']:.2f} m from where the others put it"
         )
     ctx.warnings.extend(
         _weak_messages(assessment, f"weak placing of {label} by its control", "its")
@@ -509,13 +469,15 @@ def _place_part(
         f"{label} joined to the block through control points {', '.join(used)} "
         f"(similarity residuals {rms:.3f} m RMS)"
     )
+    s, Rs, T = fit.scale, fit.rotation, fit.translation
+    arr = model.arrays
     return _Placed(
         names=list(names),
-        C=C_local,
-        R=np.einsum("ij,kjl->kil", Rs, R),
-        points=pts_local,
-        obs_image=np.asarray(oi, dtype=np.int64),
-        obs_point=np.asarray(op, dtype=np.int64),
+        C=T + s * model.C @ Rs.T,
+        R=np.einsum("ij,kjl->kil", Rs, model.R),
+        points=T + s * arr["points"] @ Rs.T,
+        obs_image=np.asarray(arr["obs_image"], dtype=np.int64),
+        obs_point=np.asarray(arr["obs_point"], dtype=np.int64),
         obs_mm=np.asarray(arr["obs_mm"]),
         rays=rays,
         ctrl_model={n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in rays.model_xyz.items()},
@@ -537,130 +499,116 @@ class _Rays:
 
 def _intersect_points(
     ctx: StageContext,
-    by_point: dict[str, list[Any]],
-    index: dict[str, int],
-    model: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    model: _Model,
     ios: dict[str, Any],
     mm_px: dict[str, float],
-    gsd_model: float,
     missing: Callable[[str], bool] = lambda name: True,
 ) -> _Rays:
-    """Step 1 of the module docstring in one model (projection centres ``C``, rotations
-    ``R``, focal lengths and principal points of the images ``index``, model units);
-    ``missing(name)`` says whether a point measured in fewer than 2 of its images is named
-    as left out."""
-    C, R, f, pp = model
-    dropped: list[dict[str, Any]] = []
-    ray_tests: dict[str, dict[str, Any]] = {}
-    model_xyz: dict[str, list[float]] = {}
-    model_sigma: dict[str, float] = {}
-    used_obs: list[dict[str, Any]] = []
+    """Step 1 of the module docstring in one model; ``missing(name)`` says whether a point
+    measured in fewer than 2 of its images is named as left out."""
+    index = model.index
+    by_point: dict[str, list[Any]] = {}
+    for o in ctx.inputs.observations:
+        if o.image in index:
+            by_point.setdefault(o.point, []).append(o)
+    _same_spot(ctx, by_point)
+    out = _Rays([], {}, {}, {}, [])
     for p in ctx.inputs.points:
         obs = by_point.get(p.name, [])
         label = f"{p.role} point '{p.name}'"
         if len({o.image for o in obs}) < 2:
-            if not missing(p.name):
-                continue
-            ctx.warnings.append(
-                f"{label} is measured in {len(obs)} oriented image(s): "
-                "outside the block or not measured; left out"
-            )
+            if missing(p.name):
+                ctx.warnings.append(
+                    f"{label} is measured in {len(obs)} oriented image(s): "
+                    "outside the block or not measured; left out"
+                )
             continue
+        # The one conversion of the control measurements: pixels -> ideal mm.
         xy = np.vstack([ios[o.image].pixel_to_ideal_mm([[o.col, o.row]]) for o in obs])
-        ii = np.array([index[o.image] for o in obs])
         px = np.array([mm_px[o.image] for o in obs])
-        sig = np.hypot([o.sigma_px for o in obs], MODEL_PX) * px
+        sigma_mm = np.array([o.sigma_px for o in obs]) * px
         try:
-            cons = intersect_consensus(
+            mp = intersect_measured(
                 image_mm=xy,
-                image_index=ii,
-                position=C,
-                rotation=R,
-                focal_mm=f,
-                principal_point_mm=pp,
-                sigma_mm=sig,
+                image_index=np.array([index[o.image] for o in obs]),
+                position=model.C,
+                rotation=model.R,
+                focal_mm=model.f,
+                principal_point_mm=model.pp,
+                sigma_mm=np.hypot([o.sigma_px for o in obs], MODEL_PX) * px,
+                floor_mm=ctx.options.control_observation_tolerance_px * px,
             )
         except PhotogrammetryError as exc:
             ctx.warnings.append(f"{label}: {exc}; left out")
             continue
         imgs = [o.image for o in obs]
-        if cons.status in ("no_consensus", "ambiguous"):
-            detail = (
-                "its 2 rays (images "
-                + ", ".join(f"'{i}'" for i in imgs)
-                + ") disagree: no test can say which measurement is wrong"
-                if len(obs) == 2
-                else (
-                    f"its {len(obs)} rays (images {', '.join(repr(i) for i in imgs)}) have no "
-                    "consensus"
-                    + (
-                        ": equally large sets agree ("
-                        + "; ".join(
-                            "+".join(repr(imgs[j]) for j in cand) for cand in cons.candidates
-                        )
-                        + "), the data cannot tell which measurement is wrong"
-                        if cons.status == "ambiguous"
-                        else ": no two of them agree"
-                    )
-                )
+        cons = mp.consensus
+        if mp.point is None or mp.cofactor is None:
+            ctx.warnings.append(
+                f"{label}: {_no_consensus(imgs, cons.status, cons.candidates)}; left out "
+                "(check its measurements)"
             )
-            ctx.warnings.append(f"{label}: {detail}; left out (check its measurements)")
-            ray_tests[p.name] = {"status": cons.status, "images": imgs}
+            out.ray_tests[p.name] = {"status": cons.status, "images": imgs}
             continue
-        inliers = cons.inliers.copy()
         res_px = cons.residual_mm / px
-        for j in np.flatnonzero(~inliers):
-            if res_px[j] <= ctx.options.control_observation_tolerance_px:
-                inliers[j] = True
-        for j in np.flatnonzero(~inliers):
-            dropped.append(
+        agreeing = np.flatnonzero(cons.inliers)
+        for j in mp.dropped:
+            out.dropped.append(
                 {
                     "image": imgs[j],
                     "point": p.name,
                     "residual_px": float(res_px[j]),
                     "statistic": float(cons.statistic[j]),
-                    "rays_agreeing": int(cons.inliers.sum()),
+                    "rays_agreeing": int(agreeing.size),
                 }
             )
             ctx.warnings.append(
                 f"measurement of '{p.name}' in image '{imgs[j]}' dropped: {res_px[j]:.1f} px "
-                f"from the intersection of its {int(cons.inliers.sum())} agreeing rays "
-                f"(images {', '.join(repr(imgs[k]) for k in np.flatnonzero(cons.inliers))}); "
+                f"from the intersection of its {agreeing.size} agreeing rays "
+                f"(images {', '.join(repr(imgs[k]) for k in agreeing)}); "
                 "a measurement of another target?"
             )
-        keep = np.flatnonzero(inliers)
-        point, cov = cons.point, cons.covariance
-        if point is None or cov is None or not np.array_equal(inliers, cons.inliers):
-            # rays within the floor taken back: the intersection of all kept rays
-            try:
-                res = intersect(
-                    image_mm=xy[keep],
-                    point_index=np.zeros(keep.size, dtype=np.int64),
-                    image_index=ii[keep],
-                    position=C,
-                    rotation=R,
-                    focal_mm=f,
-                    principal_point_mm=pp,
-                    weights=1.0 / sig[keep] ** 2,
-                )
-            except PhotogrammetryError as exc:
-                ctx.warnings.append(f"{label}: {exc}; left out")
-                continue
-            point, cov = res.points[0], res.cofactor[0]
-        ray_tests[p.name] = {
+        out.ray_tests[p.name] = {
             "status": cons.status,
             "images": imgs,
-            "used": [imgs[j] for j in keep],
+            "used": [imgs[j] for j in np.flatnonzero(mp.kept)],
             "residual_px": [float(v) for v in res_px],
         }
-        model_xyz[p.name] = point.tolist()
-        model_sigma[p.name] = float(np.sqrt(np.trace(cov) / 3.0 + gsd_model**2))
-        used_obs += [
-            {"image": o.image, "point": o.point, "col": o.col, "row": o.row, "sigma_px": o.sigma_px}
+        out.model_xyz[p.name] = mp.point.tolist()
+        # its own precision and a model deformation of one GSD
+        out.model_sigma[p.name] = float(np.sqrt(np.trace(mp.cofactor) / 3.0 + model.gsd**2))
+        out.used_obs += [
+            {
+                "image": o.image,
+                "point": o.point,
+                "col": o.col,
+                "row": o.row,
+                "sigma_px": o.sigma_px,
+                "image_mm": xy[j].tolist(),
+                "sigma_mm": float(sigma_mm[j]),
+            }
             for j, o in enumerate(obs)
-            if inliers[j]
+            if mp.kept[j]
         ]
-    return _Rays(dropped, ray_tests, model_xyz, model_sigma, used_obs)
+    return out
+
+
+def _no_consensus(imgs: list[str], status: str, candidates: tuple[tuple[int, ...], ...]) -> str:
+    """Why the rays of a point in the images ``imgs`` have no consensus."""
+    if len(imgs) == 2:
+        return (
+            "its 2 rays (images "
+            + ", ".join(f"'{i}'" for i in imgs)
+            + ") disagree: no test can say which measurement is wrong"
+        )
+    head = f"its {len(imgs)} rays (images {', '.join(repr(i) for i in imgs)}) have no consensus"
+    if status != "ambiguous":
+        return head + ": no two of them agree"
+    sets = "; ".join("+".join(repr(imgs[j]) for j in cand) for cand in candidates)
+    return (
+        head
+        + f": equally large sets agree ({sets}), the data cannot tell which measurement is wrong"
+    )
 
 
 def _same_spot(ctx: StageContext, by_point: dict[str, list[Any]]) -> None:

@@ -1,8 +1,10 @@
 """Stage 7, adjust: the bundle block adjustment with control and check points, and the
 results back in the project CRS with omega-phi-kappa relative to grid east/north/up.
 
-Tie points (from the SfM, in ideal mm) and the control/check measurements (tested in stage 6)
-enter with their sigmas (``image_sigma_um``; the user's ``sigma_px`` for measured points).
+Tie points (from the SfM, in ideal mm) and the control/check measurements (tested and
+converted to ideal mm in stage 6, ``image_mm`` and ``sigma_mm`` of its
+``control_observations``) enter with their sigmas (``image_sigma_um``; the user's ``sigma_px``
+for measured points).
 
 Variance components (service.photogrammetry.bundle.variance, Förstner 1979; Koch 1999,
 sec. 3.7): the sigmas of the tie measurements (half a pixel to start), the control
@@ -42,7 +44,6 @@ from service.photogrammetry.rotation import (
 )
 
 from ..pipeline import StageContext
-from .interior import sfm_interior_orientations
 
 
 def adjust(ctx: StageContext) -> None:
@@ -99,13 +100,13 @@ def adjust(ctx: StageContext) -> None:
     obs_mm = [tie["obs_mm"]]
     obs_s = [np.broadcast_to(tie_sigma, (len(names),))[tie["obs_image"]]]
     pidx = {p.name: n_tie + a for a, p in enumerate(measured)}
-    ios = sfm_interior_orientations(ctx, sfm_meta.get("refined_cameras"))
+    # The control measurements in ideal mm with their own sigma, as absolute converted them
+    # (through the SfM's cameras) and tested them.
     for o in abs_meta["control_observations"]:
-        i = index[o["image"]]
-        obs_i.append(np.array([i]))
+        obs_i.append(np.array([index[o["image"]]]))
         obs_p.append(np.array([pidx[o["point"]]]))
-        obs_mm.append(ios[o["image"]].pixel_to_ideal_mm([[o["col"], o["row"]]]))
-        obs_s.append(np.array([o["sigma_px"] * mm_px[i]]))
+        obs_mm.append(np.array([o["image_mm"]], dtype=float))
+        obs_s.append(np.array([o["sigma_mm"]], dtype=float))
     oi = np.concatenate(obs_i).astype(np.int64)
     # GNSS positions (and IMU angles) of the images, in the adjustment frame.
     unit = inputs.angle_unit

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import cv2
 
+from service.datum import datum_of, datum_refusal
+
 from ..errors import InputError
 from ..pipeline import StageContext
 
@@ -25,15 +27,11 @@ def ingest(ctx: StageContext) -> None:
     control = [p for p in inputs.points if p.role == "control"]
     measured = {o.point for o in inputs.observations}
     usable = [p for p in control if p.name in measured]
-    full = sum(1 for p in usable if p.components == "xyz")
-    height = sum(1 for p in usable if p.components in ("xyz", "z"))
-    plan = sum(1 for p in usable if p.components in ("xyz", "xy"))
-    gnss = len(inputs.approximate)
-    if (plan < 2 or height < 3) and gnss < 3:
+    # the datum rule, as at submission and in absolute
+    verdict = datum_of(usable, len(inputs.approximate))
+    if verdict.source is None:
         raise InputError(
-            f"control: {len(usable)} measured control point(s) ({full} full, {plan} with X, Y, "
-            f"{height} with Z) and {gnss} GNSS position(s); the datum needs at least 2 "
-            "planimetric and 3 height control points, or GNSS positions of 3 images",
+            f"control: {datum_refusal(verdict, 'measured')}",
             stage="ingest",
             code="too_few_control",
         )

@@ -10,7 +10,9 @@ from scipy.spatial.transform import Rotation
 from service.photogrammetry.control import (
     assess_datum,
     control_geometry_defect,
+    datum_verdict,
     fit_similarity_robust,
+    place_by_control,
 )
 from service.photogrammetry.errors import DegenerateConfiguration
 from service.photogrammetry.similarity3d import fit_similarity3d
@@ -238,3 +240,122 @@ def test_leave_one_out_statistic_is_chi2_with_the_model_noise() -> None:
         ratios_without.extend((r0.statistic / r0.dof).tolist())
     assert np.mean(ratios) == pytest.approx(1.0, rel=0.2)
     assert np.mean(ratios_without) > 1.15
+
+
+# -- the datum rule (datum_verdict) ------------------------------------------------------------
+
+
+def test_datum_rule_refuses_height_only_control_unless_gnss() -> None:
+    """3 height-only points (spread, not on a line) fix no plan parameter: refused, with GNSS
+    positions of 3 images the GNSS; 3 full points not on a line: the control; on a line:
+    refused with the line named; 2 heights + 1 planimetric point: passed (their weak tilt is
+    judged from the fit, assess_datum); no control and 2 GNSS positions: refused."""
+    X = np.array([[0.0, 0, 300], [800, 50, 310], [400, 700, 305]])
+    z_only = np.full((3, 3), np.inf)
+    z_only[:, 2] = 0.01
+    v = datum_verdict(target=X, target_sigma=z_only, n_gnss=0)
+    assert v.source is None
+    assert "0 control point(s) with planimetric coordinates: the plan position" in str(
+        v.control_defect
+    )
+    assert (v.n_control, v.n_gnss) == (3, 0)
+    v = datum_verdict(target=X, target_sigma=z_only, n_gnss=3)
+    assert v.source == "gnss"
+    assert v.control_defect is not None
+    assert datum_verdict(target=X, target_sigma=0.02, n_gnss=0).source == "control"
+    line = X.copy()
+    line[:, 1] = 0.0
+    v = datum_verdict(target=line, target_sigma=0.02, n_gnss=2)
+    assert v.source is None
+    assert "one line" in str(v.control_defect)
+    mixed = np.full((3, 3), 0.02)
+    mixed[2, 2] = np.inf
+    assert datum_verdict(target=X, target_sigma=mixed, n_gnss=0).source == "control"
+    v = datum_verdict(target=np.zeros((0, 3)), target_sigma=np.zeros((0, 3)), n_gnss=2)
+    assert v.source is None
+    assert v.control_defect == "no control point"
+    assert datum_verdict(target=X[:2], target_sigma=0.02, n_gnss=0).source is None
+
+
+# -- placing a model by its control (place_by_control) ------------------------------------------
+
+
+def _placing(seed: int, *, wrong: int | None = None):  # type: ignore[no-untyped-def]
+    """10 control points of 5 cm (heights at the first 4 only), their model in a random
+    orientation; the given frame is the target frame shifted by ``OFFSET`` (a stand-in for
+    a projected CRS against a local frame); ``wrong`` puts one point 3 m off in plan."""
+    rng, X, x, R, s, up = _scene(seed)
+    sig = np.full((10, 3), 0.05)
+    sig[4:, 2] = np.inf
+    given = X + rng.normal(0, 0.05, X.shape) + OFFSET
+    given[4:, 2] = np.nan
+    if wrong is not None:
+        given[wrong, :2] += [3.0, -1.0]
+    extent = np.vstack([x, x.mean(axis=0) + (x - x.mean(axis=0)) * 1.2])
+    return X, x, R, s, up, given, sig, extent
+
+
+OFFSET = np.array([460000.0, 5550000.0, 0.0])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_placing_names_the_planted_wrong_control_point(seed: int) -> None:
+    """A point 3.2 m off among points of 5 cm is left out by its leave-one-out test (with
+    p < 1e-6) and named; the rest place the model within 4 times the fit's own sigma of the
+    worst rotation direction (heights at 4 points) and 2e-4 in scale, the missing heights of
+    the planimetric points come from the model (within 0.3 m: the 5 cm control over 1600 m,
+    the heights from 4 points), the datum is determined."""
+    wrong = 5 + seed % 5
+    X, x, R, s, up, given, sig, extent = _placing(seed, wrong=wrong)
+    pl = place_by_control(
+        source=x,
+        source_sigma=0.0,
+        given=given,
+        given_sigma=sig,
+        extent=extent,
+        source_gsd=0.05 / s,
+        up=up,
+        height_start=0.0,
+        to_target=lambda xyz: xyz - OFFSET,
+        from_target=lambda enu: enu + OFFSET,
+    )
+    rob = pl.robust
+    assert rob.excluded == (wrong,)
+    assert rob.p_value[wrong] < 1e-6
+    q = rob.fit.cofactor_small_rotation[3:6, 3:6]
+    assert _angle_deg(rob.fit.rotation, R) < 4 * np.degrees(np.sqrt(np.linalg.eigvalsh(q)[-1]))
+    assert abs(rob.fit.scale / s - 1) < 2e-4
+    assert np.all(np.isfinite(pl.target))
+    assert np.max(np.abs(pl.target[4:, 2] - X[4:, 2])) < 0.3
+    assert not pl.assessment.undetermined
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_placing_good_control_excludes_nothing(seed: int) -> None:
+    _X, x, R, s, up, given, sig, extent = _placing(seed)
+    pl = place_by_control(
+        source=x,
+        source_sigma=0.0,
+        given=given - OFFSET,
+        given_sigma=sig,
+        extent=extent,
+        source_gsd=0.05 / s,
+        up=up,
+    )
+    assert pl.robust.excluded == ()
+    assert pl.robust.kept.all()
+    q = pl.robust.fit.cofactor_small_rotation[3:6, 3:6]
+    worst_deg = np.degrees(np.sqrt(np.linalg.eigvalsh(q)[-1]))
+    assert _angle_deg(pl.robust.fit.rotation, R) < 4 * worst_deg
+    # the tolerance of the weak directions: 3 times the 5 cm sigma (3 GSD is as much)
+    assert pl.assessment.tolerance_m == pytest.approx(0.15, rel=1e-3)
+
+
+def test_placing_refuses_control_that_cannot_fix_the_datum() -> None:
+    _X, x, _R, s, up, given, sig, extent = _placing(0)
+    sig[:, 2] = np.inf
+    with pytest.raises(DegenerateConfiguration, match="no control point has a height"):
+        place_by_control(
+            source=x, source_sigma=0.0, given=given - OFFSET, given_sigma=sig, extent=extent,
+            source_gsd=0.05 / s, up=up,
+        )  # fmt: skip

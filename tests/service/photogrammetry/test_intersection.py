@@ -225,3 +225,103 @@ def test_two_rays_that_disagree_have_no_consensus_and_two_that_agree_are_unteste
     assert r.status == "no_consensus"
     assert r.point is None
     assert not r.inliers.any()
+
+
+# -- a measured point: consensus, floor, intersection of the kept rays (intersect_measured) ---
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_measured_point_drops_and_names_a_planted_blunder(seed: int) -> None:
+    """4 rays of 3 um noise (sigma 5 um), one of them measuring a target 20 m away: that ray
+    and only it is dropped and named; the point from the other three is within 0.3 m of the
+    truth (3 um at 1:6700 is 2 cm; 0.3 m allows for the 600 m base)."""
+    from service.photogrammetry.intersection import intersect_measured
+
+    C, R, X, xy, proj = _rays(seed, 4)
+    bad = xy.copy()
+    j = seed % 4
+    bad[j] = proj(X + np.array([20.0, -12.0, 0.0]), j)
+    r = intersect_measured(
+        image_mm=bad,
+        image_index=np.arange(4),
+        position=C,
+        rotation=R,
+        focal_mm=150.0,
+        sigma_mm=0.005,
+    )
+    assert r.status == "consensus"
+    assert r.dropped.tolist() == [j]
+    assert r.kept.tolist() == [k != j for k in range(4)]
+    assert r.point is not None
+    assert r.cofactor is not None
+    assert np.linalg.norm(r.point - X) < 0.3
+    assert r.consensus.statistic[j] > r.consensus.threshold
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_measured_point_without_blunder_drops_nothing(seed: int) -> None:
+    from service.photogrammetry.intersection import intersect_consensus, intersect_measured
+
+    C, R, X, xy, _ = _rays(seed, 4)
+    kw = dict(image_index=np.arange(4), position=C, rotation=R, focal_mm=150.0, sigma_mm=0.005)
+    r = intersect_measured(image_mm=xy, **kw)  # type: ignore[arg-type]
+    assert r.dropped.size == 0
+    assert r.kept.all()
+    assert r.point is not None
+    assert np.linalg.norm(r.point - X) < 0.3
+    # all rays kept: the consensus's own intersection
+    c = intersect_consensus(image_mm=xy, **kw)  # type: ignore[arg-type]
+    assert c.point is not None
+    assert np.array_equal(r.point, c.point)
+
+
+def test_measured_point_keeps_a_ray_within_the_floor() -> None:
+    """A ray 30 um off across the base (6 sigma, dropped by its test; 36 um from the
+    intersection of the others) is kept with a floor of 50 um: the point is then the
+    intersection of all four rays (not the consensus's of three)."""
+    from service.photogrammetry.intersection import intersect, intersect_measured
+
+    C, R, _X, xy, _ = _rays(3, 4)
+    bad = xy.copy()
+    bad[2] += [0.0, 0.03]
+    kw = dict(image_index=np.arange(4), position=C, rotation=R, focal_mm=150.0, sigma_mm=0.005)
+    strict = intersect_measured(image_mm=bad, **kw)  # type: ignore[arg-type]
+    assert strict.dropped.tolist() == [2]
+    assert strict.consensus.residual_mm[2] < 0.05
+    lenient = intersect_measured(image_mm=bad, floor_mm=0.05, **kw)  # type: ignore[arg-type]
+    assert lenient.dropped.size == 0
+    assert lenient.kept.all()
+    assert lenient.consensus.outliers.tolist() == [2]  # the test still names it
+    every = intersect(
+        image_mm=bad,
+        point_index=np.zeros(4, dtype=np.int64),
+        image_index=np.arange(4),
+        position=C,
+        rotation=R,
+        focal_mm=150.0,
+        weights=np.full(4, 1 / 0.005**2),
+    )
+    assert lenient.point is not None
+    assert_allclose(lenient.point, every.points[0], atol=1e-9)
+
+
+def test_measured_point_of_two_disagreeing_rays_is_not_intersected() -> None:
+    from service.photogrammetry.intersection import intersect_measured
+
+    C, R, X, xy, proj = _rays(1, 2)
+    bad = xy.copy()
+    bad[1] = proj(X + np.array([0.0, 30.0, 0.0]), 1)
+    r = intersect_measured(
+        image_mm=bad, image_index=np.arange(2), position=C, rotation=R, focal_mm=150.0,
+        sigma_mm=0.005, floor_mm=0.001,
+    )  # fmt: skip
+    assert r.status == "no_consensus"
+    assert r.point is None
+    assert r.cofactor is None
+    assert not r.kept.any()
+    assert r.dropped.size == 0
+    with pytest.raises(TooFewPoints):
+        intersect_measured(
+            image_mm=xy, image_index=np.zeros(2, dtype=np.int64), position=C, rotation=R,
+            focal_mm=150.0, sigma_mm=0.005,
+        )  # fmt: skip
