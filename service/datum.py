@@ -30,7 +30,13 @@ from service.photogrammetry.control import (
     datum_verdict,
 )
 
-__all__ = ["ControlPointLike", "DatumVerdict", "datum_of", "datum_refusal"]
+__all__ = [
+    "ControlPointLike",
+    "DatumVerdict",
+    "control_coordinates",
+    "datum_of",
+    "datum_refusal",
+]
 
 
 class ControlPointLike(Protocol):
@@ -44,20 +50,41 @@ class ControlPointLike(Protocol):
     def Z(self) -> float | None: ...
     @property
     def components(self) -> str: ...
+    @property
+    def sigma_xy_m(self) -> float | None: ...
+    @property
+    def sigma_z_m(self) -> float | None: ...
+
+
+def control_coordinates(control: Sequence[ControlPointLike]) -> tuple[np.ndarray, np.ndarray]:
+    """The given coordinates ``(n, 3)`` of control points (NaN for a coordinate not held)
+    and their standard deviations ``(n, 3)``: ``inf`` for a component not given (components
+    'xy': no height; 'z': no plan position, its X, Y only approximate), NaN for one given
+    without a stated sigma."""
+    xyz = np.array(
+        [[np.nan if v is None else v for v in (p.X, p.Y, p.Z)] for p in control], dtype=float
+    ).reshape(-1, 3)
+    sig = np.array(
+        [
+            [np.nan if p.sigma_xy_m is None else p.sigma_xy_m] * 2
+            + [np.nan if p.sigma_z_m is None else p.sigma_z_m]
+            for p in control
+        ],
+        dtype=float,
+    ).reshape(-1, 3)
+    given = np.array(
+        [["x" in p.components] * 2 + ["z" in p.components] for p in control], dtype=bool
+    ).reshape(-1, 3)
+    return xyz, np.where(given, sig, np.inf)
 
 
 def datum_of(control: Sequence[ControlPointLike], n_gnss: int) -> DatumVerdict:
     """The datum rule for these control points and ``n_gnss`` GNSS positions of images.
 
-    The rule needs only which components are given (``components``: 'xyz', 'xy' or 'z'), not
-    their sigmas; a height point's X, Y are its approximate position (they count for the
-    spread of the control in plan)."""
-    xyz = np.array(
-        [[np.nan if v is None else v for v in (p.X, p.Y, p.Z)] for p in control], dtype=float
-    ).reshape(-1, 3)
-    given = np.array(
-        [["x" in p.components] * 2 + ["z" in p.components] for p in control], dtype=bool
-    ).reshape(-1, 3)
+    The rule needs only which components are given, not their sigmas; a height point's X, Y
+    (its approximate position) count for the spread of the control in plan."""
+    xyz, sig = control_coordinates(control)
+    given = np.isfinite(sig) | np.isnan(sig)
     return datum_verdict(target=xyz, target_sigma=np.where(given, 1.0, np.inf), n_gnss=n_gnss)
 
 

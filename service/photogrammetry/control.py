@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -361,6 +361,27 @@ class DatumAssessment:
     scale_sigma: float
     tolerance_m: float
     collinearity: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON form (the rotation sigmas in degrees; a weak direction without its axis)."""
+        return {
+            "weak": [
+                {
+                    "kind": w.kind,
+                    "name": w.name,
+                    "sigma": w.sigma,
+                    "sigma_deg": float(np.degrees(w.sigma)) if w.kind == "rotation" else None,
+                    "effect_m": w.effect_m,
+                    "advice": w.advice,
+                }
+                for w in self.weak
+            ],
+            "rotation_sigma_deg": np.degrees(self.rotation_sigma_rad).tolist(),
+            "scale_sigma": self.scale_sigma,
+            "tolerance_m": self.tolerance_m,
+            "collinearity": self.collinearity,
+            "undetermined": self.undetermined,
+        }
 
 
 def _azimuth_deg(v: FloatArray) -> float:

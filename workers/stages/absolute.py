@@ -42,17 +42,16 @@ parts' appended with their image and point indices shifted).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from service.crs import LocalFrame
-from service.datum import datum_of, datum_refusal
+from service.datum import control_coordinates, datum_of, datum_refusal
 from service.photogrammetry.control import (
     MIN_CONTROL_POINTS,
-    DatumAssessment,
     Placement,
     RobustSimilarity,
     place_by_control,
@@ -70,29 +69,14 @@ MODEL_PX = 1.0
 #: Two measurements of different points closer than this in one image are named (px).
 SAME_SPOT_PX = 3.0
 
+V = TypeVar("V")
+
 
 def model_poses(arrays: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Projection centres ``C = -R_cw^T t`` and image-to-model rotations of the SfM model."""
     R_cw, t = arrays["R_cw"], arrays["t"]
     C = -np.einsum("kji,kj->ki", R_cw, t)
     return C, rotation_from_cam_from_world(R_cw)
-
-
-def control_target(points: list[Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Given coordinates ``(n, 3)`` (NaN for a height not given) and per-component sigmas
-    (inf where not given) of control points, as the datum rule and the placing take them."""
-    xyz = np.array(
-        [[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in points], dtype=float
-    ).reshape(-1, 3)
-    sig = np.array(
-        [
-            [p.sigma_xy_m if "x" in p.components else np.inf] * 2
-            + [p.sigma_z_m if "z" in p.components else np.inf]
-            for p in points
-        ],
-        dtype=float,
-    ).reshape(-1, 3)
-    return xyz, sig
 
 
 @dataclass(frozen=True)
@@ -174,25 +158,13 @@ def _excluded(rob: RobustSimilarity, keys: list[str], gnss: bool) -> list[dict[s
     return out
 
 
-def _datum_report(assessment: DatumAssessment) -> dict[str, Any]:
-    return {
-        "weak": [
-            {
-                "kind": w.kind,
-                "name": w.name,
-                "sigma": w.sigma,
-                "sigma_deg": float(np.degrees(w.sigma)) if w.kind == "rotation" else None,
-                "effect_m": w.effect_m,
-                "advice": w.advice,
-            }
-            for w in assessment.weak
-        ],
-        "rotation_sigma_deg": np.degrees(assessment.rotation_sigma_rad).tolist(),
-        "scale_sigma": assessment.scale_sigma,
-        "tolerance_m": assessment.tolerance_m,
-        "collinearity": assessment.collinearity,
-        "undetermined": assessment.undetermined,
-    }
+def _first(dicts: Iterable[dict[str, V]]) -> dict[str, V]:
+    """The dictionaries merged, the first one's entry of a key kept."""
+    out: dict[str, V] = {}
+    for d in dicts:
+        for key, value in d.items():
+            out.setdefault(key, value)
+    return out
 
 
 def _place(
@@ -226,7 +198,6 @@ def absolute(ctx: StageContext) -> None:
     interior_meta = ctx.load("interior")[0]["images"]
     mm_px = {n: float(interior_meta[n]["mm_per_px"]) for n in interior_meta}
     block = _model(ctx, meta["images"], arr, refined, mm_px)
-    names, index, C, R = block.names, block.index, block.C, block.R
 
     # 1. Each point's rays tested and intersected.
     in_parts = {n for part in meta.get("parts", []) for n in part["images"]}
@@ -239,127 +210,71 @@ def absolute(ctx: StageContext) -> None:
             not any(o.image in in_parts for o in inputs.observations if o.point == name)
         ),
     )
-    dropped, ray_tests, used_obs = rays.dropped, rays.ray_tests, rays.used_obs
-
     # 2. The datum rule: control, or GNSS positions of the projection centres.
-    control = [p for p in inputs.points if p.role == "control" and p.name in rays.model_xyz]
-    approx_given, ts = control_target(control)
-    gnss = [n for n in names if n in inputs.approximate]
-    verdict = datum_of(control, len(gnss))  # the datum rule, as at submission and ingest
-    if verdict.source is None:
-        raise InputError(
-            f"control: {datum_refusal(verdict, 'intersected', ' in the oriented images')} "
-            f"(points: {', '.join(repr(p.name) for p in control) or 'none'})",
-            stage="absolute",
-            code="too_few_control",
-        )
-    use_gnss = verdict.source == "gnss"
-    if use_gnss:
-        if control:
-            ctx.warnings.append(
-                f"control not used for the datum: {verdict.control_defect}; GNSS positions used"
-            )
-        apx = [inputs.approximate[n] for n in gnss]
-        given = np.array([[a.X, a.Y, a.Z] for a in apx])
-        src = C[[index[n] for n in gnss]]
-        ts = np.array([[a.sigma_position_m] * 3 for a in apx])
-        src_sigma = np.full(len(gnss), block.gsd)
-        labels = [f"GNSS position of image '{n}'" for n in gnss]
-        keys = list(gnss)
-        centre = given.mean(axis=0)
-    else:
-        given = approx_given
-        src = np.array([rays.model_xyz[p.name] for p in control])
-        src_sigma = np.array([rays.model_sigma[p.name] for p in control])
-        labels = [f"control point '{p.name}'" for p in control]
-        keys = [p.name for p in control]
-        hz = np.isfinite(given[:, 2])
-        centre = np.array(
-            [given[:, 0].mean(), given[:, 1].mean(), given[hz, 2].mean() if hz.any() else 0.0]
-        )
-    frame = LocalFrame.create(crs=inputs.project_crs(), centre=centre)
+    d = _datum_points(ctx, block, rays)
+    frame = LocalFrame.create(crs=inputs.project_crs(), centre=d.centre)
     if frame.ballpark_vertical:
         ctx.warnings.extend(frame.notes)
 
     # 3. The similarity and the control's geometry.
     try:
-        placed = _place(block, src, src_sigma, given, ts, frame, float(centre[2]))
+        placed = _place(block, d.source, d.source_sigma, d.given, d.sigma, frame, d.centre[2])
     except PhotogrammetryError as exc:
         raise StageFailed(
-            f"control ({', '.join(labels)}): {exc}", stage="absolute", code="absolute_failed"
+            f"control ({', '.join(d.labels)}): {exc}", stage="absolute", code="absolute_failed"
         ) from exc
-    rob, assessment, local = placed.robust, placed.assessment, placed.target
+    rob, assessment = placed.robust, placed.assessment
     fit, kept = rob.fit, rob.kept
-    excluded = _excluded(rob, keys, use_gnss)
+    excluded = _excluded(rob, d.keys, d.gnss)
     for e, x in zip(rob.excluded, excluded, strict=True):
         ctx.warnings.append(
-            f"{labels[e]} excluded from the datum: its given coordinates are "
+            f"{d.labels[e]} excluded from the datum: its given coordinates are "
             f"{x['loo_residual_m']:.2f} m from where the others put it (expected within about "
             f"{x['sigma_m']:.2f} m from its stated sigma and the model's precision; test "
             f"statistic {rob.statistic[e]:.1f}, p = {rob.p_value[e]:.1e})"
         )
-    what = "GNSS positions" if use_gnss else "control"
+    what = "GNSS positions" if d.gnss else "control"
     if assessment.undetermined:
         raise InputError(
-            f"{what} ({', '.join(k for k, u in zip(keys, kept, strict=True) if u)}): "
+            f"{what} ({', '.join(k for k, u in zip(d.keys, kept, strict=True) if u)}): "
             f"{assessment.reason}",
             stage="absolute",
             code="weak_control",
         )
     ctx.warnings.extend(_weak_messages(assessment, f"weak datum from the {what}", "the block's"))
-    s, Rs, T = fit.scale, fit.rotation, fit.translation
-    C_local = T + s * C @ Rs.T
-    pts_local = T + s * arr["points"] @ Rs.T
-    R_local = np.einsum("ij,kjl->kil", Rs, R)
-    ctrl_model = {n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in rays.model_xyz.items()}
-    given_local: dict[str, list[float]] = {}
-    if not use_gnss:
-        for p, row in zip(control, local, strict=True):
-            given_local[p.name] = row.tolist()
+    models = [_Placed.of(block, rays, placed, None if d.gnss else d.keys, excluded)]
 
     # 5. The separate models of the SfM, each placed by its own control.
-    all_names = list(names)
-    C_all, R_all, pts_all = [C_local], [R_local], [pts_local]
-    obs_image, obs_point, obs_mm = [arr["obs_image"]], [arr["obs_point"]], [arr["obs_mm"]]
     for k, part in enumerate(meta.get("parts", []), start=1):
         prefix = f"part{k}_"
         part_arr = {key[len(prefix) :]: v for key, v in arr.items() if key.startswith(prefix)}
-        placed_part = _place_part(
+        got = _place_part(
             ctx, _model(ctx, part["images"], part_arr, refined, mm_px), frame, ios, mm_px
         )
-        if placed_part is None:
-            continue
-        obs_image.append(placed_part.obs_image + len(all_names))
-        obs_point.append(placed_part.obs_point + sum(len(x) for x in pts_all))
-        obs_mm.append(placed_part.obs_mm)
-        all_names += placed_part.names
-        C_all.append(placed_part.C)
-        R_all.append(placed_part.R)
-        pts_all.append(placed_part.points)
-        excluded += placed_part.excluded
-        dropped += placed_part.rays.dropped
-        used_obs += placed_part.rays.used_obs
-        for name, test in placed_part.rays.ray_tests.items():
-            ray_tests.setdefault(name, test)
-        for name, row in placed_part.ctrl_model.items():
-            ctrl_model.setdefault(name, row)
-        for name, row in placed_part.given_local.items():
-            given_local.setdefault(name, row)
+        if got is not None:
+            models.append(got)
+    # The block and its placed parts in one: their images, tie points and observations (each
+    # part's image and point indices shifted), the first model's entry of a point kept.
+    image_at = np.cumsum([0] + [len(m.names) for m in models])
+    point_at = np.cumsum([0] + [len(m.points) for m in models])
+    ray_tests = _first(m.rays.ray_tests for m in models)
+    ctrl_model = _first(m.ctrl_model for m in models)
+    given_local = _first(m.given_local for m in models)
     # Check points (and control left out above) in the adjustment frame; a missing
     # component from the model point.
     others = [p for p in inputs.points if p.name in ctrl_model and p.name not in given_local]
     if others:
-        xyz = np.array([[p.X, p.Y, np.nan if p.Z is None else p.Z] for p in others], dtype=float)
+        xyz = control_coordinates(others)[0]
         model_crs = frame.from_local(enu=np.array([ctrl_model[p.name] for p in others]))
         xyz = np.where(np.isfinite(xyz), xyz, model_crs)
         for p, row in zip(others, frame.to_local(xyz=xyz), strict=True):
             given_local[p.name] = row.tolist()
     ctx.save(
         {
-            "frame_centre": centre.tolist(),
-            "scale": s,
+            "frame_centre": d.centre.tolist(),
+            "scale": fit.scale,
             "similarity_residuals_m": {
-                key: fit.residuals[i].tolist() for i, key in enumerate(keys) if kept[i]
+                key: fit.residuals[i].tolist() for i, key in enumerate(d.keys) if kept[i]
             },
             "similarity_tests": {
                 key: {
@@ -367,32 +282,98 @@ def absolute(ctx: StageContext) -> None:
                     "dof": int(rob.dof[i]),
                     "kept": bool(kept[i]),
                 }
-                for i, key in enumerate(keys)
+                for i, key in enumerate(d.keys)
             },
-            "datum": "gnss" if use_gnss else "control",
-            "datum_assessment": _datum_report(assessment),
-            "excluded_control": excluded,
-            "dropped_observations": dropped,
-            "control_observations": used_obs,
+            "datum": "gnss" if d.gnss else "control",
+            "datum_assessment": assessment.to_dict(),
+            "excluded_control": [x for m in models for x in m.excluded],
+            "dropped_observations": [x for m in models for x in m.rays.dropped],
+            "control_observations": [x for m in models for x in m.rays.used_obs],
             "ray_tests": ray_tests,
             "points_initial": ctrl_model,
             "control_given_local": given_local,
-            "images": all_names,
+            "images": [n for m in models for n in m.names],
         },
         {
-            "C": np.vstack(C_all),
-            "R": np.concatenate(R_all),
-            "points": np.vstack(pts_all),
-            "obs_image": np.concatenate(obs_image).astype(np.int64),
-            "obs_point": np.concatenate(obs_point).astype(np.int64),
-            "obs_mm": np.vstack(obs_mm),
+            "C": np.vstack([m.C for m in models]),
+            "R": np.concatenate([m.R for m in models]),
+            "points": np.vstack([m.points for m in models]),
+            "obs_image": np.concatenate(
+                [m.obs_image + i for m, i in zip(models, image_at, strict=False)]
+            ).astype(np.int64),
+            "obs_point": np.concatenate(
+                [m.obs_point + i for m, i in zip(models, point_at, strict=False)]
+            ).astype(np.int64),
+            "obs_mm": np.vstack([m.obs_mm for m in models]),
         },
+    )
+
+
+@dataclass(frozen=True)
+class _DatumPoints:
+    """What fixes the block's datum: its control points or the GNSS positions of images."""
+
+    gnss: bool
+    keys: list[str]  # point or image names
+    labels: list[str]  # for messages
+    source: np.ndarray  # (n, 3) in the model
+    source_sigma: np.ndarray
+    given: np.ndarray  # (n, 3) in the project CRS, NaN for a height not given
+    sigma: np.ndarray  # (n, 3), inf for a component not given
+    centre: np.ndarray  # of the adjustment frame
+
+
+def _datum_points(ctx: StageContext, block: _Model, rays: _Rays) -> _DatumPoints:
+    """The datum rule (:func:`service.datum.datum_of`, as at submission and ingest) on the
+    control intersected in the oriented images and their GNSS positions; refuses the block
+    when neither can fix the datum."""
+    inputs = ctx.inputs
+    control = [p for p in inputs.points if p.role == "control" and p.name in rays.model_xyz]
+    gnss = [n for n in block.names if n in inputs.approximate]
+    verdict = datum_of(control, len(gnss))
+    if verdict.source is None:
+        raise InputError(
+            f"control: {datum_refusal(verdict, 'intersected', ' in the oriented images')} "
+            f"(points: {', '.join(repr(p.name) for p in control) or 'none'})",
+            stage="absolute",
+            code="too_few_control",
+        )
+    if verdict.source == "gnss":
+        if control:
+            ctx.warnings.append(
+                f"control not used for the datum: {verdict.control_defect}; GNSS positions used"
+            )
+        apx = [inputs.approximate[n] for n in gnss]
+        given = np.array([[a.X, a.Y, a.Z] for a in apx])
+        return _DatumPoints(
+            gnss=True,
+            keys=list(gnss),
+            labels=[f"GNSS position of image '{n}'" for n in gnss],
+            source=block.C[[block.index[n] for n in gnss]],
+            source_sigma=np.full(len(gnss), block.gsd),
+            given=given,
+            sigma=np.array([[a.sigma_position_m] * 3 for a in apx]),
+            centre=given.mean(axis=0),
+        )
+    given, sigma = control_coordinates(control)
+    hz = np.isfinite(given[:, 2])
+    return _DatumPoints(
+        gnss=False,
+        keys=[p.name for p in control],
+        labels=[f"control point '{p.name}'" for p in control],
+        source=np.array([rays.model_xyz[p.name] for p in control]),
+        source_sigma=np.array([rays.model_sigma[p.name] for p in control]),
+        given=given,
+        sigma=sigma,
+        centre=np.array(
+            [given[:, 0].mean(), given[:, 1].mean(), given[hz, 2].mean() if hz.any() else 0.0]
+        ),
     )
 
 
 @dataclass
 class _Placed:
-    """A separate model of the SfM in the adjustment frame (:func:`_place_part`)."""
+    """A model of the SfM (the block's or a separate part's) in the adjustment frame."""
 
     names: list[str]
     C: np.ndarray
@@ -405,6 +386,41 @@ class _Placed:
     ctrl_model: dict[str, list[float]]
     given_local: dict[str, list[float]]
     excluded: list[dict[str, Any]]
+
+    @classmethod
+    def of(
+        cls,
+        model: _Model,
+        rays: _Rays,
+        placed: Placement,
+        control: list[str] | None,
+        excluded: list[dict[str, Any]],
+    ) -> _Placed:
+        """The model through the placing's similarity; ``control``: the names of the rows
+        of ``placed.target`` (the given coordinates in the adjustment frame), None when the
+        placing was by GNSS positions."""
+        fit = placed.robust.fit
+        s, Rs, T = fit.scale, fit.rotation, fit.translation
+        arr = model.arrays
+        return cls(
+            names=list(model.names),
+            C=T + s * model.C @ Rs.T,
+            R=np.einsum("ij,kjl->kil", Rs, model.R),
+            points=T + s * arr["points"] @ Rs.T,
+            obs_image=np.asarray(arr["obs_image"], dtype=np.int64),
+            obs_point=np.asarray(arr["obs_point"], dtype=np.int64),
+            obs_mm=np.asarray(arr["obs_mm"]),
+            rays=rays,
+            ctrl_model={
+                n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in rays.model_xyz.items()
+            },
+            given_local=(
+                {}
+                if control is None
+                else {n: row.tolist() for n, row in zip(control, placed.target, strict=True)}
+            ),
+            excluded=excluded,
+        )
 
 
 def _place_part(
@@ -429,7 +445,7 @@ def _place_part(
     def left_out(why: str) -> None:
         ctx.warnings.append(f"{label} was left out: {why}")
 
-    given, ts = control_target(control)
+    given, ts = control_coordinates(control)
     verdict = datum_of(control, 0)
     if verdict.source is None:
         if len(control) < MIN_CONTROL_POINTS:
@@ -469,21 +485,7 @@ def _place_part(
         f"{label} joined to the block through control points {', '.join(used)} "
         f"(similarity residuals {rms:.3f} m RMS)"
     )
-    s, Rs, T = fit.scale, fit.rotation, fit.translation
-    arr = model.arrays
-    return _Placed(
-        names=list(names),
-        C=T + s * model.C @ Rs.T,
-        R=np.einsum("ij,kjl->kil", Rs, model.R),
-        points=T + s * arr["points"] @ Rs.T,
-        obs_image=np.asarray(arr["obs_image"], dtype=np.int64),
-        obs_point=np.asarray(arr["obs_point"], dtype=np.int64),
-        obs_mm=np.asarray(arr["obs_mm"]),
-        rays=rays,
-        ctrl_model={n: (T + s * Rs @ np.asarray(x)).tolist() for n, x in rays.model_xyz.items()},
-        given_local={p.name: row.tolist() for p, row in zip(control, local, strict=True)},
-        excluded=excluded,
-    )
+    return _Placed.of(model, rays, placed, [p.name for p in control], excluded)
 
 
 @dataclass
