@@ -10,10 +10,10 @@
    whose rays have no consensus (two rays that disagree: no test can say which is wrong;
    several equal sets) is left out and named with its images. Two points measured at the same
    spot of one image are named.
-2. The datum rule (service.photogrammetry.control.datum_verdict, as at submission and
-   ingest): the control intersected here when it can fix the datum, else GNSS positions of 3
-   or more oriented images (the model's projection centres mapped onto them), else the job is
-   refused with the reason.
+2. The datum rule (service.datum.datum_of, as at submission and ingest): the control
+   intersected here when it can fix the datum, else GNSS positions of 3 or more oriented
+   images (the model's projection centres mapped onto them), else the job is refused with the
+   reason.
 3. The model is placed by it (service.photogrammetry.control.place_by_control): the robust
    7-parameter similarity, each point tested against the others with its stated sigma, its
    model point's precision and a model deformation of one GSD, no fixed distance; missing
@@ -90,10 +90,7 @@ class _Model:
     pp: np.ndarray
     gsd: float  # the median depth of the tie points times pixel / focal length
     arrays: dict[str, Any]
-
-    @property
-    def index(self) -> dict[str, int]:
-        return {n: i for i, n in enumerate(self.names)}
+    index: dict[str, int]  # of the images
 
     @property
     def extent(self) -> np.ndarray:
@@ -118,7 +115,7 @@ def _model(
         depth = np.einsum("kji,kj->ki", R[oi], arr["points"][op] - C[oi])[:, 2]
         px_f = np.array([mm_px[n] for n in names]) / f
         gsd = float(np.median(np.abs(depth) * px_f[oi]))
-    return _Model(list(names), C, R, f, pp, gsd, arr)
+    return _Model(list(names), C, R, f, pp, gsd, arr, {n: i for i, n in enumerate(names)})
 
 
 def _angle(rad: float) -> str:
