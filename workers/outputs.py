@@ -208,7 +208,7 @@ class AbsoluteOutput(StageOutput):
     datum_assessment: dict[str, Any] | None = None
     dropped_observations: list[dict[str, Any]] = field(default_factory=list)
     control_observations: list[dict[str, Any]] = field(default_factory=list)
-    ray_tests: list[dict[str, Any]] = field(default_factory=list)
+    ray_tests: dict[str, dict[str, Any]] = field(default_factory=dict)
     control_given_local: dict[str, list[float]] = field(default_factory=dict)
     images: list[str] | None = None
     obs_image: np.ndarray | None = field(default=None, metadata=ARRAY)

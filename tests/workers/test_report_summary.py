@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from service.formats.exports import result_points_csv
+from workers.outputs import AdjustOutput
 from workers.stages.report import summary, write_tie_points
 from workers.store import StageStore
 
@@ -52,15 +53,26 @@ def test_tie_points_file_keeps_the_points_of_two_or_more_images(tmp_path: Path) 
     """results/tie_points.npz (written by the report stage for the worker and aerotri process
     alike): the points seen in 2+ images, renumbered, with their observations."""
     store = StageStore(tmp_path)
-    store.save(
-        "adjust",
-        {"exterior": [{"image": "a.tif"}, {"image": "b.tif"}, {"image": "c.tif"}]},
-        {
-            "tie_points": np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]),
-            "tie_obs_point": np.array([0, 0, 1, 2, 2, 2]),
-            "tie_obs_image": np.array([0, 1, 0, 0, 1, 2]),
-        },
+    adjusted = AdjustOutput(
+        exterior=[{"image": "a.tif"}, {"image": "b.tif"}, {"image": "c.tif"}],
+        points=[],
+        sigma0=1.0,
+        redundancy=10,
+        observations=20,
+        unknowns=10,
+        iterations=3,
+        datum="control",
+        rms_image_residual_um=1.0,
+        rms_image_residual_px=0.1,
+        tie_points=2,
+        multiplicity_histogram={"2": 1, "3": 1},
+        rejected_observations=[],
+        image_sigma_um=2.0,
+        tie_point_xyz=np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]),
+        tie_obs_point=np.array([0, 0, 1, 2, 2, 2]),
+        tie_obs_image=np.array([0, 1, 0, 0, 1, 2]),
     )
+    store.save("adjust", *adjusted.to_json())
     path = tmp_path / "results" / "tie_points.npz"
     assert write_tie_points(store, path) == 2
     with np.load(path) as npz:
