@@ -19,6 +19,9 @@ point or observation (DESIGN.md "Bundle block adjustment"):
 
 Check points are measured in images but never enter the adjustment: their observations are
 kept apart and the points are intersected with the adjusted images afterwards.
+
+The names and units of the unknowns (:data:`EXTERIOR_ELEMENTS`, :data:`CALIBRATION_PARAMETERS`)
+are those of the design rows and of the results' and messages' parameter names.
 """
 
 from __future__ import annotations
@@ -34,9 +37,26 @@ from numpy.typing import ArrayLike, NDArray
 from .._validate import FloatArray, as_float_array, readonly
 from ..errors import NonFiniteInput, ShapeMismatch, TooFewPoints
 
-__all__ = ["BundleProblem", "PointRole", "problem_from_arrays"]
+__all__ = [
+    "CALIBRATION_PARAMETERS",
+    "CALIBRATION_UNITS",
+    "EXTERIOR_ELEMENTS",
+    "EXTERIOR_UNITS",
+    "BundleProblem",
+    "PointRole",
+    "problem_from_arrays",
+]
 
 IntArray = NDArray[np.int64]
+
+#: Self-calibration parameters of a camera, in the order of the design rows.
+CALIBRATION_PARAMETERS = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
+#: Units of the calibration parameters (K and P in mm at the normalising radius r0).
+CALIBRATION_UNITS = ("mm", "mm", "mm", "mm@r0", "mm@r0", "mm@r0", "mm@r0", "mm@r0")
+#: Exterior orientation elements of an image, in the order of the design rows.
+EXTERIOR_ELEMENTS = ("X0", "Y0", "Z0", "omega", "phi", "kappa")
+#: Units of the exterior orientation elements.
+EXTERIOR_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 
 
 class PointRole(IntEnum):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..calibration import CameraCalibration
-from .solver import CALIBRATION_PARAMETERS, CALIBRATION_UNITS
+from .problem import CALIBRATION_PARAMETERS, CALIBRATION_UNITS
 
 #: Prior sigmas of an approximate camera's self-calibration (CameraCalibration.approximate):
 #: f 3 % (an EXIF focal length is nominal), principal point 1.5 % of the sensor's long side,

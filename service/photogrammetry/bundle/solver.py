@@ -2,74 +2,85 @@
 
 Levenberg-Marquardt (Marquardt 1963; the damping update of Nielsen 1999, as in Madsen,
 Nielsen & Tingleff, "Methods for non-linear least squares problems", 2004, sec. 3.2) on the
-whitened collinearity equations (seed, "Rovnice kolinearity"; CONVENTIONS.md), with the
-points eliminated by the Schur complement so that each step solves only the reduced camera
-system (Triggs et al., "Bundle adjustment - a modern synthesis", 2000, sec. 6.1), by a dense
-Cholesky factorisation for small blocks and a sparse LU (SuperLU, minimum-degree ordering on
-``A^T + A``, symmetric mode: the damped system is positive definite) for large ones.
+whitened collinearity equations (seed, "Rovnice kolinearity"; CONVENTIONS.md), each step
+solving the reduced camera system of :mod:`.normal_equations` (points eliminated by the Schur
+complement, Triggs et al., "Bundle adjustment - a modern synthesis", 2000, sec. 6.1).
 
 Observations: image coordinates (mm, ideal), control point coordinates (per point and
 component sigmas; xyz, xy or z), GNSS projection centres and IMU attitudes. The datum comes
 from control and/or GNSS, from parameters the caller holds fixed, or, when neither is given,
-from inner constraints on the exterior orientation (a free network, said so in the result).
+from inner constraints on the exterior orientation (a free network, said so in the result;
+:mod:`.datum`).
 
 Blunders: robust IRLS weights (Huber, Cauchy) and data snooping (Baarda 1968; Pope 1976 with
 the a posteriori sigma0) on normalised residuals ``w_i = v_i / (sigma0 sqrt(r_i))``, with the
 redundancy numbers ``r_i`` from :mod:`._kernels_stats`; the largest is rejected and the block
 adjusted again until none exceeds the critical value.
 
-The statistics themselves (cofactor matrices and their propagation, redundancy numbers,
-normalised residuals, the snooping's critical value and rejections, the calibration
-correlations) are functions on plain arrays in :mod:`.statistics`; this module assembles
-their inputs from the normal equations and names the results.
+This module holds the options and the result, the iteration (:class:`_Solver`) and the
+driver :func:`adjust` (blunder rounds, the hold rule of the self-calibration, check points).
+The residuals and normal-equation blocks come from :mod:`.linearize`, the reduced system and
+its solution from :mod:`.normal_equations`, the datum and geometry checks from
+:mod:`.datum`, the self-calibration statistics and hold rule from :mod:`.calibration_stats`,
+the diagnosis of a failed run from :mod:`.diagnostics`. The statistics themselves (cofactor
+matrices and their propagation, redundancy numbers, normalised residuals, the snooping's
+critical value and rejections, the calibration correlations) are functions on plain arrays
+in :mod:`.statistics`; this module assembles their inputs from the normal equations and
+names the results.
 """
 
 from __future__ import annotations
 
-import itertools
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal, TypedDict, TypeVar
+from typing import Literal
 
 import numpy as np
 import scipy.linalg
 import scipy.sparse
-import scipy.sparse.csgraph
-import scipy.sparse.linalg
 from numpy.typing import NDArray
 
 from .._validate import FloatArray, readonly
-from ..errors import DegenerateConfiguration, NoConvergence, ShapeMismatch, TooFewPoints
+from ..errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
 from ..intersection import intersect
 from ..rotation import rotation_derivatives, rotation_matrix
 from . import _kernels, _kernels_stats, statistics
-from .problem import BundleProblem, PointRole
+from .calibration_stats import (
+    CalibrationCorrelation,
+    CalStats,
+    cal_scale,
+    calibration_fields,
+    calibration_stats,
+    held_messages,
+    undetermined,
+)
+from .datum import check_datum, check_geometry, nullspace
+from .diagnostics import no_convergence
+from .linearize import (
+    Data,
+    Linear,
+    State,
+    Structure,
+    calib_prior,
+    linearize,
+    prior_terms,
+    structure,
+    total_cost,
+)
+from .normal_equations import NormalEquations
+from .problem import CALIBRATION_PARAMETERS, CALIBRATION_UNITS, BundleProblem, PointRole
 
 __all__ = [
     "AdjustmentOptions",
-    "BundleNoConvergence",
     "BundleResult",
-    "CalibrationCorrelation",
-    "ConvergenceDiagnosis",
-    "ParameterUpdate",
     "Rejection",
     "adjust",
 ]
 
 IntArray = NDArray[np.int64]
-_T = TypeVar("_T")
 
 CalibrationGroup = Literal["focal", "principal_point", "radial", "decentring"]
-#: Self-calibration parameters of a camera, in the order of the design rows.
-CALIBRATION_PARAMETERS = ("f", "x0", "y0", "K1", "K2", "K3", "P1", "P2")
-#: Units of the calibration parameters (K and P in mm at the normalising radius r0).
-CALIBRATION_UNITS = ("mm", "mm", "mm", "mm@r0", "mm@r0", "mm@r0", "mm@r0", "mm@r0")
-#: Exterior orientation elements of an image, in the order of the design rows.
-EXTERIOR_ELEMENTS = ("X0", "Y0", "Z0", "omega", "phi", "kappa")
-_EO_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 _GROUP_COLUMNS: dict[str, tuple[int, ...]] = {
     "focal": (0,),
     "principal_point": (1, 2),
@@ -77,12 +88,6 @@ _GROUP_COLUMNS: dict[str, tuple[int, ...]] = {
     "decentring": (6, 7),
 }
 
-#: Above this many images the reduced camera system is solved by sparse LU, below it dense.
-DENSE_LIMIT_IMAGES = 50
-
-#: Unknowns of the reduced system up to which a failed run's weakest directions come from a
-#: dense eigen decomposition (above: shift-invert Lanczos on the sparse system).
-DENSE_EIGEN_LIMIT = 3000
 #: Early stop (see :meth:`_Solver.run`): trial steps rejected in a row that mean divergence.
 DIVERGE_REJECTIONS = 6
 #: Accepted steps before the rate of the cost decrease is judged.
@@ -103,11 +108,6 @@ CRAWL_GROWING = 1.2
 #: failed: the parameters are then within this many of their standard deviations of the
 #: minimum, in every direction (see :meth:`_Solver.run`).
 CRAWL_STATISTICAL_TOLERANCE = 0.1
-
-_SINGULAR = (
-    "reduced camera system is singular: the datum is not fixed or a part of the block is not "
-    "connected"
-)
 
 
 @dataclass(frozen=True)
@@ -214,79 +214,6 @@ class Rejection:
 
 
 @dataclass(frozen=True)
-class CalibrationCorrelation:
-    """A correlation of a self-calibration parameter with the exterior orientation.
-
-    ``image`` None: with the common part of ``element`` over the camera's ``images`` images
-    (their mean: the mean Z0 is the flying height of the focal length / flying height trap,
-    the mean omega, phi, X0, Y0 those of the principal point / attitude trap); else with that
-    one image's element. For a parameter held because the block adds little to its prior,
-    ``element`` is ``"prior"``, ``images`` 0 and ``correlation`` the ratio of its
-    a-posteriori to its prior sigma.
-    """
-
-    camera: str
-    parameter: str
-    element: str
-    image: str | None
-    images: int
-    correlation: float
-
-
-@dataclass(frozen=True)
-class ParameterUpdate:
-    """One unknown's update: ``normalized`` is ``|update| sqrt(N_ii)``, the update in units of
-    the parameter's conditional standard deviation (the whitened cost change it alone makes)."""
-
-    parameter: str
-    update: float
-    unit: str
-    normalized: float
-
-
-@dataclass(frozen=True)
-class ConvergenceDiagnosis:
-    """Why an adjustment did not converge (see :class:`BundleNoConvergence`).
-
-    Attributes
-    ----------
-    reason
-        Diverging, crawling or the iteration limit (:meth:`_Solver.run`).
-    iterations, cost
-        Iterations of the failed run and its last accepted cost.
-    largest_updates
-        The largest updates of the last trial step (images' exterior orientation elements,
-        calibration parameters and the largest point update).
-    largest_changes
-        The largest changes over the last (up to ten) accepted steps: the drift.
-    condition
-        Condition number of the undamped reduced system (bordered by the calibration
-        parameters) after Jacobi scaling; None where it could not be computed (a large free
-        network).
-    weakest_directions
-        Its eigenvectors of the smallest eigenvalues, each described by the named parameters
-        that carry most of it (share of the squared vector).
-    """
-
-    reason: str
-    iterations: int
-    cost: float
-    largest_updates: tuple[ParameterUpdate, ...]
-    largest_changes: tuple[ParameterUpdate, ...]
-    condition: float | None
-    weakest_directions: tuple[str, ...]
-
-
-class BundleNoConvergence(NoConvergence):
-    """The bundle adjustment did not converge; :attr:`diagnosis` says which parameters or
-    images are to blame (a :class:`NoConvergence`, so callers that catch that still do)."""
-
-    def __init__(self, message: str, diagnosis: ConvergenceDiagnosis) -> None:
-        super().__init__(message)
-        self.diagnosis = diagnosis
-
-
-@dataclass(frozen=True)
 class BundleResult:
     """The adjusted block with its precision.
 
@@ -389,646 +316,36 @@ class BundleResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# Structure: observations sorted by point, Schur block pattern, sparse layout.
-
-
-@dataclass
-class _Structure:
-    order: IntArray  # sorted position -> problem observation index
-    oi: IntArray
-    op: IntArray
-    ptr: IntArray
-    pair_block: IntArray
-    diag_block: IntArray
-    n_blocks: int
-    block_i: IntArray
-    block_k: IntArray
-    csc_src: IntArray
-    csc_indices: NDArray[np.int32]
-    csc_indptr: NDArray[np.int32]
-    csc_diag: IntArray  # position of each diagonal entry in the CSC data
-    chunks: list[tuple[int, int, int, int, int]]  # (j0, j1, o0, o1, first pair) per thread
-
-
-def _structure(
-    oi: IntArray, op: IntArray, n: int, k: int, used: IntArray, threads: int = 1
-) -> _Structure:
-    sel = used[np.argsort(op[used], kind="stable")]
-    oi_s = np.ascontiguousarray(oi[sel])
-    op_s = np.ascontiguousarray(op[sel])
-    ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(op_s, minlength=n), out=ptr[1:])
-    keys = _kernels.pair_keys(ptr, oi_s, k)
-    diag_keys = np.arange(k, dtype=np.int64) * (k + 1)
-    uniq, inv = np.unique(np.concatenate([diag_keys, keys]), return_inverse=True)
-    diag_block = inv[:k].astype(np.int64)
-    pair_block = inv[k:].astype(np.int64)
-    bi, bk = uniq // k, uniq % k
-    # Scalar entries of the full symmetric matrix: upper blocks and their mirror images.
-    r6 = np.repeat(np.arange(6), 6)
-    c6 = np.tile(np.arange(6), 6)
-    nb = len(uniq)
-    src = np.arange(nb * 36).reshape(nb, 36)
-    rows = (6 * bi)[:, None] + r6[None, :]
-    cols = (6 * bk)[:, None] + c6[None, :]
-    off = bi != bk
-    all_rows = np.concatenate([rows.ravel(), cols[off].ravel()])
-    all_cols = np.concatenate([cols.ravel(), rows[off].ravel()])
-    all_src = np.concatenate([src.ravel(), src[off].ravel()])
-    perm = np.lexsort((all_rows, all_cols))
-    indices = all_rows[perm].astype(np.int32)
-    colsorted = all_cols[perm]
-    indptr = np.zeros(6 * k + 1, dtype=np.int32)
-    np.cumsum(np.bincount(colsorted, minlength=6 * k), out=indptr[1:])
-    diag = np.flatnonzero(indices == colsorted)
-    # Split the points into `threads` ranges of about equal observation pairs.
-    t = np.diff(ptr)
-    pair_ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(t * (t + 1) // 2, out=pair_ptr[1:])
-    cuts = np.searchsorted(pair_ptr, np.linspace(0, pair_ptr[-1], max(threads, 1) + 1))
-    cuts[0], cuts[-1] = 0, n
-    chunks = [
-        (int(a), int(b), int(ptr[a]), int(ptr[b]), int(pair_ptr[a]))
-        for a, b in itertools.pairwise(cuts)
-        if b > a
-    ]
-    return _Structure(
-        order=sel,
-        oi=oi_s,
-        op=op_s,
-        ptr=ptr,
-        pair_block=pair_block,
-        diag_block=diag_block,
-        n_blocks=nb,
-        block_i=bi,
-        block_k=bk,
-        csc_src=all_src[perm],
-        csc_indices=indices,
-        csc_indptr=indptr,
-        csc_diag=diag,
-        chunks=chunks,
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# The state and one linearisation.
-
-
-@dataclass
-class _State:
-    C: FloatArray
-    ang: FloatArray
-    X: FloatArray
-    cal: FloatArray  # (c, 8): f, x0, y0, K1, K2, K3, P1, P2
-
-
-@dataclass
-class _Data:
-    """Observations in the adjustment, aligned with the structure's sorted order."""
-
-    obs: FloatArray
-    sig: FloatArray
-    cam: IntArray  # camera of each image
-    r0: FloatArray  # normalising radius of each image's camera (mm)
-    ctrl_idx: IntArray
-    ctrl_xyz: FloatArray
-    ctrl_sig: FloatArray  # inf where not given
-    gnss_idx: IntArray
-    gnss_xyz: FloatArray
-    gnss_sig: FloatArray
-    imu_idx: IntArray
-    imu_ang: FloatArray
-    imu_sig: FloatArray
-    cal_prior: FloatArray  # (c, 8) prior values of the self-calibration parameters
-    cal_w: FloatArray  # (c, 8) 1 / prior sigma of estimated parameters with a prior, else 0
-    image_names: tuple[str, ...] = ()
-    point_names: tuple[str, ...] = ()
-
-
-def _wrap(a: FloatArray) -> FloatArray:
-    out: FloatArray = (a + np.pi) % (2 * np.pi) - np.pi
-    return out
-
-
-def _robust_weights(lres: FloatArray, options: AdjustmentOptions) -> tuple[FloatArray, FloatArray]:
-    """IRLS weight and robust cost per observation from its whitened 2D residual norm."""
-    s2 = np.sum(lres * lres, axis=1)
-    c = options.robust_threshold
-    if options.robust == "huber":
-        s = np.sqrt(s2)
-        w = np.where(s <= c, 1.0, c / np.maximum(s, 1e-300))
-        rho = np.where(s <= c, s2, 2 * c * s - c * c)
-    elif options.robust == "cauchy":
-        w = 1.0 / (1.0 + s2 / (c * c))
-        rho = c * c * np.log1p(s2 / (c * c))
-    else:
-        w = np.ones_like(s2)
-        rho = s2
-    return w, rho
-
-
-def _prior_terms(st: _State, d: _Data) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Whitened residuals of control, GNSS and IMU observations (finite-sigma components)."""
-    lc = np.where(np.isfinite(d.ctrl_sig), (d.ctrl_xyz - st.X[d.ctrl_idx]) / d.ctrl_sig, 0.0)
-    lg = (d.gnss_xyz - st.C[d.gnss_idx]) / d.gnss_sig
-    la = _wrap(d.imu_ang - st.ang[d.imu_idx]) / d.imu_sig
-    return lc, lg, la
-
-
-def _calib_prior(st: _State, d: _Data) -> FloatArray:
-    """Whitened residuals ``(prior - q) / sigma`` of the self-calibration priors (c, 8)."""
-    out: FloatArray = (d.cal_prior - st.cal) * d.cal_w
-    return out
-
-
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=8, thread_name_prefix="aerotri-bundle")
-    return _POOL
-
-
-def _map(fn: Callable[..., _T], chunks: list[tuple[int, int, int, int, int]]) -> list[_T]:
-    """Run the (nogil) kernel wrapper ``fn`` on each chunk, in threads when more than one."""
-    if len(chunks) == 1:
-        return [fn(*chunks[0])]
-    return list(_pool().map(lambda c: fn(*c), chunks))
-
-
-def _residuals(
-    st: _State,
-    s: _Structure,
-    d: _Data,
-    R: FloatArray,
-    dR: FloatArray,
-    wt: FloatArray,
-    jacobian: bool,
-    calib: bool = False,
-) -> tuple[FloatArray, FloatArray, FloatArray, tuple[FloatArray, ...], int]:
-    """Whitened residuals, W (and Wq) blocks and the block sums over all threads' chunks."""
-    m = len(d.obs)
-    lres = np.zeros((m, 2))
-    W = np.zeros((m, 6, 3)) if jacobian else np.zeros((0, 6, 3))
-    Wq = np.zeros((m, 8, 3)) if (jacobian and calib) else np.zeros((0, 8, 3))
-    cal = np.ascontiguousarray(st.cal[d.cam])
-
-    def run(j0: int, j1: int, o0: int, o1: int, _c: int) -> tuple[object, ...]:
-        out: tuple[object, ...] = _kernels.linearize(
-            d.obs,
-            d.sig,
-            wt,
-            s.oi,
-            s.op,
-            st.C,
-            R,
-            dR,
-            cal,
-            d.r0,
-            st.X,
-            jacobian,
-            calib,
-            o0,
-            o1,
-            lres,
-            W,
-            Wq,
-        )
-        return out
-
-    parts = _map(run, s.chunks)
-    behind = [int(p[7]) for p in parts if int(p[7]) >= 0]  # type: ignore[call-overload]
-    sums = tuple(
-        sum(np.asarray(p[i]) for p in parts[1:]) + np.asarray(parts[0][i]) for i in range(7)
-    )
-    return lres, W, Wq, sums, min(behind) if behind else -1
-
-
-def _cost(st: _State, s: _Structure, d: _Data, options: AdjustmentOptions) -> float:
-    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
-    dR = np.zeros((len(R), 3, 3, 3))
-    lres, _, _, _, behind = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
-    if behind >= 0:
-        return np.inf
-    _, rho = _robust_weights(lres, options)
-    lc, lg, la = _prior_terms(st, d)
-    lq = _calib_prior(st, d)
-    return float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2) + np.sum(lq**2))
-
-
-@dataclass
-class _Linear:
-    lres: FloatArray
-    wt: FloatArray
-    U: FloatArray
-    V: FloatArray
-    W: FloatArray
-    gc: FloatArray
-    gp: FloatArray
-    R: FloatArray
-    d_rot: FloatArray
-    cost: float
-    Wq: FloatArray
-    Uq: FloatArray
-    Uqq: FloatArray
-    gq: FloatArray
-    lq: FloatArray  # (c, 8) whitened calibration prior residuals
-
-
-def _linearize(
-    st: _State, s: _Structure, d: _Data, options: AdjustmentOptions, calib: bool = False
-) -> _Linear:
-    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
-    dR = np.ascontiguousarray(
-        np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=1)
-    )
-    if options.robust == "none":
-        wt = np.ones(len(d.obs))
-    else:
-        lres0, _, _, _, _ = _residuals(st, s, d, R, dR, np.ones(len(d.obs)), False)
-        wt, _ = _robust_weights(lres0, options)
-    lres, W, Wq, (U, V, gc, gp, Uq, Uqq, gq), behind = _residuals(st, s, d, R, dR, wt, True, calib)
-    _, rho = _robust_weights(lres, options)
-    if behind >= 0:
-        i, j = int(s.oi[behind]), int(s.op[behind])
-        where = (
-            f" (point '{d.point_names[j]}' in image '{d.image_names[i]}')" if d.point_names else ""
-        )
-        raise DegenerateConfiguration(
-            f"observation {int(s.order[behind])}{where}: point lies behind its image during "
-            "adjustment"
-        )
-    lc, lg, la = _prior_terms(st, d)
-    wc = np.where(np.isfinite(d.ctrl_sig), 1.0 / d.ctrl_sig**2, 0.0)
-    for c in range(3):
-        np.add.at(V[:, c, c], d.ctrl_idx, wc[:, c])
-        np.add.at(gp[:, c], d.ctrl_idx, lc[:, c] * np.sqrt(wc[:, c]))
-        np.add.at(U[:, c, c], d.gnss_idx, 1.0 / d.gnss_sig[:, c] ** 2)
-        np.add.at(gc[:, c], d.gnss_idx, lg[:, c] / d.gnss_sig[:, c])
-        np.add.at(U[:, 3 + c, 3 + c], d.imu_idx, 1.0 / d.imu_sig[:, c] ** 2)
-        np.add.at(gc[:, 3 + c], d.imu_idx, la[:, c] / d.imu_sig[:, c])
-    # Points outside the adjustment (check points, points left without observations) get an
-    # identity block: no observation touches them, so their update is zero.
-    idle = np.diff(s.ptr) == 0
-    V[idle] = np.eye(3)
-    gp[idle] = 0.0
-    lq = _calib_prior(st, d)
-    cost = float(rho.sum() + np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2) + np.sum(lq**2))
-    return _Linear(lres, wt, U, V, W, gc, gp, R, dR, cost, Wq, Uq, Uqq, gq, lq)
-
-
-# ----------------------------------------------------------------------------------------------
-# Datum.
-
-
-def _nullspace(st: _State) -> tuple[FloatArray, FloatArray]:
-    """The 7 similarity directions of the exterior orientation (6k x 7), angles scaled to m.
-
-    A small similarity ``X -> X + t + delta x (X - Xc) + s (X - Xc)`` moves each centre by the
-    same and turns every rotation by ``dR = [delta]x R``; the angle changes follow from
-    ``dR = sum_a dR/da da`` by least squares. Angle rows are scaled by the mean distance of
-    the centres from their centroid so that the constraint norm is in consistent units.
-    """
-    k = st.C.shape[0]
-    Cc = st.C - st.C.mean(axis=0)
-    R = rotation_matrix(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2])
-    dRs = np.stack(rotation_derivatives(st.ang[:, 0], st.ang[:, 1], st.ang[:, 2]), axis=-1)
-    J = dRs.reshape(k, 9, 3)  # d vec(R) / d angles
-    pinv = np.linalg.pinv(J)  # (k, 3, 9)
-    H = np.zeros((k, 6, 7))
-    for a in range(3):
-        H[:, a, a] = 1.0
-        e = np.zeros(3)
-        e[a] = 1.0
-        H[:, :3, 3 + a] = np.cross(e, Cc)
-        E = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
-        target = (E @ R).reshape(k, 9)
-        H[:, 3:, 3 + a] = np.einsum("kij,kj->ki", pinv, target)
-    H[:, :3, 6] = Cc
-    scale = max(float(np.sqrt((Cc**2).sum(axis=1).mean())), 1.0)
-    G = H.copy()
-    G[:, 3:, :] *= scale
-    return G.reshape(6 * k, 7), H.reshape(6 * k, 7)
-
-
-def _datum_rank(pts: Sequence[tuple[FloatArray, FloatArray]]) -> int:
-    """How many of the 7 similarity parameters (shift, rotation, scale) the given points fix:
-    the rank of the stacked ``d(point)/d(tx, ty, tz, rx, ry, rz, s) = [I, -[x]x, x]`` rows of
-    their given components (finite sigma), ``x`` about their centre (the linearised spatial
-    similarity, e.g. Luhmann et al., Close-Range Photogrammetry, 2014, sec. 4.4.3)."""
-    if not pts:
-        return 0
-    rows = []
-    centre = np.mean([p for p, _ in pts], axis=0)
-    for p, sig in pts:
-        x = p - centre
-        Jp = np.zeros((3, 7))
-        Jp[:, :3] = np.eye(3)
-        Jp[:, 3:6] = -np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]])
-        Jp[:, 6] = x
-        for c in range(3):
-            if np.isfinite(sig[c]):
-                rows.append(Jp[c])
-    A = np.array(rows) if rows else np.zeros((0, 7))
-    sv: FloatArray = (
-        np.linalg.svd(A / max(np.abs(A).max(), 1.0), compute_uv=False) if len(A) else np.zeros(0)
-    )
-    return int(np.sum(sv > 1e-9 * (sv[0] if len(sv) else 1.0)))
-
-
-def _check_datum(problem: BundleProblem, d: _Data, ctrl_points: FloatArray) -> None:
-    """Raise when control and GNSS together do not fix the 7 similarity parameters."""
-    pts = [(ctrl_points[i], d.ctrl_sig[i]) for i in range(len(d.ctrl_idx))]
-    pts += [(problem.gnss_xyz[g], d.gnss_sig[g]) for g in range(len(d.gnss_idx))]
-    if not pts:
-        return
-    rank = _datum_rank(pts)
-    if rank < 7:
-        n_full = int(np.sum(np.all(np.isfinite(d.ctrl_sig), axis=1)))
-        raise DegenerateConfiguration(
-            f"control: the control points and GNSS centres fix only {rank} of the 7 datum "
-            f"parameters ({n_full} full control points; points on a line leave the rotation "
-            "about it free, heights need 3 points not on a line)"
-        )
-
-
-# ----------------------------------------------------------------------------------------------
 # Levenberg-Marquardt.
 
 
 class _Solver:
-    def __init__(
-        self,
-        s: _Structure,
-        d: _Data,
-        options: AdjustmentOptions,
-        fixed: IntArray,
-        inner: bool,
-        k: int,
-        cal_mask: NDArray[np.bool_],
-    ) -> None:
-        self.s = s
-        self.d = d
-        self.cal_mask = cal_mask  # (c, 8) parameters estimated
-        self.border_off: tuple[IntArray, FloatArray, FloatArray] | None = None
-        self.calib = bool(cal_mask.any())
-        self.n_cam = int(cal_mask.shape[0])
+    """Levenberg-Marquardt (:meth:`run`) on the normal equations ``eq`` with ``options``.
+
+    ``pause_at_plateau``: stop (``paused``) at the first accepted step whose relative cost
+    decrease is below 1 %, for the hold rule of :func:`adjust` on the way; ``run`` again
+    then goes on from the state it returned.
+    """
+
+    def __init__(self, eq: NormalEquations, options: AdjustmentOptions) -> None:
+        self.eq = eq
         self.options = options
-        self.fixed = fixed
-        self.inner = inner
-        self.k = k
-        fixed_mask = np.zeros(6 * k, dtype=bool)
-        fixed_mask[fixed] = True
-        rows = s.csc_indices
-        cols = np.repeat(np.arange(6 * k), np.diff(s.csc_indptr))
-        self.fixed_entries = np.flatnonzero(fixed_mask[rows] | fixed_mask[cols])
-        self.fixed_diag = s.csc_diag[fixed_mask[rows[s.csc_diag]]]
-        self.fixed_mask = fixed_mask
-        self.chosen: str = "choose"
         self.pause_at_plateau = False
         self.paused = False
         self.statistical_stop: str | None = None
-        self.cal_scale = np.ones((self.n_cam, 8))
-
-    def reduced(
-        self, lin: _Linear, lam: float
-    ) -> tuple[FloatArray, FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray]]:
-        """Damped ``V^-1``, the reduced system's CSC data, its right-hand side and, with
-        self-calibration, the bordering blocks ``(S_eq (6k, 8c), S_qq (8c, 8c), b_q (8c,))``
-        (Triggs et al. 2000, sec. 6.1, with the camera parameters kept in the reduced system).
-        """
-        U = lin.U.copy()
-        V = lin.V.copy()
-        if lam > 0:
-            iu = np.arange(6)
-            iv = np.arange(3)
-            U[:, iu, iu] += lam * np.clip(U[:, iu, iu], 1e-6, 1e32)
-            V[:, iv, iv] += lam * np.clip(V[:, iv, iv], 1e-6, 1e32)
-        Vinv, bad = _kernels.invert_sym3(V)
-        if bad >= 0:
-            raise DegenerateConfiguration(f"point {bad}: not determined (rays parallel or too few)")
-
-        def part(j0: int, j1: int, _o0: int, _o1: int, c0: int) -> tuple[FloatArray, FloatArray]:
-            out: tuple[FloatArray, FloatArray] = _kernels.schur(
-                U,
-                lin.W,
-                Vinv,
-                lin.gc,
-                lin.gp,
-                self.s.ptr,
-                self.s.oi,
-                self.s.pair_block,
-                self.s.diag_block,
-                self.s.n_blocks,
-                j0,
-                j1,
-                c0,
-                j0 == 0,
-            )
-            return out
-
-        parts = _map(part, self.s.chunks)
-        S = parts[0][0] + sum(p[0] for p in parts[1:])
-        b = parts[0][1] + sum(p[1] for p in parts[1:])
-        data = S.reshape(-1)[self.s.csc_src]
-        data[self.fixed_entries] = 0.0
-        data[self.fixed_diag] = 1.0
-        rhs = b.reshape(-1).copy()
-        rhs[self.fixed_mask] = 0.0
-        border = self._border(lin, Vinv, lam) if self.calib else (np.zeros((0,)),) * 3
-        return Vinv, data, rhs, border
-
-    def _border(
-        self, lin: _Linear, Vinv: FloatArray, lam: float
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        k, c = self.k, self.n_cam
-        cam = self.d.cam
-
-        def part(j0: int, j1: int, _o0: int, _o1: int, _c0: int) -> tuple[FloatArray, ...]:
-            out: tuple[FloatArray, ...] = _kernels.schur_calib(
-                lin.W, lin.Wq, Vinv, lin.gp, self.s.ptr, self.s.oi, cam, c, j0, j1
-            )
-            return out
-
-        parts = _map(part, self.s.chunks)
-        Seq4: FloatArray = -np.sum([p[0] for p in parts], axis=0)  # (k, c, 6, 8)
-        Sqq4: FloatArray = -np.sum([p[1] for p in parts], axis=0)  # (c, c, 8, 8)
-        bq: FloatArray = -np.sum([p[2] for p in parts], axis=0)  # (c, 8)
-        Seq4[np.arange(k), cam] += lin.Uq
-        np.add.at(Sqq4, (cam, cam), lin.Uqq)
-        np.add.at(bq, cam, lin.gq)
-        Seq = Seq4.transpose(0, 2, 1, 3).reshape(6 * k, 8 * c)
-        Sqq = Sqq4.transpose(0, 2, 1, 3).reshape(8 * c, 8 * c)
-        bq = bq.reshape(-1)
-        # Weighted priors on the calibration parameters (observations q = prior, sigma).
-        wq = self.d.cal_w.reshape(-1)
-        Sqq[np.diag_indices_from(Sqq)] += wq**2
-        bq += wq * lin.lq.reshape(-1)
-        # The calibration parameters are damped on the diagonal of their reduced block (points
-        # eliminated): :meth:`run` predicts the decrease with the same scale.
-        self.cal_scale = np.clip(np.diagonal(Sqq).copy(), 1e-6, 1e32).reshape(c, 8)
-        if lam > 0:
-            Sqq[np.diag_indices_from(Sqq)] += lam * self.cal_scale.reshape(-1)
-        off = ~self.cal_mask.reshape(-1)
-        # The border of the parameters held out of the system, kept for the covariance of
-        # held parameters with a prior (:func:`.statistics.consider_covariance`).
-        self.border_off = (np.flatnonzero(off), Seq[:, off].copy(), Sqq[:, off].copy())
-        Seq[:, off] = 0.0
-        Seq[self.fixed_mask, :] = 0.0
-        Sqq[off, :] = 0.0
-        Sqq[:, off] = 0.0
-        Sqq[off, off] = 1.0
-        bq[off] = 0.0
-        return Seq, Sqq, bq
-
-    def _band_layout(self) -> None:
-        """Block-level reverse Cuthill-McKee ordering and the banded layout of its lower part.
-
-        Strip-wise blocks have a narrow band after RCM (Cuthill & McKee 1969, reversed as in
-        George & Liu, "Computer solution of large sparse positive definite systems", 1981);
-        LAPACK's banded Cholesky (dpbtrf) then beats a general sparse LU.
-        """
-        s, k = self.s, self.k
-        B = scipy.sparse.coo_matrix(
-            (np.ones(len(s.block_i)), (s.block_i, s.block_k)), shape=(k, k)
-        ).tocsr()
-        B = (B + B.T).tocsr()
-        order = scipy.sparse.csgraph.reverse_cuthill_mckee(B, symmetric_mode=True)
-        P = (6 * order[:, None] + np.arange(6)[None, :]).ravel()
-        inv = np.empty_like(P)
-        inv[P] = np.arange(P.size)
-        rows = inv[s.csc_indices]
-        cols = inv[np.repeat(np.arange(6 * k), np.diff(s.csc_indptr))]
-        lower = np.flatnonzero(rows >= cols)
-        bw = int((rows[lower] - cols[lower]).max())
-        self.band_perm = P
-        self.band_width = bw
-        self.band_src = lower
-        self.band_pos = (rows[lower] - cols[lower]) * (6 * k) + cols[lower]
-
-    def _solve_banded(self, data: FloatArray, rhs: FloatArray) -> FloatArray:
-        n = 6 * self.k
-        ab = np.zeros((self.band_width + 1) * n)
-        ab[self.band_pos] = data[self.band_src]
-        try:
-            c = scipy.linalg.cholesky_banded(
-                ab.reshape(self.band_width + 1, n), lower=True, check_finite=False
-            )
-        except np.linalg.LinAlgError as exc:
-            raise DegenerateConfiguration(_SINGULAR) from exc
-        y: FloatArray = scipy.linalg.cho_solve_banded(
-            (c, True), rhs[self.band_perm], check_finite=False
-        )
-        x = np.empty_like(y)
-        x[self.band_perm] = y
-        return x
-
-    def _solve_lu(self, data: FloatArray, rhs: FloatArray) -> FloatArray:
-        n = 6 * self.k
-        S = scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
-        try:
-            lu = scipy.sparse.linalg.splu(
-                S,
-                permc_spec="MMD_AT_PLUS_A",
-                diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True},
-            )
-        except RuntimeError as exc:
-            raise DegenerateConfiguration(_SINGULAR) from exc
-        x: FloatArray = lu.solve(rhs)
-        return x
-
-    def _solve_pcg(self, data: FloatArray, rhs: FloatArray) -> FloatArray:
-        """Conjugate gradients preconditioned by the inverse 6 x 6 diagonal blocks."""
-        n = 6 * self.k
-        S = scipy.sparse.csr_matrix(
-            scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
-        )
-        diag = np.stack([S[6 * i : 6 * i + 6, 6 * i : 6 * i + 6].toarray() for i in range(self.k)])
-        Dinv = np.linalg.inv(diag)
-        M = scipy.sparse.linalg.LinearOperator(
-            (n, n),
-            matvec=lambda v: np.einsum("kij,kj->ki", Dinv, v.reshape(self.k, 6)).ravel(),
-            dtype=np.float64,
-        )
-        x, info = scipy.sparse.linalg.cg(
-            S, rhs, M=M, rtol=self.options.pcg_tolerance, maxiter=self.options.pcg_max_iterations
-        )
-        if info != 0:
-            raise NoConvergence(
-                f"conjugate gradients: no convergence in {self.options.pcg_max_iterations} "
-                "iterations on the reduced camera system"
-            )
-        out: FloatArray = x
-        return out
-
-    def solve(self, data: FloatArray, rhs: FloatArray, G: FloatArray | None) -> FloatArray:
-        """Solve the (damped) reduced camera system (``rhs`` a vector or a matrix of columns),
-        by the method chosen for this block."""
-        method: str = self.options.linear_solver
-        if method == "auto":
-            method = "dense" if self.k <= DENSE_LIMIT_IMAGES or G is not None else self.chosen
-        if method == "dense" or G is not None:
-            n = 6 * self.k
-            S = scipy.sparse.csc_matrix((data, self.s.csc_indices, self.s.csc_indptr), shape=(n, n))
-            M = S.toarray()
-            if G is not None:
-                M += G @ G.T
-            try:
-                cf = scipy.linalg.cho_factor(M, lower=True, check_finite=False)
-            except np.linalg.LinAlgError as exc:
-                raise DegenerateConfiguration(_SINGULAR) from exc
-            x: FloatArray = scipy.linalg.cho_solve(cf, rhs, check_finite=False)
-            return x
-        if method == "pcg":
-            if rhs.ndim == 2:
-                return np.column_stack([self._solve_pcg(data, r) for r in rhs.T])
-            return self._solve_pcg(data, rhs)
-        if method == "banded":
-            if not hasattr(self, "band_perm"):
-                self._band_layout()
-            return self._solve_banded(data, rhs)
-        if method == "sparse_lu":
-            return self._solve_lu(data, rhs)
-        # "choose": banded Cholesky when the RCM band is narrow (strip-wise blocks: its cost
-        # n bw^2 is then below SuperLU's on this machine), else sparse LU.
-        self._band_layout()
-        n = 6 * self.k
-        self.chosen = "banded" if self.band_width <= max(60, n // 6) else "sparse_lu"
-        return self.solve(data, rhs, G)
-
-    def counts(self) -> tuple[int, int, int]:
-        """Observation equations, unknowns and the datum defect of this system: image
-        measurements (2 each), given control components, GNSS and IMU (3 each), priors of
-        estimated calibration parameters; exterior orientations less the fixed elements,
-        points that are measured, estimated calibration parameters; 7 with inner
-        constraints."""
-        d, s = self.d, self.s
-        n_eq = 2 * len(s.order) + int(np.isfinite(d.ctrl_sig).sum())
-        n_eq += 3 * len(d.gnss_idx) + 3 * len(d.imu_idx) + int(np.count_nonzero(d.cal_w))
-        n_unk = 6 * self.k - len(self.fixed) + 3 * len(np.unique(s.op))
-        n_unk += int(self.cal_mask.sum())
-        return n_eq, n_unk, 7 if self.inner else 0
-
-    def redundancy(self) -> int:
-        """Observation equations minus unknowns plus the datum defect (:meth:`counts`)."""
-        n_eq, n_unk, defect = self.counts()
-        return n_eq - n_unk + defect
 
     def _at_minimum(self, last_decrease: float, rate: float, cost: float) -> bool:
         """Whether a run shrinking its cost decrease by ``rate`` per step is within
         ``CRAWL_STATISTICAL_TOLERANCE`` sigma of the minimum (:meth:`run`)."""
         if not 0.0 < rate < 1.0 or last_decrease < 0:
             return False
-        redundancy = self.redundancy()
+        redundancy = self.eq.redundancy()
         if redundancy <= 0:
             return False
         remaining = last_decrease * rate / (1.0 - rate)
         return remaining <= CRAWL_STATISTICAL_TOLERANCE**2 * cost / redundancy
 
-    def run(self, st: _State) -> tuple[_State, _Linear, int, bool]:
+    def run(self, st: State) -> tuple[State, Linear, int, bool]:
         """Levenberg-Marquardt from ``st``; the last state, its linearisation, the iteration
         count and whether it converged.
 
@@ -1060,18 +377,18 @@ class _Solver:
           every purpose of the statistics (sigma0 from the current cost and the redundancy).
 
         The damping of the calibration parameters scales the diagonal of their reduced block
-        (:meth:`_border`), and the predicted decrease ``dx' g + lam dx' D dx`` (Madsen,
-        Nielsen and Tingleff 2004, sec. 3.2, with this ``D``) uses that same scale: predicted
-        with the unreduced diagonal instead, a calibration step seemed to fall short of its
-        prediction (gain ratio about 0.8 on a consumer block whose principal point goes with
-        the attitudes), the damping fell by only 0.8 per step instead of 1/3 and the steps
-        crept along the weak direction.
+        (:meth:`.NormalEquations._border`), and the predicted decrease
+        ``dx' g + lam dx' D dx`` (Madsen, Nielsen and Tingleff 2004, sec. 3.2, with this
+        ``D``) uses that same scale: predicted with the unreduced diagonal instead, a
+        calibration step seemed to fall short of its prediction (gain ratio about 0.8 on a
+        consumer block whose principal point goes with the attitudes), the damping fell by
+        only 0.8 per step instead of 1/3 and the steps crept along the weak direction.
         """
-        o = self.options
+        o, eq = self.options, self.eq
         lam = o.initial_damping
         nu = 2.0
         t_run = time.perf_counter()
-        lin = _linearize(st, self.s, self.d, o, self.calib)
+        lin = linearize(st, eq.s, eq.d, o.robust, o.robust_threshold, eq.calib)
         self.history: list[tuple[float, float]] = [(time.perf_counter() - t_run, lin.cost)]
         self.failure: str | None = None
         self.paused = False
@@ -1087,11 +404,11 @@ class _Solver:
         crawl_verdicts = 0  # accepted steps in a row judged crawling
         while it < o.max_iterations:
             it += 1
-            G = _nullspace(st)[0] if self.inner else None
-            Vinv, data, rhs, (Seq, Sqq, bq) = self.reduced(lin, lam)
-            if self.calib:
+            G = nullspace(st)[0] if eq.inner else None
+            Vinv, data, rhs, (Seq, Sqq, bq) = eq.reduced(lin, lam)
+            if eq.calib:
                 # Bordered system: [S_ee S_eq; S_eq' S_qq] [de; dq] = [b_e; b_q].
-                sol = self.solve(data, np.column_stack([rhs, Seq]), G)
+                sol = eq.solve(data, np.column_stack([rhs, Seq]), G)
                 xb, Xq = sol[:, 0], sol[:, 1:]
                 T = Sqq - Seq.T @ Xq
                 try:
@@ -1100,29 +417,30 @@ class _Solver:
                     raise DegenerateConfiguration(
                         "self-calibration parameters are not determined by this block"
                     ) from exc
-                dc = (xb - Xq @ dq).reshape(self.k, 6)
-                dq_cam = dq.reshape(self.n_cam, 8)
+                dc = (xb - Xq @ dq).reshape(eq.k, 6)
+                dq_cam = dq.reshape(eq.n_cam, 8)
             else:
-                dc = self.solve(data, rhs, G).reshape(self.k, 6)
-                dq_cam = np.zeros((self.n_cam, 8))
-            dq_img = np.ascontiguousarray(dq_cam[self.d.cam]) if self.calib else np.zeros((0, 8))
+                dc = eq.solve(data, rhs, G).reshape(eq.k, 6)
+                dq_cam = np.zeros((eq.n_cam, 8))
+            dq_img = np.ascontiguousarray(dq_cam[eq.d.cam]) if eq.calib else np.zeros((0, 8))
             dp = _kernels.back_substitute(
-                lin.W, lin.Wq, Vinv, lin.gp, dc, dq_img, self.s.ptr, self.s.oi
+                lin.W, lin.Wq, Vinv, lin.gp, dc, dq_img, eq.s.ptr, eq.s.oi
             )
-            new = _State(st.C + dc[:, :3], st.ang + dc[:, 3:], st.X + dp, st.cal + dq_cam)
-            new_cost = _cost(new, self.s, self.d, o)
+            new = State(st.C + dc[:, :3], st.ang + dc[:, 3:], st.X + dp, st.cal + dq_cam)
+            new_cost = total_cost(new, eq.s, eq.d, o.robust, o.robust_threshold)
             # Predicted decrease of the Gauss-Newton model: dx'g + lam dx'D dx.
             Ud = np.clip(np.diagonal(lin.U, axis1=1, axis2=2), 1e-6, 1e32)
             Vd = np.clip(np.diagonal(lin.V, axis1=1, axis2=2), 1e-6, 1e32)
             g_dot = float(np.sum(dc * lin.gc) + np.sum(dp * lin.gp))
             pred = g_dot + lam * float(np.sum(Ud * dc * dc) + np.sum(Vd * dp * dp))
-            if self.calib:
-                gq = np.zeros((self.n_cam, 8))
-                np.add.at(gq, self.d.cam, lin.gq)
-                gq += self.d.cal_w * lin.lq
-                # The damping that the bordered system was solved with (:meth:`_border`).
-                Dq = self.cal_scale
-                mask = self.cal_mask
+            if eq.calib:
+                gq = np.zeros((eq.n_cam, 8))
+                np.add.at(gq, eq.d.cam, lin.gq)
+                gq += eq.d.cal_w * lin.lq
+                # The damping that the bordered system was solved with
+                # (:meth:`.NormalEquations._border`).
+                Dq = eq.cal_scale
+                mask = eq.cal_mask
                 pred += float(np.sum((dq_cam * gq)[mask]) + lam * np.sum((Dq * dq_cam**2)[mask]))
             actual = lin.cost - new_cost
             rho = actual / pred if pred > 0 else -1.0
@@ -1133,7 +451,7 @@ class _Solver:
                 st = new
                 self.recent.append((st.C, st.ang, st.cal))
                 old_cost = lin.cost
-                lin = _linearize(st, self.s, self.d, o, self.calib)
+                lin = linearize(st, eq.s, eq.d, o.robust, o.robust_threshold, eq.calib)
                 self.history.append((time.perf_counter() - t_run, lin.cost))
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
@@ -1209,59 +527,6 @@ class _Solver:
 # The public entry point.
 
 
-def _check_geometry(problem: BundleProblem, used: IntArray, ctrl_sig: FloatArray) -> list[str]:
-    """Named errors for images with too few observations and blocks that fall apart.
-
-    A block that falls into parts that share no points is accepted when every part has a
-    datum of its own: its control points (``ctrl_sig``: the sigmas of the control still used,
-    inf where not given) and GNSS centres fix all 7 similarity parameters
-    (:func:`_datum_rank`); the control then ties the parts together in the object frame.
-    Returns a note naming the parts for the warnings (empty for a connected block).
-    """
-    k, n = problem.n_images, problem.n_points
-    oi, op = problem.obs_image[used], problem.obs_point[used]
-    counts = np.bincount(oi, minlength=k)
-    few = np.flatnonzero(counts < 3)
-    if few.size:
-        names = ", ".join(f"'{problem.image_names[i]}' ({counts[i]})" for i in few[:10])
-        raise TooFewPoints(f"images with fewer than 3 observations: {names}")
-    # Connected components of the bipartite image-point graph.
-    graph = scipy.sparse.coo_matrix((np.ones(len(oi)), (oi, k + op)), shape=(k + n, k + n))
-    _, comp_all = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    comp = comp_all[:k]
-    labels = np.unique(comp)
-    if labels.size <= 1:
-        return []
-    groups = [[problem.image_names[i] for i in np.flatnonzero(comp == c)] for c in labels]
-
-    def shown(g: list[str]) -> str:
-        return "[" + ", ".join(g[:5]) + (", ..." if len(g) > 5 else "") + "]"
-
-    ctrl = np.flatnonzero(np.isfinite(ctrl_sig).any(axis=1))
-    gnss_comp = comp[problem.gnss_image] if problem.gnss_image.size else np.zeros(0, np.int64)
-    ranks = []
-    for c in labels:
-        pts = [(problem.control_xyz[j], ctrl_sig[j]) for j in ctrl if comp_all[k + j] == c]
-        pts += [
-            (problem.gnss_xyz[g], problem.gnss_sigma_m[g]) for g in np.flatnonzero(gnss_comp == c)
-        ]
-        ranks.append(_datum_rank(pts))
-    if min(ranks) < 7:
-        described = "; ".join(
-            shown(g) + ("" if r == 7 else f" (control and GNSS fix {r} of its 7 datum parameters)")
-            for g, r in zip(groups, ranks, strict=True)
-        )
-        raise DegenerateConfiguration(
-            f"the block falls into {labels.size} parts that share no points: {described}; "
-            "each part needs a datum of its own (3 control points not on a line) or common "
-            "points with the others"
-        )
-    return [
-        f"the block falls into {labels.size} parts that share no points, each fixed by its "
-        f"own control: {'; '.join(shown(g) for g in groups)}"
-    ]
-
-
 def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> BundleResult:
     """Adjust a bundle block.
 
@@ -1294,7 +559,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
 
     Non-convergence
         A run that diverges or crawls stops early (:meth:`_Solver.run`) with a
-        :class:`BundleNoConvergence` naming the largest updates (image and element,
+        :class:`.diagnostics.BundleNoConvergence` naming the largest updates (image and element,
         calibration parameter, point), the drift over the last steps and the weakest
         directions of the reduced system in named parameters.
 
@@ -1316,7 +581,8 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         the datum (e.g. all on a line), a point that is not determined.
     NoConvergence
         The adjustment did not converge within ``max_iterations`` or stopped early
-        (:class:`BundleNoConvergence`, with its :class:`ConvergenceDiagnosis`).
+        (:class:`.diagnostics.BundleNoConvergence`, with its
+        :class:`.diagnostics.ConvergenceDiagnosis`).
     """
     o = options or AdjustmentOptions()
     t_start = time.perf_counter()
@@ -1360,7 +626,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     r0_cam = np.maximum(
         np.array([radius[obs_cam == c].max(initial=0.0) for c in range(n_cam)]), 1.0
     )
-    st = _State(problem.position.copy(), problem.angles.copy(), problem.points.copy(), cal0)
+    st = State(problem.position.copy(), problem.angles.copy(), problem.points.copy(), cal0)
     rejections: list[Rejection] = []
     total_iterations = 0
     converged = False
@@ -1369,14 +635,14 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     prechecked = False
     while True:
         used = np.flatnonzero(used_mask)
-        for note in _check_geometry(problem, used, ctrl_sig_all):
+        for note in check_geometry(problem, used, ctrl_sig_all):
             if note not in warnings:
                 warnings.append(note)
         t0 = time.perf_counter()
-        s = _structure(problem.obs_image, problem.obs_point, n, k, used, o.num_threads)
+        s = structure(problem.obs_image, problem.obs_point, n, k, used, o.num_threads)
         timings["structure"] = timings.get("structure", 0.0) + time.perf_counter() - t0
         ctrl_idx = np.flatnonzero(np.isfinite(ctrl_sig_all).any(axis=1))
-        d = _Data(
+        d = Data(
             obs=np.ascontiguousarray(problem.obs_mm[s.order]),
             sig=np.ascontiguousarray(problem.obs_sigma_mm[s.order]),
             cam=np.ascontiguousarray(problem.image_camera),
@@ -1401,7 +667,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
         )
         has_datum = bool(ctrl_idx.size or d.gnss_idx.size)
         if has_datum:
-            _check_datum(problem, d, problem.control_xyz[ctrl_idx])
+            check_datum(problem, d, problem.control_xyz[ctrl_idx])
             datum = "control" if ctrl_idx.size else "gnss"
             if fixed_arr.size:
                 datum += " + fixed parameters"
@@ -1428,9 +694,20 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
                 f"{bad.size} point(s) left in a single image by rejections and dropped: {names}"
             )
             continue
-        solver = _Solver(s, d, o, fixed_arr, datum == "inner constraints", k, cal_mask)
+        eq = NormalEquations(
+            s,
+            d,
+            fixed_arr,
+            datum == "inner constraints",
+            k,
+            cal_mask,
+            linear_solver=o.linear_solver,
+            pcg_tolerance=o.pcg_tolerance,
+            pcg_max_iterations=o.pcg_max_iterations,
+        )
+        solver = _Solver(eq, o)
         t0 = time.perf_counter()
-        solver.pause_at_plateau = solver.calib and o.hold_undetermined and not prechecked
+        solver.pause_at_plateau = eq.calib and o.hold_undetermined and not prechecked
         st, lin, its, converged = solver.run(st)
         timings["iterations"] = timings.get("iterations", 0.0) + time.perf_counter() - t0
         total_iterations += its
@@ -1441,19 +718,27 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             prechecked = True
             t0 = time.perf_counter()
             try:
-                Q0: FloatArray | None = _cofactor(st, lin, solver, datum, "on the way")[0]
+                Q0: FloatArray | None = _cofactor(st, lin, eq, datum, "on the way")[0]
             except DegenerateConfiguration:
                 Q0 = None
             timings["calibration check"] = time.perf_counter() - t0
             if Q0 is not None:
-                cs0 = _calibration_stats(Q0, 1.0, k, d.cam, cal_mask, problem, _cal_scale(st, d))
-                newly, notes = _undetermined(problem, cs0, cal_mask, cal_prior_sig, o)
+                cs0 = calibration_stats(Q0, 1.0, k, d.cam, cal_mask, problem, cal_scale(st, d))
+                newly, notes = undetermined(
+                    problem,
+                    cs0,
+                    cal_mask,
+                    cal_prior_sig,
+                    hold_correlation=o.hold_correlation,
+                    hold_sigma_fraction=o.hold_sigma_fraction,
+                    hold_information=o.hold_information,
+                )
                 if newly.any():
                     cal_mask &= ~newly
                     cal_held |= newly
                     st.cal[newly] = cal_prior[newly]
                     held_notes.extend(notes)
-                    warnings.extend(_held_messages(problem, notes, cal_prior, cs0))
+                    warnings.extend(held_messages(problem, notes, cal_prior, cs0))
                     continue
             solver.pause_at_plateau = False
             t0 = time.perf_counter()
@@ -1461,21 +746,31 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             timings["iterations"] += time.perf_counter() - t0
             total_iterations += its
         if not converged:
-            raise _no_convergence(problem, solver, st, lin, its)
+            raise no_convergence(
+                problem, eq, st, lin, its, solver.failure, solver.last_step, solver.recent
+            )
         if solver.statistical_stop and solver.statistical_stop not in warnings:
             warnings.append(f"adjustment {solver.statistical_stop}")
         consider = np.where(
             cal_held & np.isfinite(cal_prior_sig) & (cal_prior_sig > 0), cal_prior_sig, 0.0
         )
-        stats = _statistics(problem, st, s, d, lin, solver, o, datum, timings, consider)
-        if solver.calib and o.hold_undetermined and stats.cal is not None:
-            newly, notes = _undetermined(problem, stats.cal, cal_mask, cal_prior_sig, o)
+        stats = _statistics(problem, st, s, d, lin, eq, o, datum, timings, consider)
+        if eq.calib and o.hold_undetermined and stats.cal is not None:
+            newly, notes = undetermined(
+                problem,
+                stats.cal,
+                cal_mask,
+                cal_prior_sig,
+                hold_correlation=o.hold_correlation,
+                hold_sigma_fraction=o.hold_sigma_fraction,
+                hold_information=o.hold_information,
+            )
             if newly.any():
                 cal_mask &= ~newly
                 cal_held |= newly
                 st.cal[newly] = cal_prior[newly]
                 held_notes.extend(notes)
-                warnings.extend(_held_messages(problem, notes, cal_prior, stats.cal))
+                warnings.extend(held_messages(problem, notes, cal_prior, stats.cal))
                 continue  # adjust again with the held parameters fixed
         rounds += 1
         if not o.blunder_detection or len(rejections) >= o.max_rejections:
@@ -1552,7 +847,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
                     res.points,
                     stats.qcc,
                     stats.sigma0,
-                    solver.calib,
+                    eq.calib,
                 )
         timings["check points"] = time.perf_counter() - t0
     ctrl_res = np.zeros((n, 3))
@@ -1578,7 +873,7 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
     timings["total"] = time.perf_counter() - t_start
     cov_e = stats.cov_e
     cov_p = stats.cov_p
-    has_cal = solver.calib or bool(cal_held.any())
+    has_cal = eq.calib or bool(cal_held.any())
     return BundleResult(
         position=readonly(st.C),
         angles=readonly(st.ang),
@@ -1613,9 +908,9 @@ def adjust(problem: BundleProblem, options: AdjustmentOptions | None = None) -> 
             else readonly(stats.cov_q if stats.cov_q is not None else np.zeros((n_cam, 8, 8)))
         ),
         calibration_radius_mm=readonly(r0_cam) if has_cal else None,
-        **_calibration_fields(
+        **calibration_fields(
             has_cal,
-            stats,
+            stats.cal,
             cal_initial,
             cal_mask,
             cal_held,
@@ -1641,7 +936,7 @@ class _Stats:
     cov_p: FloatArray | None = None
     qcc: FloatArray | None = None
     cov_q: FloatArray | None = None
-    cal: _CalStats | None = None
+    cal: CalStats | None = None
 
 
 def _reduced_index(k: int, cam: IntArray, calib: bool) -> NDArray[np.int64]:
@@ -1662,8 +957,8 @@ def _reduced_columns(calib: bool) -> NDArray[np.int64]:
 
 def _check_point_covariance(
     problem: BundleProblem,
-    st: _State,
-    d: _Data,
+    st: State,
+    d: Data,
     sel: IntArray,
     local: IntArray,
     X: FloatArray,
@@ -1699,23 +994,23 @@ def _check_point_covariance(
 
 
 def _cofactor(
-    st: _State, lin: _Linear, solver: _Solver, datum: str, where: str = "at the solution"
+    st: State, lin: Linear, eq: NormalEquations, datum: str, where: str = "at the solution"
 ) -> tuple[FloatArray, FloatArray]:
     """The dense cofactor matrix ``Q`` of the (bordered) reduced system
     (:func:`.statistics.cofactor_matrix`; a free network under inner constraints on the
     exterior orientation) and ``V^-1``."""
-    s, k, calib = solver.s, solver.k, solver.calib
-    Vinv, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
+    s, k, calib = eq.s, eq.k, eq.calib
+    Vinv, data, _, (Seq, Sqq, _) = eq.reduced(lin, 0.0)
     N = scipy.sparse.csc_matrix((data, s.csc_indices, s.csc_indptr), shape=(6 * k, 6 * k))
     M = N.toarray()
-    nq = 8 * solver.n_cam if calib else 0
+    nq = 8 * eq.n_cam if calib else 0
     if calib:
         M = np.block([[M, Seq], [Seq.T, Sqq]])
     inner = None
     if datum == "inner constraints":
-        G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in _nullspace(st))
+        G, H = (np.vstack([x, np.zeros((nq, 7))]) for x in nullspace(st))
         inner = (G, H)
-    held = np.concatenate([solver.fixed_mask, ~solver.cal_mask.reshape(-1)[:nq]])
+    held = np.concatenate([eq.fixed_mask, ~eq.cal_mask.reshape(-1)[:nq]])
     Q = statistics.cofactor_matrix(
         M, inner=inner, held=held, singular_message=f"reduced camera system is singular {where}"
     )
@@ -1724,11 +1019,11 @@ def _cofactor(
 
 def _statistics(
     problem: BundleProblem,
-    st: _State,
-    s: _Structure,
-    d: _Data,
-    lin: _Linear,
-    solver: _Solver,
+    st: State,
+    s: Structure,
+    d: Data,
+    lin: Linear,
+    eq: NormalEquations,
     o: AdjustmentOptions,
     datum: str,
     timings: dict[str, float],
@@ -1743,10 +1038,10 @@ def _statistics(
     """
     t0 = time.perf_counter()
     k, n = problem.n_images, problem.n_points
-    calib = solver.calib
+    calib = eq.calib
     active_points = np.zeros(n, dtype=bool)
     active_points[s.op] = True
-    n_eq, n_unknowns, defect = solver.counts()
+    n_eq, n_unknowns, defect = eq.counts()
     redundancy = n_eq - n_unknowns + defect
     if redundancy <= 0:
         raise DegenerateConfiguration(
@@ -1754,9 +1049,9 @@ def _statistics(
         )
     lres = lin.lres
     vpv = float(np.sum(lin.wt[:, None] * lres**2))
-    lc, lg, la = _prior_terms(st, d)
+    lc, lg, la = prior_terms(st, d)
     vpv += float(np.sum(lc**2) + np.sum(lg**2) + np.sum(la**2))
-    vpv += float(np.sum(_calib_prior(st, d) ** 2))
+    vpv += float(np.sum(calib_prior(st, d) ** 2))
     sigma0 = float(np.sqrt(vpv / redundancy))
     v_mm = lres * d.sig
     out = _Stats(
@@ -1774,14 +1069,14 @@ def _statistics(
     need_q = o.compute_covariance or o.blunder_detection or calib
     if not need_q:
         return out
-    Q, Vinv = _cofactor(st, lin, solver, datum)
+    Q, Vinv = _cofactor(st, lin, eq, datum)
     ridx = _reduced_index(k, d.cam, calib)
     Wr = np.ascontiguousarray(np.concatenate([lin.W, lin.Wq], axis=1)) if calib else lin.W
     Qpp = _kernels.point_covariances(Wr, Vinv, Q, s.ptr, s.oi, ridx)
     Qr, Qppr = Q, Qpp  # reported: with the uncertainty of held parameters
     if calib and consider_sd is not None and np.any(consider_sd > 0):
         Qr = statistics.consider_covariance(
-            Q, solver.border_off, 6 * k, consider_sd / max(sigma0, 1e-12)
+            Q, eq.border_off, 6 * k, consider_sd / max(sigma0, 1e-12)
         )
         Qppr = _kernels.point_covariances(Wr, Vinv, Qr, s.ptr, s.oi, ridx)
     if o.compute_covariance:
@@ -1792,11 +1087,9 @@ def _statistics(
         out.cov_p = cov_p
         out.qcc = Qr
     if calib:
-        ci = 6 * k + 8 * np.arange(solver.n_cam)[:, None] + np.arange(8)[None, :]
+        ci = 6 * k + 8 * np.arange(eq.n_cam)[:, None] + np.arange(8)[None, :]
         out.cov_q = sigma0**2 * Qr[ci[:, :, None], ci[:, None, :]]
-        out.cal = _calibration_stats(
-            Q, sigma0, k, d.cam, solver.cal_mask, problem, _cal_scale(st, d)
-        )
+        out.cal = calibration_stats(Q, sigma0, k, d.cam, eq.cal_mask, problem, cal_scale(st, d))
     timings["covariance"] = timings.get("covariance", 0.0) + time.perf_counter() - t0
     if o.blunder_detection:
         t1 = time.perf_counter()
@@ -1826,8 +1119,8 @@ def _statistics(
 
 def _snoop(
     problem: BundleProblem,
-    s: _Structure,
-    d: _Data,
+    s: Structure,
+    d: Data,
     stats: _Stats,
     o: AdjustmentOptions,
     n_rejected: int,
@@ -1863,394 +1156,3 @@ def _snoop(
         )
         for a in rows
     ]
-
-
-# ----------------------------------------------------------------------------------------------
-# Self-calibration: correlations, held parameters, result fields.
-
-
-@dataclass
-class _CalStats:
-    sd_cofactor: FloatArray  # (c, 8) sqrt(Q_pp), before the sigma0 scaling
-    sd: FloatArray  # (c, 8) sigma0 sqrt(Q_pp)
-    corr: FloatArray  # (c, 8, 8)
-    common: FloatArray  # (c, 8) largest |correlation| with a common exterior element
-    common_element: IntArray  # (c, 8) that element
-    correlations: list[CalibrationCorrelation]
-    condition: FloatArray  # (c,)
-    sd_relative: FloatArray  # (c, 8) sd_cofactor / (f for f, x0, y0; r0 for K, P)
-
-
-def _calibration_stats(
-    Q: FloatArray,
-    sigma0: float,
-    k: int,
-    cam: IntArray,
-    mask: NDArray[np.bool_],
-    problem: BundleProblem,
-    scale: FloatArray,
-) -> _CalStats:
-    """Standard deviations, correlations and the correlations with the exterior orientation
-    of the calibration parameters (:func:`.statistics.calibration_correlations`), from the
-    cofactor matrix ``Q`` of the bordered reduced system (exterior orientation ``0 .. 6k``,
-    then 8 per camera): for each estimated parameter its largest correlation with the mean of
-    an exterior element over the camera's images, and with a single image's."""
-    cc = statistics.calibration_correlations(Q, k, cam, mask)
-    c = mask.shape[0]
-    common = np.zeros((c, 8))
-    common_el = np.zeros((c, 8), dtype=np.int64)
-    found: list[CalibrationCorrelation] = []
-    for ci in range(c):
-        if not cc.images[ci] or not cc.estimated[ci].any():
-            continue
-        cname = problem.camera_names[ci]
-        for p in np.flatnonzero(cc.estimated[ci]):
-            cm = cc.with_mean[ci, p]
-            e = int(np.argmax(np.abs(cm)))
-            common[ci, p] = abs(cm[e])
-            common_el[ci, p] = e
-            found.append(
-                CalibrationCorrelation(
-                    camera=cname,
-                    parameter=CALIBRATION_PARAMETERS[p],
-                    element=EXTERIOR_ELEMENTS[e],
-                    image=None,
-                    images=int(cc.images[ci]),
-                    correlation=float(cm[e]),
-                )
-            )
-            found.append(
-                CalibrationCorrelation(
-                    camera=cname,
-                    parameter=CALIBRATION_PARAMETERS[p],
-                    element=EXTERIOR_ELEMENTS[int(cc.image_element[ci, p])],
-                    image=problem.image_names[int(cc.image[ci, p])],
-                    images=1,
-                    correlation=float(cc.with_image[ci, p]),
-                )
-            )
-    return _CalStats(
-        sd_cofactor=cc.sd_cofactor,
-        sd=sigma0 * cc.sd_cofactor,
-        corr=cc.corr,
-        common=common,
-        common_element=common_el,
-        correlations=found,
-        condition=cc.condition,
-        sd_relative=cc.sd_cofactor / scale,
-    )
-
-
-def _cal_scale(st: _State, d: _Data) -> FloatArray:
-    """(c, 8) scale of each parameter's sigma for the hold rule: f for f, x0, y0 (relative
-    focal length, angle); the normalising radius r0 for K1-K3, P1-P2 (displacement at r0
-    relative to r0)."""
-    c = st.cal.shape[0]
-    r0 = np.ones(c)
-    r0[d.cam] = d.r0
-    f = np.abs(st.cal[:, 0])
-    return np.column_stack([f, f, f, r0, r0, r0, r0, r0])
-
-
-def _undetermined(
-    problem: BundleProblem,
-    cs: _CalStats,
-    mask: NDArray[np.bool_],
-    prior_sigma: FloatArray,
-    o: AdjustmentOptions,
-) -> tuple[NDArray[np.bool_], list[CalibrationCorrelation]]:
-    """The estimated calibration parameters that the block does not determine (the rule of
-    :func:`adjust`), and for each the correlation that held it (``correlation`` NaN when held
-    for the information rule: then ``element`` is ``"prior"`` and ``images`` 0)."""
-    finite = np.isfinite(prior_sigma) & (prior_sigma > 0)
-    ratio = np.where(finite, cs.sd_cofactor / np.where(finite, prior_sigma, 1.0), 0.0)
-    by_corr = mask & (cs.common > o.hold_correlation) & (cs.sd_relative > o.hold_sigma_fraction)
-    by_info = mask & finite & (ratio > o.hold_information) & ~by_corr
-    notes: list[CalibrationCorrelation] = []
-    for ci, p in zip(*np.nonzero(by_corr | by_info), strict=True):
-        imgs = int(np.sum(problem.image_camera == ci))
-        if by_corr[ci, p]:
-            e = int(cs.common_element[ci, p])
-            r = next(
-                x.correlation
-                for x in cs.correlations
-                if x.camera == problem.camera_names[ci]
-                and x.parameter == CALIBRATION_PARAMETERS[p]
-                and x.image is None
-            )
-            notes.append(
-                CalibrationCorrelation(
-                    camera=problem.camera_names[ci],
-                    parameter=CALIBRATION_PARAMETERS[p],
-                    element=EXTERIOR_ELEMENTS[e],
-                    image=None,
-                    images=imgs,
-                    correlation=r,
-                )
-            )
-        else:
-            notes.append(
-                CalibrationCorrelation(
-                    camera=problem.camera_names[ci],
-                    parameter=CALIBRATION_PARAMETERS[p],
-                    element="prior",
-                    image=None,
-                    images=0,
-                    correlation=float(ratio[ci, p]),
-                )
-            )
-    return by_corr | by_info, notes
-
-
-def _held_messages(
-    problem: BundleProblem,
-    notes: list[CalibrationCorrelation],
-    prior: FloatArray,
-    cs: _CalStats,
-) -> list[str]:
-    out = []
-    for x in notes:
-        ci = problem.camera_names.index(x.camera)
-        p = CALIBRATION_PARAMETERS.index(x.parameter)
-        val = f"{prior[ci, p]:.6g} {CALIBRATION_UNITS[p]}"
-        if x.element == "prior":
-            why = (
-                f"its a-posteriori sigma is {x.correlation:.2f} of its prior sigma: the block "
-                "adds little to the prior"
-            )
-        else:
-            trap = {
-                "Z0": " (the focal length / flying height trap)",
-                "omega": " (the principal point / attitude trap)",
-                "phi": " (the principal point / attitude trap)",
-            }.get(x.element, "")
-            why = (
-                f"correlation {x.correlation:+.3f} with the mean {x.element} of its "
-                f"{x.images} images{trap}"
-            )
-        out.append(
-            f"camera '{x.camera}': self-calibration parameter {x.parameter} is not determined "
-            f"by the block and was held at its prior {val}: {why}"
-        )
-    return out
-
-
-class _CalibrationFields(TypedDict, total=False):
-    calibration_initial: FloatArray
-    calibration_sigma: FloatArray
-    calibration_correlation: FloatArray
-    calibration_estimated: NDArray[np.bool_]
-    calibration_held: NDArray[np.bool_]
-    calibration_exterior_correlations: tuple[CalibrationCorrelation, ...]
-    calibration_condition: FloatArray
-
-
-def _calibration_fields(
-    calib: bool,
-    stats: _Stats,
-    initial: FloatArray,
-    mask: NDArray[np.bool_],
-    held: NDArray[np.bool_],
-    held_notes: list[CalibrationCorrelation],
-    consider_sd: FloatArray,
-) -> _CalibrationFields:
-    if not calib:
-        return {}
-    cs = stats.cal
-    c = mask.shape[0]
-    sd = cs.sd if cs is not None else np.zeros((c, 8))
-    # A parameter held at its prior is known to its prior's sigma
-    # (:func:`.statistics.consider_covariance`).
-    sd = np.where(consider_sd > 0, consider_sd, sd)
-    return {
-        "calibration_initial": readonly(initial),
-        "calibration_sigma": readonly(sd),
-        "calibration_correlation": readonly(cs.corr if cs is not None else np.zeros((c, 8, 8))),
-        "calibration_estimated": mask.copy(),
-        "calibration_held": held.copy(),
-        "calibration_exterior_correlations": tuple(
-            (cs.correlations if cs is not None else []) + held_notes
-        ),
-        "calibration_condition": readonly(cs.condition if cs is not None else np.ones(c)),
-    }
-
-
-# ----------------------------------------------------------------------------------------------
-# Non-convergence: which parameters or images are to blame.
-
-
-def _parameter_names(problem: BundleProblem) -> list[str]:
-    names = [
-        f"image '{problem.image_names[i]}' {EXTERIOR_ELEMENTS[e]}"
-        for i in range(problem.n_images)
-        for e in range(6)
-    ]
-    names += [
-        f"camera '{problem.camera_names[c]}' {CALIBRATION_PARAMETERS[p]}"
-        for c in range(problem.n_cameras)
-        for p in range(8)
-    ]
-    return names
-
-
-def _describe_direction(v: FloatArray, problem: BundleProblem, names: list[str]) -> str:
-    """The parameters carrying most of ``v`` (share of ``v^2``): exterior elements summed
-    over images (one image named when it holds most of its element's share) from 5 %,
-    calibration parameters from 1 % (one of them against the elements of many images)."""
-    k = problem.n_images
-    e2 = v**2 / max(float(np.sum(v**2)), 1e-300)
-    parts: list[tuple[float, str]] = []
-    eo = e2[: 6 * k].reshape(k, 6)
-    for e in range(6):
-        tot = float(eo[:, e].sum())
-        if tot < 0.05:
-            continue
-        i = int(np.argmax(eo[:, e]))
-        if eo[i, e] > 0.5 * tot:
-            parts.append((tot, f"image '{problem.image_names[i]}' {EXTERIOR_ELEMENTS[e]}"))
-        else:
-            cnt = int(np.sum(np.cumsum(np.sort(eo[:, e])[::-1]) < 0.9 * tot)) + 1
-            parts.append((tot, f"{EXTERIOR_ELEMENTS[e]} of {cnt} images"))
-    for j in np.flatnonzero(e2[6 * k :] >= 0.01):
-        parts.append((float(e2[6 * k + j]), names[6 * k + j]))
-    parts.sort(key=lambda x: -x[0])
-    return ", ".join(f"{name} {100 * w:.2g} %" for w, name in parts[:5])
-
-
-def _no_convergence(
-    problem: BundleProblem, solver: _Solver, st: _State, lin: _Linear, its: int
-) -> BundleNoConvergence:
-    """The error of a failed run with its :class:`ConvergenceDiagnosis`.
-
-    Updates are normalised by the square root of the undamped normal matrix diagonal (the
-    reduced camera system's for the exterior orientation, the bordering block's for the
-    calibration, the point blocks' for points). The weakest directions are the eigenvectors
-    of the two smallest eigenvalues of the Jacobi-scaled bordered reduced system
-    ``D^-1/2 M D^-1/2`` (its condition number: largest over smallest eigenvalue), with the
-    inner constraints added for a free network; computed densely up to
-    ``DENSE_EIGEN_LIMIT`` unknowns, above it by shift-invert Lanczos on the sparse system
-    (not for a free network, whose dense datum constraints would fill it).
-    """
-    k, c = problem.n_images, problem.n_cameras
-    names = _parameter_names(problem)
-    _, data, _, (Seq, Sqq, _) = solver.reduced(lin, 0.0)
-    diag = np.concatenate(
-        [data[solver.s.csc_diag], np.diag(Sqq) if solver.calib else np.ones(8 * c)]
-    )
-    mask = np.concatenate([~solver.fixed_mask, solver.cal_mask.reshape(-1)])
-
-    def top(x: FloatArray, how_many: int) -> tuple[ParameterUpdate, ...]:
-        """The largest normalised entries: ``how_many`` exterior orientation elements, then
-        the three largest calibration parameters (always named: they are the usual
-        suspects)."""
-        z = np.abs(x) * np.sqrt(np.clip(diag, 0.0, None)) * mask
-        z_eo = z.copy()
-        z_eo[6 * k :] = 0.0
-        z_q = z.copy()
-        z_q[: 6 * k] = 0.0
-        units = list(_EO_UNITS) * k + list(CALIBRATION_UNITS) * c
-        return tuple(
-            ParameterUpdate(
-                parameter=names[a], update=float(x[a]), unit=units[a], normalized=float(z[a])
-            )
-            for a in list(np.argsort(-z_eo)[:how_many]) + list(np.argsort(-z_q)[:3])
-            if z[a] > 0
-        )
-
-    updates: tuple[ParameterUpdate, ...] = ()
-    if solver.last_step is not None:
-        dc, dq, dp = solver.last_step
-        updates = top(np.concatenate([dc.reshape(-1), dq.reshape(-1)]), 5)
-        vd = np.sqrt(np.clip(np.diagonal(lin.V, axis1=1, axis2=2), 0.0, None))
-        zp = np.linalg.norm(dp * vd, axis=1)
-        j = int(np.argmax(zp)) if zp.size else -1
-        if j >= 0 and zp[j] > 0:
-            updates += (
-                ParameterUpdate(
-                    parameter=f"point '{problem.point_names[j]}'",
-                    update=float(np.linalg.norm(dp[j])),
-                    unit="m",
-                    normalized=float(zp[j]),
-                ),
-            )
-    C0, ang0, cal0 = solver.recent[0]
-    change = np.concatenate(
-        [
-            np.column_stack([st.C - C0, _wrap(st.ang - ang0)]).reshape(-1),
-            (st.cal - cal0).reshape(-1),
-        ]
-    )
-    changes = top(change, 3)
-    condition: float | None = None
-    weakest: list[str] = []
-    n_eo = 6 * k
-    S = scipy.sparse.csc_matrix(
-        (data, solver.s.csc_indices, solver.s.csc_indptr), shape=(n_eo, n_eo)
-    )
-    border = scipy.sparse.csc_matrix(Seq) if solver.calib else None
-    corner = scipy.sparse.csc_matrix(Sqq if solver.calib else np.eye(8 * c))
-    w = vecs = None
-    if n_eo + 8 * c <= DENSE_EIGEN_LIMIT:
-        M = S.toarray()
-        if solver.inner:
-            G = _nullspace(st)[0]
-            M += G @ G.T
-        full = np.eye(n_eo + 8 * c)
-        full[:n_eo, :n_eo] = M
-        if solver.calib:
-            full[:n_eo, n_eo:] = Seq
-            full[n_eo:, :n_eo] = Seq.T
-            full[n_eo:, n_eo:] = Sqq
-        dd = np.sqrt(np.clip(np.diag(full), 1e-300, None))
-        w, vecs = np.linalg.eigh(full / np.outer(dd, dd))
-        condition = float(w[-1] / max(w[0], 1e-300 * w[-1]))
-    elif not solver.inner:
-        # Large blocks: the two smallest eigenpairs by shift-invert Lanczos (ARPACK through
-        # scipy's eigsh, sigma = 0: a sparse LU of the scaled system), the largest directly.
-        full_sp = scipy.sparse.bmat([[S, border], [None if border is None else border.T, corner]])
-        full_sp = scipy.sparse.csc_matrix(full_sp)
-        dd = np.sqrt(np.clip(full_sp.diagonal(), 1e-300, None))
-        Dm = scipy.sparse.diags(1.0 / dd)
-        scaled = scipy.sparse.csc_matrix(Dm @ full_sp @ Dm)
-        try:
-            w, vecs = scipy.sparse.linalg.eigsh(scaled, k=2, sigma=0.0, which="LM")
-            largest = np.asarray(
-                scipy.sparse.linalg.eigsh(scaled, k=1, which="LA", return_eigenvectors=False)
-            )
-            lam_max = float(largest.reshape(-1)[0])
-            order = np.argsort(w)
-            w, vecs = w[order], vecs[:, order]
-            condition = lam_max / max(float(w[0]), 1e-300 * lam_max)
-        except (RuntimeError, scipy.sparse.linalg.ArpackError):
-            w = vecs = None
-    if w is not None and vecs is not None:
-        for a in range(min(2, len(w))):
-            weakest.append(
-                f"eigenvalue {w[a]:.2e}: " + _describe_direction(vecs[:, a], problem, names)
-            )
-    reason = solver.failure or "no convergence"
-    diagnosis = ConvergenceDiagnosis(
-        reason=reason,
-        iterations=its,
-        cost=float(lin.cost),
-        largest_updates=updates,
-        largest_changes=changes,
-        condition=condition,
-        weakest_directions=tuple(weakest),
-    )
-
-    def fmt(u: ParameterUpdate) -> str:
-        return f"{u.parameter} {u.update:+.3g} {u.unit} ({u.normalized:.3g} sigma)"
-
-    msg = f"bundle adjustment: no convergence: {reason} (cost {lin.cost:.6g})"
-    if updates:
-        msg += "; largest updates of the last step: " + ", ".join(fmt(u) for u in updates)
-    if changes:
-        msg += f"; largest changes over the last {len(solver.recent) - 1} steps: " + ", ".join(
-            fmt(u) for u in changes
-        )
-    if condition is not None:
-        msg += f"; reduced system condition {condition:.2e}, weakest directions: " + "; ".join(
-            weakest
-        )
-    return BundleNoConvergence(msg, diagnosis)

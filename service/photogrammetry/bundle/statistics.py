@@ -1,9 +1,10 @@
 """Statistics of a least-squares adjustment, on plain arrays: cofactor matrices and their
 propagation, redundancy numbers, normalised residuals and data snooping.
 
-The bundle solver (:mod:`.solver`) assembles the normal equations and the design rows; this
-module turns them into the adjustment's statistics, and :mod:`.variance` uses the same critical
-value for its trimmed variance components and control tests.
+The bundle solver (:mod:`.solver`, with :mod:`.linearize` and :mod:`.normal_equations`)
+assembles the normal equations and the design rows; this module turns them into the
+adjustment's statistics, and :mod:`.variance` uses the same critical value for its trimmed
+variance components and control tests.
 
 - Cofactor matrix of the parameters ``Q = N^-1`` (a free network: under inner constraints,
   Koch, "Parameter estimation and hypothesis testing in linear models", 2nd ed. 1999,

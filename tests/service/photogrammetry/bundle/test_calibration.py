@@ -13,57 +13,16 @@ import pytest
 from service.photogrammetry.bundle.problem import BundleProblem, problem_from_arrays
 from service.photogrammetry.bundle.solver import (
     AdjustmentOptions,
-    BundleNoConvergence,
     adjust,
 )
 from service.photogrammetry.collinearity import project
 from service.photogrammetry.errors import (
-    DegenerateConfiguration,
-    NoConvergence,
     NonFiniteInput,
     ShapeMismatch,
 )
 from service.photogrammetry.rotation import rotation_matrix
-from service.photogrammetry.simulate import SyntheticBlock, simulate_block
-
-ALL = ("focal", "principal_point", "radial", "decentring")
-PIXEL = 0.006  # mm: 4000 x 3000 px on 24 x 18 mm, a 12 MP frame
-CORNER = 15.0  # mm, the half diagonal
-
-
-def _consumer_block(seed: int, *, relief: float = 5.0) -> tuple[SyntheticBlock, float]:
-    """A 3 x 8 block of a 12 MP, 30 mm consumer camera at 300 m over flat ground, 10 control
-    points, 0.25 px noise, start points intersected; the image coordinates carry a barrel
-    distortion of 60 px at the frame corner (k1 = -0.36 mm / 15^3 mm^3)."""
-    b = simulate_block(
-        rng_seed=seed,
-        strips=3,
-        images_per_strip=8,
-        focal_mm=30.0,
-        format_mm=(18.0, 24.0),
-        pixel_mm=PIXEL,
-        flying_height_m=300.0,
-        terrain_relief_m=relief,
-        tilt_sigma_deg=1.0,
-        image_sigma_mm=0.0015,
-        control=10,
-        tie_points_per_image=200,
-        initial_points="intersect",
-        initial_position_sigma_m=5.0,
-        initial_angle_sigma_deg=2.0,
-    )
-    k1 = -60 * PIXEL / CORNER**3
-    return b, k1
-
-
-def _distorted(b: SyntheticBlock, k1: float, **changes: object) -> BundleProblem:
-    p = b.problem
-    u = np.asarray(p.obs_mm)
-    fields = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
-    fields.update(obs_mm=u * (1 + k1 * (u**2).sum(axis=1))[:, None], **changes)
-    fields.pop("calibration_prior")
-    fields.pop("calibration_start")
-    return problem_from_arrays(**fields)
+from service.photogrammetry.simulate import simulate_block
+from tests.service.photogrammetry.bundle.blocks import ALL, PIXEL, consumer_block, distorted
 
 
 def _radial_px(cal: np.ndarray, r0: float, r: np.ndarray) -> np.ndarray:
@@ -82,8 +41,8 @@ def test_strong_distortion_from_zero_with_priors_converges(seed: int) -> None:
     of the calibration was predicted with the scale it is solved with), the radial distortion
     within 0.25 px of the truth (0.13 and 0.08 px) up to 0.85 of the largest measured
     radius, the principal point within 3 sigma."""
-    b, k1 = _consumer_block(seed)
-    p = _distorted(
+    b, k1 = consumer_block(seed)
+    p = distorted(
         b,
         k1,
         focal_mm=[30.0],
@@ -137,9 +96,9 @@ def test_a_held_focal_length_carries_its_prior_into_the_exterior_sigmas() -> Non
     within 0.7-1.4 (the error is one prior sigma by construction). Without the held
     parameter's uncertainty the reported sigma is the estimation's alone, some 10-30 cm:
     error / sigma over 10."""
-    b, k1 = _consumer_block(5)
+    b, k1 = consumer_block(5)
     s_f = 0.3
-    p = _distorted(
+    p = distorted(
         b,
         k1,
         focal_mm=[30.0 + s_f],  # the prior and the start
@@ -188,8 +147,8 @@ def test_a_held_focal_length_carries_its_prior_into_the_exterior_sigmas() -> Non
 def test_focal_length_is_estimated_where_relief_determines_it() -> None:
     """The same camera over 140 m of relief at 300 m (and 3 deg tilts): f is determined and
     estimated (not held) within 3 sigma of the truth."""
-    b, k1 = _consumer_block(3, relief=140.0)
-    p = _distorted(b, k1, calibration_prior_sigma=[[0.9, 0.3, 0.3] + [np.inf] * 5])
+    b, k1 = consumer_block(3, relief=140.0)
+    p = distorted(b, k1, calibration_prior_sigma=[[0.9, 0.3, 0.3] + [np.inf] * 5])
     r = adjust(p, AdjustmentOptions(blunder_detection=False, self_calibration=ALL))
     assert r.calibration_held is not None
     assert not r.calibration_held.any(), r.warnings
@@ -319,53 +278,6 @@ def test_calibration_covariance_matches_a_finite_difference_reference() -> None:
     assert np.abs(single).max() <= abs(one[2]) + 1e-3
 
 
-def test_divergence_names_the_image_started_upside_down() -> None:
-    """One image of a 2 x 4 film block started with kappa 180 deg off: the adjustment stops
-    (BundleNoConvergence, a NoConvergence) within 20 iterations, and the largest updates of
-    its last step are that image's."""
-    b = simulate_block(rng_seed=1, strips=2, images_per_strip=4)
-    ang = np.array(b.problem.angles)
-    ang[5, 2] += np.pi
-    p = dataclasses.replace(b.problem, angles=ang)
-    t0 = time.perf_counter()
-    with pytest.raises(NoConvergence) as info:
-        adjust(p, AdjustmentOptions(blunder_detection=False))
-    elapsed = time.perf_counter() - t0
-    exc = info.value
-    assert isinstance(exc, BundleNoConvergence)
-    d = exc.diagnosis
-    assert d.iterations <= 20
-    name = p.image_names[5]
-    assert all(f"image '{name}'" in u.parameter for u in d.largest_updates[:3])
-    assert f"image '{name}'" in str(exc)
-    print(f"stopped after {d.iterations} iterations, {elapsed:.2f} s: {d.reason}")
-
-
-def test_crawl_along_an_undetermined_focal_length_is_named() -> None:
-    """The flat block with f free and the hold rule off, 30 iterations allowed: the run stops
-    as crawling well before the limit (iteration 12), names f as the calibration parameter
-    with the largest update, the flying heights (Z0) as the images' largest updates, and the
-    weakest direction of the reduced system is the common Z0 of the images with f."""
-    b, k1 = _consumer_block(1)
-    p = _distorted(b, k1, focal_mm=[30.3])
-    o = AdjustmentOptions(
-        blunder_detection=False, self_calibration=ALL, hold_undetermined=False, max_iterations=30
-    )
-    with pytest.raises(BundleNoConvergence) as info:
-        adjust(p, o)
-    d = info.value.diagnosis
-    assert d.iterations < 25
-    assert "crawling" in d.reason
-    cal = [u.parameter for u in d.largest_updates if u.parameter.startswith("camera")]
-    assert cal[0] == "camera '#0' f", d.largest_updates
-    assert d.largest_updates[0].parameter.endswith(" Z0"), d.largest_updates
-    assert d.condition is not None
-    assert d.condition > 1e6
-    weakest = d.weakest_directions[0]
-    assert "camera '#0' f" in weakest, weakest
-    assert "Z0 of" in weakest, weakest
-
-
 def test_a_crawl_statistically_at_the_minimum_converges(monkeypatch: pytest.MonkeyPatch) -> None:
     """The crawl of the test above, judged by the statistical stop (solver._Solver.run): its
     remaining cost decrease at the crawl verdict is 9.5 sigma0^2 (about 3 sigma from the
@@ -375,8 +287,8 @@ def test_a_crawl_statistically_at_the_minimum_converges(monkeypatch: pytest.Monk
     Mahalanobis bound holds for every linear function: f and each Z0 checked)."""
     from service.photogrammetry.bundle import solver as solver_module
 
-    b, k1 = _consumer_block(1)
-    p = _distorted(b, k1, focal_mm=[30.3])
+    b, k1 = consumer_block(1)
+    p = distorted(b, k1, focal_mm=[30.3])
     o = AdjustmentOptions(
         blunder_detection=False, self_calibration=ALL, hold_undetermined=False, max_iterations=30
     )
@@ -399,40 +311,6 @@ def test_a_crawl_statistically_at_the_minimum_converges(monkeypatch: pytest.Monk
         f"{full.calibration[0, 0]:.3f} (sigma {s_f:.3f}), Z0 max "
         f"{np.max(np.abs(r.position[:, 2] - full.position[:, 2]) / s_z):.2f} sigma"
     )
-
-
-def test_a_point_behind_an_image_is_named() -> None:
-    """An image started looking up (omega 1 rad off) puts its points behind it: the error
-    names the image and a point."""
-    b = simulate_block(rng_seed=1, strips=2, images_per_strip=4)
-    ang = np.array(b.problem.angles)
-    ang[5, 0] += 1.0
-    p = dataclasses.replace(b.problem, angles=ang)
-    with pytest.raises(DegenerateConfiguration, match=rf"in image '{p.image_names[5]}'\)"):
-        adjust(p, AdjustmentOptions(blunder_detection=False))
-
-
-def test_sparse_eigen_directions_agree_with_the_dense_ones(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """The weakest directions of a large block's reduced system (shift-invert Lanczos on the
-    sparse system) equal the dense decomposition's (forced here on a small block)."""
-    import service.photogrammetry.bundle.solver as solver_module
-
-    b, k1 = _consumer_block(1)
-    p = _distorted(b, k1, focal_mm=[30.3])
-    o = AdjustmentOptions(
-        blunder_detection=False, self_calibration=ALL, hold_undetermined=False, max_iterations=30
-    )
-    with pytest.raises(BundleNoConvergence) as dense:
-        adjust(p, o)
-    monkeypatch.setattr(solver_module, "DENSE_EIGEN_LIMIT", 0)
-    with pytest.raises(BundleNoConvergence) as sparse:
-        adjust(p, o)
-    a, s = dense.value.diagnosis, sparse.value.diagnosis
-    assert a.condition is not None
-    assert s.condition == pytest.approx(a.condition, rel=1e-6)
-    assert s.weakest_directions == a.weakest_directions
 
 
 def test_a_parameter_the_block_adds_little_to_is_held_at_its_prior() -> None:

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from service.photogrammetry.bundle.problem import PointRole, problem_from_arrays
+from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.bundle.solver import AdjustmentOptions, BundleResult, adjust
-from service.photogrammetry.errors import DegenerateConfiguration, ShapeMismatch, TooFewPoints
-from service.photogrammetry.similarity3d import fit_similarity3d
+from service.photogrammetry.errors import ShapeMismatch
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block
+from tests.service.photogrammetry.bundle.blocks import with_changes
 
 NO_SNOOP = AdjustmentOptions(blunder_detection=False)
 
@@ -53,7 +53,7 @@ def test_monte_carlo_statistics_are_honest() -> None:
 
 def test_residuals_in_pixels() -> None:
     block = simulate_block(rng_seed=12, strips=1, images_per_strip=3, control=6)
-    p = _with(block.problem, obs_mm_per_px=np.full(block.problem.n_observations, 0.012))
+    p = with_changes(block.problem, obs_mm_per_px=np.full(block.problem.n_observations, 0.012))
     r = adjust(p, NO_SNOOP)
     assert_allclose(r.residuals_px, r.residuals_mm / 0.012)
     assert adjust(block.problem, NO_SNOOP).residuals_px.tolist() == r.residuals_mm.tolist()
@@ -150,31 +150,6 @@ def test_control_blunder_is_found_named_and_removed() -> None:
     assert np.all(np.abs(r.position - clean.position) < 3 * sd[:, :3])
 
 
-def test_free_network_uses_inner_constraints_and_says_so() -> None:
-    block = simulate_block(rng_seed=3, strips=2, images_per_strip=4, control="none")
-    r = adjust(block.problem, NO_SNOOP)
-    assert r.datum == "inner constraints"
-    assert any("free network" in w for w in r.warnings)
-    # Up to a similarity the free network is the truth.
-    fit = fit_similarity3d(source=r.position, target=block.true_position)
-    assert np.sqrt(np.mean(fit.residuals**2)) < 0.5
-    # The redundancy counts the 7-parameter datum defect.
-    p = block.problem
-    n_eq = 2 * p.n_observations
-    assert r.redundancy == n_eq - (6 * p.n_images + 3 * p.n_points) + 7
-    assert 0.9 < r.sigma0 < 1.1
-
-
-def test_gnss_alone_fixes_the_datum() -> None:
-    block = simulate_block(
-        rng_seed=4, strips=2, images_per_strip=4, control="none", gnss_sigma_m=0.05
-    )
-    r = adjust(block.problem, NO_SNOOP)
-    assert r.datum == "gnss"
-    err = np.linalg.norm(r.position - block.true_position, axis=1)
-    assert np.median(err) < 0.2
-
-
 def test_imu_attitudes_enter_with_their_weight() -> None:
     kw = dict(rng_seed=14, strips=2, images_per_strip=4, control="none", gnss_sigma_m=0.05)
     without = adjust(simulate_block(**kw).problem, NO_SNOOP)  # type: ignore[arg-type]
@@ -189,80 +164,6 @@ def test_imu_attitudes_enter_with_their_weight() -> None:
     assert np.all(sd_with < sd_without)  # attitude observations make the angles better
     z = np.angle(np.exp(1j * (r.angles - block.true_angles))) / sd_with
     assert np.mean(np.abs(z) < 3) > 0.95
-
-
-def test_control_on_a_line_is_degenerate() -> None:
-    block = simulate_block(rng_seed=2, strips=1, images_per_strip=5, control=3)
-    p = block.problem
-    ctrl = np.flatnonzero(p.point_role == PointRole.CONTROL)
-    # Move the given coordinates of all control points onto one line (along X).
-    given = p.control_xyz.copy()
-    t = np.linspace(0, 1, ctrl.size)
-    given[ctrl] = given[ctrl[0]] + t[:, None] * (given[ctrl[-1]] - given[ctrl[0]])
-    bad = _with(p, control_xyz=given)
-    with pytest.raises(DegenerateConfiguration, match="datum"):
-        adjust(bad, NO_SNOOP)
-
-
-def test_image_with_too_few_observations_is_named() -> None:
-    p = simulate_block(rng_seed=6, strips=1, images_per_strip=4, control=6).problem
-    keep = np.flatnonzero(p.obs_image != 3)
-    keep = np.concatenate([keep, np.flatnonzero(p.obs_image == 3)[:2]])
-    bad = _subset(p, keep)
-    with pytest.raises(TooFewPoints, match=f"'{p.image_names[3]}' \\(2\\)"):
-        adjust(bad, NO_SNOOP)
-
-
-def _split_block(seed: int) -> tuple[SyntheticBlock, object, np.ndarray]:
-    """A 1 x 6 strip with every observation linking images 0-2 with images 3-5 dropped
-    (the shared tie points wholly, the shared control points' in the right half), 8 random
-    control points; returns the block, the split problem
-    and the control points that the right half still observes."""
-    block = simulate_block(rng_seed=seed, strips=1, images_per_strip=6, control=8)
-    p = block.problem
-    left = np.isin(p.obs_image, [0, 1, 2])
-    shared = np.intersect1d(np.unique(p.obs_point[left]), np.unique(p.obs_point[~left]))
-    tie = p.point_role[p.obs_point] == PointRole.TIE
-    drop = np.isin(p.obs_point, shared) & (~left | tie)
-    split = _subset(p, np.flatnonzero(~drop))
-    ctrl = np.flatnonzero(p.point_role == PointRole.CONTROL)
-    right = np.intersect1d(ctrl, split.obs_point[~np.isin(split.obs_image, [0, 1, 2])])
-    return block, split, right
-
-
-def test_two_blocks_without_common_points_are_named() -> None:
-    """A part without control of its own is refused and named with its datum defect."""
-    _block, split, right = _split_block(8)
-    assert right.size >= 1
-    # The right half's control becomes tie points: it has no datum of its own.
-    role = split.point_role.copy()
-    role[right] = PointRole.TIE
-    bad = _with(split, point_role=role)
-    with pytest.raises(DegenerateConfiguration, match=r"2 parts.*fix 0 of its 7 datum"):
-        adjust(bad, NO_SNOOP)
-
-
-def test_parts_each_with_control_of_their_own_are_adjusted_together() -> None:
-    """Two halves of a strip that share no point, each with >= 3 control points not on a
-    line: one adjustment, named in the warnings, the projection centres as good as those of
-    the connected strip (within 2x and 0.5 m at 1500 m flying height, 2 cm control)."""
-    block, split, right = _split_block(8)
-    assert right.size >= 3
-    r = adjust(split, NO_SNOOP)
-    assert r.converged
-    assert any(
-        "2 parts that share no points, each fixed by its own control" in w for w in r.warnings
-    )
-    err = np.linalg.norm(r.position - block.true_position, axis=1)
-    full = adjust(block.problem, NO_SNOOP)
-    err_full = np.linalg.norm(full.position - block.true_position, axis=1)
-    assert err.max() < max(2 * err_full.max(), 0.5), (err, err_full)
-    assert 0.8 < r.sigma0 < 1.25
-    # Two control points left in the right half: 7 parameters not fixed there, refused.
-    role = split.point_role.copy()
-    role[right[2:]] = PointRole.TIE
-    with pytest.raises(DegenerateConfiguration, match="fix 6 of its 7 datum"):
-        adjust(_with(split, point_role=role), NO_SNOOP)
 
 
 def test_converges_from_a_poor_start() -> None:
@@ -295,69 +196,6 @@ def test_noise_free_block_recovers_the_truth() -> None:
     assert r.sigma0 < 1e-5
 
 
-# -- helpers -----------------------------------------------------------------------------------
-
-
-def _with(p, **changes):  # type: ignore[no-untyped-def]
-    fields = dict(
-        image_camera=p.image_camera,
-        position=p.position,
-        angles=p.angles,
-        focal_mm=p.focal_mm,
-        principal_point_mm=p.principal_point_mm,
-        points=p.points,
-        point_role=p.point_role,
-        obs_image=p.obs_image,
-        obs_point=p.obs_point,
-        obs_mm=p.obs_mm,
-        obs_sigma_mm=p.obs_sigma_mm,
-        control_xyz=p.control_xyz,
-        control_sigma_m=p.control_sigma_m,
-        gnss_image=p.gnss_image,
-        gnss_xyz=p.gnss_xyz,
-        gnss_sigma_m=p.gnss_sigma_m,
-        imu_image=p.imu_image,
-        imu_angles=p.imu_angles,
-        imu_sigma_rad=p.imu_sigma_rad,
-        image_names=p.image_names,
-        point_names=p.point_names,
-    )
-    fields.update(changes)
-    return problem_from_arrays(**fields)
-
-
-def _subset(p, keep):  # type: ignore[no-untyped-def]
-    keep = np.sort(keep)
-    return _with(
-        p,
-        obs_image=p.obs_image[keep],
-        obs_point=p.obs_point[keep],
-        obs_mm=p.obs_mm[keep],
-        obs_sigma_mm=p.obs_sigma_mm[keep],
-    )
-
-
-@pytest.mark.parametrize("method", ["banded", "sparse_lu", "pcg"])
-def test_linear_solvers_agree(method: str) -> None:
-    from service.photogrammetry.simulate import large_block
-
-    p = large_block(n_images=60, rng_seed=1).problem
-    g = int(np.argmax(np.abs(p.position[1] - p.position[0])))
-    base = AdjustmentOptions(
-        fixed_images=(0,),
-        fixed_parameters=((1, g),),
-        blunder_detection=False,
-        compute_covariance=False,
-        linear_solver="dense",
-    )
-    ref = adjust(p, base)
-    other = adjust(p, AdjustmentOptions(**{**base.__dict__, "linear_solver": method}))
-    assert other.cost == pytest.approx(ref.cost, rel=1e-10)
-    assert_allclose(other.position, ref.position, atol=1e-6)
-    assert_allclose(other.angles, ref.angles, atol=1e-9)
-    assert [t for t, _ in other.cost_history] == sorted(t for t, _ in other.cost_history)
-
-
 def test_self_calibration_recovers_focal_length_and_radial_distortion() -> None:
     """Observations made with f = 152.000 mm and 4 um of radial distortion at the edge; the
     protocol says 152.200 mm and no distortion. Self-calibration (focal, principal point,
@@ -371,7 +209,7 @@ def test_self_calibration_recovers_focal_length_and_radial_distortion() -> None:
     K1 = 0.004 / r0  # 4 um at the edge
     u = p.obs_mm / r0
     obs = p.obs_mm + r0 * u * (K1 * (u**2).sum(axis=1))[:, None]
-    wrong = _with(p, obs_mm=obs, focal_mm=[152.2])
+    wrong = with_changes(p, obs_mm=obs, focal_mm=[152.2])
     plain = adjust(wrong, NO_SNOOP)
     assert plain.calibration is None
     groups = ("focal", "principal_point", "radial")
