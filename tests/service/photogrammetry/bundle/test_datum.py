@@ -1,19 +1,95 @@
-"""The datum and geometry checks (service.photogrammetry.bundle.datum) through the
-adjustment: free networks, GNSS datums, control on a line, weak images and blocks in parts."""
+"""The datum and geometry checks (service.photogrammetry.bundle.datum): the similarity
+directions of a free network and how many of them control fixes, and through the adjustment
+free networks, GNSS datums, control on a line, weak images and blocks in parts."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from service.photogrammetry.bundle.datum import datum_rank, nullspace
+from service.photogrammetry.bundle.linearize import State
 from service.photogrammetry.bundle.problem import PointRole
 from service.photogrammetry.bundle.solver import AdjustmentOptions, adjust
 from service.photogrammetry.errors import DegenerateConfiguration, TooFewPoints
+from service.photogrammetry.rotation import rotation_matrix
 from service.photogrammetry.similarity3d import fit_similarity3d
 from service.photogrammetry.simulate import SyntheticBlock, simulate_block
 from tests.service.photogrammetry.bundle.blocks import subset, with_changes
 
 NO_SNOOP = AdjustmentOptions(blunder_detection=False)
+
+XYZ = np.array([1.0, 1.0, 1.0])
+XY = np.array([1.0, 1.0, np.inf])
+Z = np.array([np.inf, np.inf, 1.0])
+
+
+@pytest.mark.parametrize(
+    ("points", "rank"),
+    [
+        ([], 0),
+        ([((0, 0, 0), XYZ), ((100, 0, 5), XYZ), ((0, 100, 10), XYZ)], 7),
+        # On a line: the rotation about it is free.
+        ([((0, 0, 0), XYZ), ((100, 0, 0), XYZ), ((200, 0, 0), XYZ)], 6),
+        ([((0, 0, 0), XYZ), ((100, 50, 0), XYZ)], 6),
+        # The classical minimum: two planimetric and three height points not on a line.
+        (
+            [
+                ((0, 0, 0), XY),
+                ((100, 0, 0), XY),
+                ((0, 0, 1), Z),
+                ((100, 0, 2), Z),
+                ((0, 100, 3), Z),
+            ],
+            7,
+        ),
+        # Heights on a line leave the tilt about it free.
+        ([((0, 0, 0), XY), ((100, 0, 0), XY), ((0, 0, 1), Z), ((100, 0, 2), Z)], 6),
+        # Heights alone fix the vertical shift and the two tilts.
+        ([((0, 0, 1), Z), ((100, 0, 2), Z), ((0, 100, 3), Z)], 3),
+    ],
+)
+def test_datum_rank_counts_the_similarity_parameters_control_fixes(
+    points: list[tuple[tuple[float, float, float], np.ndarray]], rank: int
+) -> None:
+    """The rank of the linearised spatial similarity's rows of the given components."""
+    assert datum_rank([(np.array(p, dtype=float), s) for p, s in points]) == rank
+
+
+def test_nullspace_directions_are_a_similarity_of_the_exterior_orientation() -> None:
+    """Each of the 7 directions moves the centres by a shift, a small rotation about their
+    centroid or a scale, and turns every image's rotation by ``dR = [e]x R`` (a rotation) or
+    not at all (shift, scale); the datum constraints G scale the angle rows by the centres'
+    mean distance from their centroid."""
+    rng = np.random.default_rng(0)
+    k = 5
+    C = rng.normal(0, 300, (k, 3)) + [1000, 2000, 1500]
+    ang = rng.normal(0, 0.1, (k, 3))
+    st = State(C=C, ang=ang, X=np.zeros((1, 3)), cal=np.zeros((1, 8)))
+    G, H = nullspace(st)
+    assert G.shape == H.shape == (6 * k, 7)
+    Hk, Gk = H.reshape(k, 6, 7), G.reshape(k, 6, 7)
+    Cc = C - C.mean(axis=0)
+    R = rotation_matrix(ang[:, 0], ang[:, 1], ang[:, 2])
+    eps = 1e-6
+    for a in range(7):
+        e = np.zeros(3)
+        if a < 3:
+            e[a] = 1.0
+            move, turn = np.broadcast_to(e, (k, 3)), np.zeros((3, 3))
+        elif a < 6:
+            e[a - 3] = 1.0
+            move = np.cross(e, Cc)
+            turn = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
+        else:
+            move, turn = Cc, np.zeros((3, 3))
+        np.testing.assert_allclose(Hk[:, :3, a], move, atol=1e-9)
+        da = Hk[:, 3:, a]
+        dR = (rotation_matrix(*(ang + eps * da).T) - R) / eps
+        np.testing.assert_allclose(dR, turn @ R, atol=1e-5)
+    scale = np.sqrt((Cc**2).sum(axis=1).mean())
+    np.testing.assert_allclose(Gk[:, :3], Hk[:, :3])
+    np.testing.assert_allclose(Gk[:, 3:], scale * Hk[:, 3:])
 
 
 def test_free_network_uses_inner_constraints_and_says_so() -> None:
