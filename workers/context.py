@@ -45,10 +45,15 @@ class StageContext:
     cancelled: CancelFn
     warnings: list[str] = field(default_factory=list)
     t0: float = field(default_factory=time.perf_counter)
+    #: The digest of the code that runs the stage (workers.cache.code_digest), saved with its
+    #: output: a work folder resumed by other code recomputes from the first stage it wrote.
+    code: str | None = None
 
     def save(self, meta: dict[str, Any], arrays: dict[str, Any] | None = None) -> None:
         """Save this stage's output (marks it done), with its time and warnings."""
         meta = {**meta, "_seconds": time.perf_counter() - self.t0, "_warnings": self.warnings}
+        if self.code is not None:
+            meta["_code"] = self.code
         self.store.save(self.stage, meta, arrays)
 
     def load(self, stage: str) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -40,6 +40,7 @@ from .cache import (
     RecordingInputs,
     StageCacheLike,
     changed_files,
+    code_digest,
     covered_reads,
     image_checksums,
     snapshot,
@@ -193,10 +194,18 @@ def run_pipeline(
         before = CACHED_STAGES[: CACHED_STAGES.index(stage)]
         return all(store.recorded_key(p) == keys[p] for p in before)
 
+    code = code_digest()
+    stale = False  # a stage of the work folder was written by other code: recompute from it
     for name, weight in STAGES:
-        if store.done(name):
-            resumed.append(name)
+        if store.done(name) and not stale:
             meta, _ = store.load(name)
+            if meta.get("_code") != code:
+                # Written by another version of the code, whose outputs this one may not read
+                # (or not read the same): it and every stage after it run again.
+                log.warning("stage %s of %s was written by other code: running it again", name, wd)
+                stale = True
+        if store.done(name) and not stale:
+            resumed.append(name)
             timings[name] = float(meta.get("_seconds", 0.0))
             reports.append(
                 StageReport(
@@ -219,6 +228,7 @@ def run_pipeline(
                 computed = float(meta.get("_seconds", 0.0))
                 meta["_seconds"] = timings[name]
                 meta["_cache"] = {"key": key, "computed_seconds": computed}
+                meta["_code"] = code  # the key covers the code (runtime_versions)
                 store.save(name, meta)
                 store.record_key(name, key)
                 cached.append(name)
@@ -261,6 +271,7 @@ def run_pipeline(
             name,
             report,
             is_cancelled,
+            code=code,
         )
         before = snapshot(wd) if key is not None else None
         emit(name, base / total, eta.estimate(name, 0.0, 0.0), None)

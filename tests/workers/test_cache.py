@@ -17,7 +17,14 @@ from service.options import AdjustmentJobOptions, InteriorJobOptions, JobOptions
 from tests.lmk15 import CALIBRATION
 from workers import stages as stage_module
 from workers.block import ApproximateOrientation, BlockInputs
-from workers.cache import CACHED_STAGES, StageCache, changed_files, snapshot, stage_keys
+from workers.cache import (
+    CACHED_STAGES,
+    StageCache,
+    changed_files,
+    code_digest,
+    snapshot,
+    stage_keys,
+)
 from workers.context import StageContext
 from workers.errors import StageFailed
 from workers.pipeline import EtaEstimator, PipelineStatus, run_pipeline
@@ -413,3 +420,35 @@ def test_a_failed_stage_says_what_it_was_doing(fake: FakeStages, tmp_path: Path)
     assert seen[-1].stage == "features"
     assert seen[-1].detail == "3 of 3 images extracted"
     assert seen[-1].stages[-1].status == "failed"
+
+
+def test_a_work_folder_written_by_other_code_is_recomputed_from_there(
+    fake: FakeStages, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stage's output records the digest of the code that wrote it: the same code resumes
+    the work folder; other code (an upgrade between a job's runs, whose outputs it may not
+    read the same) runs that stage and every later one again, from the first stage it did
+    not write. An output without a digest (written before they had one) counts as other code."""
+    inputs = _inputs(tmp_path / "block")
+    work = tmp_path / "w"
+    first = run_pipeline(inputs, work)
+    assert [r.source for r in first.stages] == ["computed"] * 8
+    assert json.loads((work / "stages" / "sfm.json").read_text())["_code"] == code_digest()
+    fake.ran.clear()
+    again = run_pipeline(inputs, work)
+    assert fake.ran == []
+    assert [r.source for r in again.stages] == ["resumed"] * 8
+    # The matching stage as another version of the code wrote it.
+    meta = json.loads((work / "stages" / "matching.json").read_text())
+    meta["_code"] = "0" * 64
+    (work / "stages" / "matching.json").write_text(json.dumps(meta))
+    third = run_pipeline(inputs, work)
+    assert fake.ran == ["matching", "sfm", "absolute", "adjust", "report"]
+    assert [r.source for r in third.stages] == ["resumed"] * 3 + ["computed"] * 5
+    # Without a digest: the same.
+    fake.ran.clear()
+    meta = json.loads((work / "stages" / "adjust.json").read_text())
+    del meta["_code"]
+    (work / "stages" / "adjust.json").write_text(json.dumps(meta))
+    run_pipeline(inputs, work)
+    assert fake.ran == ["adjust", "report"]
