@@ -215,6 +215,8 @@ def run_pipeline(
             done_weight += weight
             eta.skipped(name)
             emit(name, done_weight / total, None, "resumed")
+            if stop_after == name:
+                break
             continue
         if is_cancelled():
             raise Cancelled("the job was canceled", stage=name)

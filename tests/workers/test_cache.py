@@ -438,6 +438,9 @@ def test_a_work_folder_written_by_other_code_is_recomputed_from_there(
     again = run_pipeline(inputs, work)
     assert fake.ran == []
     assert [r.source for r in again.stages] == ["resumed"] * 8
+    # stop_after ends a resumed run there too.
+    partial = run_pipeline(inputs, work, stop_after="matching")
+    assert [r.stage for r in partial.stages] == ["ingest", "interior", "features", "matching"]
     # The matching stage as another version of the code wrote it.
     meta = json.loads((work / "stages" / "matching.json").read_text())
     meta["_code"] = "0" * 64
