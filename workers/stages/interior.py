@@ -182,13 +182,13 @@ def _detect(
 
 
 def interior(ctx: StageContext) -> None:
+    """Every image's interior orientation and feature mask: a film scan's from its fiducial
+    marks (measured, else detected), a digital image's from its camera."""
     inputs = ctx.inputs
     sizes = ctx.output(IngestOutput).sizes
     dist = distortions(ctx)
-    o = ctx.options.interior
     out: dict[str, Any] = {}
-    mask_dir = ctx.paths.masks
-    mask_dir.mkdir(parents=True, exist_ok=True)
+    ctx.paths.masks.mkdir(parents=True, exist_ok=True)
     # Camera name -> its mark: taught by the user's marks, else learned from its first scan
     # whose marks were all found.
     marks_of: dict[str, LearnedMark] = _taught_marks(ctx)
@@ -199,64 +199,7 @@ def interior(ctx: StageContext) -> None:
         distortion = dist[inputs.image_camera[name]]
         entry: dict[str, Any] = {"width": w, "height": h, "camera": inputs.image_camera[name]}
         if cam.kind == "film":
-            marks = inputs.fiducials.get(name)
-            if marks is None:
-                img = _read_gray(ctx, name)
-                cam_name = inputs.image_camera[name]
-                template = marks_of.get(cam_name)
-                try:
-                    detection = _detect(img, cam, o, template)
-                except PhotogrammetryError as exc:  # e.g. a scan too small for a film frame
-                    raise StageFailed(
-                        f"image '{name}' ({w} x {h} px): fiducial detection: {exc}",
-                        stage="interior",
-                    ) from exc
-                if template is not None and all(
-                    d.kind == "learned" for d in detection.diagnostics if d.found
-                ):
-                    entry["mark"] = _mark_report(template)
-                if cam_name not in marks_of:
-                    learned = _learn_from(detection, img, name)
-                    if learned is not None:
-                        marks_of[cam_name] = learned
-                marks = dict(detection)
-                if detection.missing:
-                    ctx.warnings.append(f"image '{name}': {detection.describe_missing()}")
-                estimated = detection.pixel_size_mm
-            else:
-                estimated = None
-            # The nominal scan pixel (the film format over the scan) when not estimated.
-            scan_mm = float(estimated) if estimated else 230.0 / max(w, h)
-            # A mark is rejected when it is off by more than the threshold, which is never
-            # below a quarter pixel: sub-pixel detection on a coarse scan is good to about
-            # 0.05-0.15 px, and 10 um is less than that above 60 um per pixel.
-            threshold_mm = max(o.fiducial_threshold_um / 1000.0, 0.25 * scan_mm)
-            try:
-                fit = fit_interior(
-                    marks_px=marks,
-                    fiducials_mm=cam.fiducials_mm,
-                    kind=o.transform,
-                    threshold_mm=threshold_mm,
-                )
-            except PhotogrammetryError as exc:
-                message = f"image '{name}' ({w} x {h} px): {exc}"
-                raise StageFailed(message, stage="interior") from exc
-            for mark in fit.rejected:
-                ctx.warnings.append(f"image '{name}': fiducial {mark} rejected")
-            ctx.warnings.extend(f"image '{name}': {w_}" for w_ in fit.warnings)
-            io = InteriorOrientation.from_fit(
-                fit,
-                principal_point_mm=cam.principal_point_mm,
-                distortion=distortion,
-                image_size=(w, h),
-            )
-            entry["fiducials"] = fit.to_dict()
-            # In blocks of about 1 mm of film, then enlarged: the mask's edge is a margin
-            # (2 mm inside the fiducials' hull, 3 mm about each mark), half a block does not
-            # matter, and a 12000 px scan costs 240^2 tests instead of 12000^2.
-            block = max(1, round(1.0 / io.mm_per_pixel))
-            small = feature_mask(interior=io, fiducials_mm=cam.fiducials_mm, downscale=block)
-            mask = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
+            io, mask = _film_interior(ctx, name, (w, h), distortion, marks_of, entry)
         else:
             assert cam.pixel_size_mm is not None
             io = InteriorOrientation.digital(
@@ -267,12 +210,87 @@ def interior(ctx: StageContext) -> None:
                 distortion=distortion,
             )
             mask = np.full((h, w), 255, np.uint8)
-        ok, png = cv2.imencode(".png", mask)
-        if not ok:
-            raise StageFailed(f"image '{name}': could not encode its mask", stage="interior")
-        atomic_write_bytes(ctx.paths.mask(name), png.tobytes())
+        _write_mask(ctx, name, mask)
         entry["interior"] = io.to_dict()
         entry["mm_per_px"] = io.mm_per_pixel
         out[name] = entry
         ctx.report_progress((i + 1) / len(inputs.images))
     ctx.save_output(InteriorOutput(out))
+
+
+def _write_mask(ctx: StageContext, name: str, mask: np.ndarray) -> None:
+    ok, png = cv2.imencode(".png", mask)
+    if not ok:
+        raise StageFailed(f"image '{name}': could not encode its mask", stage="interior")
+    atomic_write_bytes(ctx.paths.mask(name), png.tobytes())
+
+
+def _film_interior(
+    ctx: StageContext,
+    name: str,
+    size: tuple[int, int],
+    distortion: Any,
+    marks_of: dict[str, LearnedMark],
+    entry: dict[str, Any],
+) -> tuple[InteriorOrientation, np.ndarray]:
+    """A film scan's interior orientation and feature mask: its fiducial marks (the measured
+    ones of fiducials.csv, else detected with the camera's mark, which the first scan whose
+    marks were all found teaches ``marks_of``), the transform fitted to them with the
+    rejection test, the mask inside the fiducials. Adds the fit (and the mark used) to
+    ``entry``; names rejected and missing marks in the warnings."""
+    inputs = ctx.inputs
+    o = ctx.options.interior
+    w, h = size
+    cam = inputs.camera_of(name)
+    marks = inputs.fiducials.get(name)
+    estimated = None
+    if marks is None:
+        img = _read_gray(ctx, name)
+        cam_name = inputs.image_camera[name]
+        template = marks_of.get(cam_name)
+        try:
+            detection = _detect(img, cam, o, template)
+        except PhotogrammetryError as exc:  # e.g. a scan too small for a film frame
+            raise StageFailed(
+                f"image '{name}' ({w} x {h} px): fiducial detection: {exc}", stage="interior"
+            ) from exc
+        if template is not None and all(
+            d.kind == "learned" for d in detection.diagnostics if d.found
+        ):
+            entry["mark"] = _mark_report(template)
+        if cam_name not in marks_of:
+            learned = _learn_from(detection, img, name)
+            if learned is not None:
+                marks_of[cam_name] = learned
+        marks = dict(detection)
+        if detection.missing:
+            ctx.warnings.append(f"image '{name}': {detection.describe_missing()}")
+        estimated = detection.pixel_size_mm
+    # The nominal scan pixel (the film format over the scan) when not estimated.
+    scan_mm = float(estimated) if estimated else 230.0 / max(w, h)
+    # A mark is rejected when it is off by more than the threshold, which is never below a
+    # quarter pixel: sub-pixel detection on a coarse scan is good to about 0.05-0.15 px, and
+    # 10 um is less than that above 60 um per pixel.
+    threshold_mm = max(o.fiducial_threshold_um / 1000.0, 0.25 * scan_mm)
+    try:
+        fit = fit_interior(
+            marks_px=marks,
+            fiducials_mm=cam.fiducials_mm,
+            kind=o.transform,
+            threshold_mm=threshold_mm,
+        )
+    except PhotogrammetryError as exc:
+        raise StageFailed(f"image '{name}' ({w} x {h} px): {exc}", stage="interior") from exc
+    for mark in fit.rejected:
+        ctx.warnings.append(f"image '{name}': fiducial {mark} rejected")
+    ctx.warnings.extend(f"image '{name}': {w_}" for w_ in fit.warnings)
+    io = InteriorOrientation.from_fit(
+        fit, principal_point_mm=cam.principal_point_mm, distortion=distortion, image_size=(w, h)
+    )
+    entry["fiducials"] = fit.to_dict()
+    # In blocks of about 1 mm of film, then enlarged: the mask's edge is a margin (2 mm inside
+    # the fiducials' hull, 3 mm about each mark), half a block does not matter, and a 12000 px
+    # scan costs 240^2 tests instead of 12000^2.
+    block = max(1, round(1.0 / io.mm_per_pixel))
+    small = feature_mask(interior=io, fiducials_mm=cam.fiducials_mm, downscale=block)
+    return io, cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
