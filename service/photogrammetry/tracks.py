@@ -4,10 +4,13 @@ A tie point is usable when it is seen in at least :data:`MIN_IMAGES` different i
 ray fixes no point; two intersect it), and it contributes one observation per image: a COLMAP
 track can hold two keypoints of one image (PITFALLS.md), of which the first is kept. The SfM
 stage applies the rule to the model's tracks, the adjustment counts its tie points by it, and
-the results keep only the tie points that still meet it after the adjustment's rejections.
+the results keep only the tie points that still meet it after the adjustment's rejections
+(:func:`multiplicity`: how many images see them).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,3 +57,31 @@ def seen_in_two_images(
     n_img = np.bincount(p[keep], minlength=n_points).astype(np.int64)
     keep &= n_img[p] >= MIN_IMAGES
     return keep, n_img
+
+
+@dataclass(frozen=True)
+class Multiplicity:
+    """How many different images see the points of a block.
+
+    Attributes
+    ----------
+    points : int
+        The points seen in at least :data:`MIN_IMAGES` images (the usable ones).
+    histogram : dict of int to int
+        Number of images -> number of points seen in that many, for every count from
+        :data:`MIN_IMAGES` up that some point has.
+    """
+
+    points: int
+    histogram: dict[int, int]
+
+
+def multiplicity(obs_point: ArrayLike, obs_image: ArrayLike, n_points: int) -> Multiplicity:
+    """The multiplicity of ``n_points`` points from their observations (:func:`images_per_point`:
+    an image counts once per point)."""
+    n_img = images_per_point(obs_point, obs_image, n_points)
+    counts = np.bincount(n_img)
+    return Multiplicity(
+        points=int(np.sum(n_img >= MIN_IMAGES)),
+        histogram={k: int(v) for k, v in enumerate(counts) if k >= MIN_IMAGES and v},
+    )

@@ -15,5 +15,7 @@
 - :mod:`.statistics` (with :mod:`._kernels_stats`): cofactors, redundancy numbers, data
   snooping and calibration correlations on plain arrays;
 - :mod:`.variance`: variance components and control point tests;
-- :mod:`.self_calibration`: the self-calibration set-up of a block's cameras.
+- :mod:`.self_calibration`: the self-calibration set-up of a block's cameras;
+- :mod:`.results`: the adjusted block's results for the report (residuals of measured points,
+  standard deviations, RMS) on plain arrays.
 """

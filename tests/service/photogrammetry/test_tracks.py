@@ -1,12 +1,18 @@
-"""service.photogrammetry.tracks: the one "seen in two images" rule, against a brute-force
-count over (point, image) pairs on seeded random tracks."""
+"""service.photogrammetry.tracks: the one "seen in two images" rule and the multiplicity of a
+block's points, against a brute-force count over (point, image) pairs on seeded random
+tracks."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from service.photogrammetry.tracks import MIN_IMAGES, images_per_point, seen_in_two_images
+from service.photogrammetry.tracks import (
+    MIN_IMAGES,
+    images_per_point,
+    multiplicity,
+    seen_in_two_images,
+)
 
 
 def _brute(p: np.ndarray, i: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -49,3 +55,29 @@ def test_empty_and_bad_shapes() -> None:
     assert n_img.tolist() == [0, 0, 0, 0]
     with pytest.raises(ValueError, match="obs_point and obs_image"):
         seen_in_two_images([0, 1], [0], 2)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_multiplicity_matches_a_brute_force_count(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n_points, n_images, n_obs = 60, 8, 300
+    p = rng.integers(0, n_points, n_obs)
+    i = rng.integers(0, n_images, n_obs)
+    _, want_n = _brute(p, i, n_points)
+    m = multiplicity(p, i, n_points)
+    assert m.points == int(np.sum(want_n >= MIN_IMAGES))
+    want = {k: int(np.sum(want_n == k)) for k in range(MIN_IMAGES, n_images + 1)}
+    assert m.histogram == {k: v for k, v in want.items() if v}
+    assert sum(m.histogram.values()) == m.points
+
+
+def test_the_multiplicity_of_a_small_block() -> None:
+    # Point 0: image 0 twice (one ray, not counted); 1: images 0, 1; 2: images 0, 1, 3;
+    # 3: images 1, 2; 4: never observed.
+    p = np.array([0, 0, 1, 1, 2, 2, 2, 3, 3])
+    i = np.array([0, 0, 0, 1, 0, 1, 3, 1, 2])
+    m = multiplicity(p, i, 5)
+    assert m.points == 3
+    assert m.histogram == {2: 2, 3: 1}  # no entry for a count no point has
+    empty = multiplicity([], [], 4)
+    assert (empty.points, empty.histogram) == (0, {})
