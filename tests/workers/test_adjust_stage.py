@@ -4,7 +4,9 @@ kept fixed, the control measurements through the refined camera (absolute conver
 ideal mm once, ``image_mm`` of ``control_observations``; adjust takes them as they are). The
 library pieces it calls are tested on plain arrays beside them
 (tests/service/photogrammetry/bundle/: the tie group's variance factor in test_variance.py, the
-calibration set-up and table in test_self_calibration.py)."""
+calibration set-up and table in test_self_calibration.py, the residuals of measured points and
+the standard deviations in test_results.py; the multiplicity in
+tests/service/photogrammetry/test_tracks.py)."""
 
 from __future__ import annotations
 
