@@ -17,6 +17,7 @@ outside the consensus dropped unless within a floor, the kept rays intersected.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
 from typing import Literal
@@ -245,6 +246,26 @@ class RayConsensus:
     residual_mm: FloatArray
     threshold: float
     candidates: tuple[tuple[int, ...], ...] = ()
+
+    def no_consensus_reason(self, images: Sequence[str]) -> str:
+        """Why the rays have no consensus (``status`` ``no_consensus`` or ``ambiguous``, or
+        two rays), each ray named by its image (``images``, one name per ray)."""
+        if len(images) == 2:
+            return (
+                "its 2 rays (images "
+                + ", ".join(f"'{i}'" for i in images)
+                + ") disagree: no test can say which measurement is wrong"
+            )
+        listed = ", ".join(repr(i) for i in images)
+        head = f"its {len(images)} rays (images {listed}) have no consensus"
+        if self.status != "ambiguous":
+            return head + ": no two of them agree"
+        sets = "; ".join("+".join(repr(images[j]) for j in cand) for cand in self.candidates)
+        return (
+            head
+            + f": equally large sets agree ({sets}), the data cannot tell which measurement is "
+            "wrong"
+        )
 
 
 def _project_one(

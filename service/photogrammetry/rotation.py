@@ -29,6 +29,7 @@ __all__ = [
     "angles_from_matrix",
     "cam_from_world_from_rotation",
     "from_radians",
+    "poses_from_cam_from_world",
     "rotation_derivatives",
     "rotation_from_cam_from_world",
     "rotation_matrix",
@@ -146,6 +147,27 @@ def rotation_from_cam_from_world(R_cw: ArrayLike) -> FloatArray:
     """
     M = _check_rotation("R_cw", R_cw)
     return np.swapaxes(M, -1, -2) @ _FLIP
+
+
+def poses_from_cam_from_world(R_cw: ArrayLike, t: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Projection centres ``C`` and image-to-object rotations ``R`` of COLMAP's poses.
+
+    COLMAP's ``cam_from_world`` pose maps an object point ``X`` into the camera frame as
+    ``R_cw X + t``; the projection centre is the point mapped to the origin,
+    ``C = -R_cw^T t`` (COLMAP documentation, "Output format", images.txt: "the projection
+    center of an image is given by -R^t * T"). ``R`` is :func:`rotation_from_cam_from_world`.
+
+    Parameters
+    ----------
+    R_cw : (n, 3, 3)
+    t : (n, 3)
+    """
+    M = _check_rotation("R_cw", R_cw)
+    T = as_float_array("t", t)
+    if T.shape != M.shape[:-1]:
+        raise ShapeMismatch(f"t: expected shape {M.shape[:-1]}, got {T.shape}")
+    C: FloatArray = -np.einsum("kji,kj->ki", M, T)
+    return C, rotation_from_cam_from_world(M)
 
 
 def cam_from_world_from_rotation(R: ArrayLike) -> FloatArray:

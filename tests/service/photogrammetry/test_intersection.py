@@ -325,3 +325,41 @@ def test_measured_point_of_two_disagreeing_rays_is_not_intersected() -> None:
             image_mm=xy, image_index=np.zeros(2, dtype=np.int64), position=C, rotation=R,
             focal_mm=150.0, sigma_mm=0.005,
         )  # fmt: skip
+
+
+def test_no_consensus_reason_names_the_images_of_the_rays() -> None:
+    """The reason a point's rays have no consensus (the absolute stage's warning), for two
+    rays that disagree, rays of which no two agree, and equally large agreeing sets."""
+    from service.photogrammetry.intersection import RayConsensus, intersect_consensus
+
+    C, R, X, xy, proj = _rays(1, 2)
+    bad = xy.copy()
+    bad[1] = proj(X + np.array([0.0, 30.0, 0.0]), 1)
+    kw = dict(image_index=np.arange(2), position=C, rotation=R, focal_mm=150.0, sigma_mm=0.005)
+    r = intersect_consensus(image_mm=bad, **kw)  # type: ignore[arg-type]
+    assert r.no_consensus_reason(["a.tif", "b.tif"]) == (
+        "its 2 rays (images 'a.tif', 'b.tif') disagree: no test can say which measurement is wrong"
+    )
+    empty = np.zeros(0)
+
+    def consensus(status: str, candidates: tuple[tuple[int, ...], ...] = ()) -> RayConsensus:
+        return RayConsensus(
+            status,  # type: ignore[arg-type]
+            np.zeros(3, bool),
+            np.zeros(0, np.int64),
+            None,
+            None,
+            empty,
+            empty,
+            5.99,
+            candidates,
+        )
+
+    three = ["a", "b", "c"]
+    assert consensus("no_consensus").no_consensus_reason(three) == (
+        "its 3 rays (images 'a', 'b', 'c') have no consensus: no two of them agree"
+    )
+    assert consensus("ambiguous", ((0, 1), (1, 2))).no_consensus_reason(three) == (
+        "its 3 rays (images 'a', 'b', 'c') have no consensus: equally large sets agree "
+        "('a'+'b'; 'b'+'c'), the data cannot tell which measurement is wrong"
+    )

@@ -151,3 +151,23 @@ def test_colmap_camera_sees_what_collinearity_sees() -> None:
     # CONVENTIONS.md (digital camera): x' = (col - w/2) * pixel, y' = (h/2 - row) * pixel.
     expected = np.column_stack([(px[:, 0] - size / 2) * pixel_mm, (size / 2 - px[:, 1]) * pixel_mm])
     assert_allclose(mm, expected, atol=1e-9)
+
+
+def test_poses_from_cam_from_world_are_pycolmaps_projection_centres() -> None:
+    """C = -R_cw^T t is where pycolmap's pose puts the camera (Rigid3d.inverse's
+    translation), and R is rotation_from_cam_from_world's."""
+    from service.photogrammetry.rotation import poses_from_cam_from_world
+
+    R = np.stack([rotation_matrix(0.03, -0.05, 0.7), rotation_matrix(-0.2, 0.1, 2.5)])
+    C = np.array([[1000.0, 2000.0, 1500.0], [-40.0, 7.0, 900.0]])
+    R_cw = cam_from_world_from_rotation(R)
+    t = -np.einsum("kij,kj->ki", R_cw, C)
+    C_out, R_out = poses_from_cam_from_world(R_cw, t)
+    assert_allclose(C_out, C, atol=1e-9)
+    assert_allclose(R_out, R, atol=1e-13)
+    pose = pycolmap.Rigid3d(pycolmap.Rotation3d(R_cw[1]), t[1])
+    assert_allclose(C_out[1], pose.inverse().translation, atol=1e-9)
+    with pytest.raises(ShapeMismatch):
+        poses_from_cam_from_world(R_cw, t[:1])
+    with pytest.raises(NonFiniteInput):
+        poses_from_cam_from_world(R_cw, np.full((2, 3), np.nan))
