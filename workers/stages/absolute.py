@@ -61,6 +61,7 @@ from service.photogrammetry.control import (
     place_by_control,
 )
 from service.photogrammetry.errors import PhotogrammetryError
+from service.photogrammetry.interior import InteriorOrientation
 from service.photogrammetry.intersection import intersect_measured
 from service.photogrammetry.rotation import poses_from_cam_from_world
 from service.photogrammetry.sfm_model import (
@@ -155,7 +156,7 @@ class _Cameras:
 
     ctx: StageContext
     refined: dict[str, Any] | None  # the sfm stage's refined cameras
-    ios: dict[str, Any]
+    ios: dict[str, InteriorOrientation]
     mm_px: dict[str, float]
 
     def model(self, names: list[str], arr: ModelArrays) -> _Model:
