@@ -339,10 +339,11 @@ def test_camera_from_exif_without_a_protocol(api: Client, tmp_path: Path, camera
 
 @pytest.mark.parametrize("components", ["xy", "xyz"])
 def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) -> None:
-    """Handheld-GPS control (2 m) nearly on a line: with unknown heights the job refuses in
-    seconds, saying which control is missing; with heights the job succeeds, names the
-    rotation about the line as weak with its sigma, and reports attitude sigmas about the line
-    of that size, honest against the truth."""
+    """Handheld-GPS control (2 m) nearly on a line: with unknown heights the job is refused at
+    its submission (the datum rule, service/datum.py, as at ingest and in absolute), saying
+    which control is missing; with heights the job succeeds, names the rotation about the line
+    as weak with its sigma, and reports attitude sigmas about the line of that size, honest
+    against the truth."""
     block = tmp_path / "line"
     synth(
         block,
@@ -351,6 +352,15 @@ def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) 
         "--control-sigma-m", "2",
     )  # fmt: skip
     pid, _ = upload_block(api, block, f"control on a line, {components}")
+    if components == "xy":
+        refused = api.http.post(f"/v1/projects/{pid}/jobs")
+        assert refused.status_code == 422, refused.text
+        problem = refused.json()
+        assert refused.headers["content-type"].startswith("application/problem+json")
+        assert "no control point has a height" in problem["detail"], problem
+        assert "give the heights of at least 3 points" in problem["detail"], problem
+        assert api.call("GET", f"/v1/projects/{pid}/jobs")["items"] == []  # nothing queued
+        return
     t0 = time.monotonic()
     job = run(api, pid)
     seconds = time.monotonic() - t0
@@ -359,12 +369,6 @@ def test_control_nearly_on_a_line(api: Client, tmp_path: Path, components: str) 
         f"\ncontrol on a line ({components}): {job['status']} in {seconds:.1f} s, "
         f"{job['error']}; warnings {rep.get('warnings')}"
     )
-    if components == "xy":
-        assert job["status"] == "failed"
-        assert job["error"]["stage"] == "ingest", job["error"]
-        assert "height control" in job["error"]["message"], job["error"]
-        assert seconds < 30
-        return
     # The job succeeds (the adjustment once stopped as "crawling" along the weak rotation)
     # and names the weak rotation with its sigma in the warnings.
     assert job["status"] == "succeeded", (job["error"], rep.get("warnings"))
