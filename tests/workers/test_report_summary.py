@@ -47,6 +47,11 @@ def test_two_points_at_the_same_spot_of_an_image_are_named() -> None:
     assert len(ctx.warnings) == 1
     assert "'A' and 'B'" in ctx.warnings[0]
     assert "'i1.tif'" in ctx.warnings[0]
+    # The same point measured twice at one spot is not named as two points.
+    ctx = SimpleNamespace(warnings=[])
+    twice = {"A": [ImageObservation("i1.tif", "A", 100.0, 200.0)] * 2}
+    _same_spot(ctx, twice)  # type: ignore[arg-type]
+    assert ctx.warnings == []
 
 
 def test_tie_points_file_keeps_the_points_of_two_or_more_images(tmp_path: Path) -> None:

@@ -300,7 +300,8 @@ def _same_spot(ctx: StageContext, by_point: dict[str, list[Any]]) -> None:
     obs = [o for measured in by_point.values() for o in measured]
     pairs = same_spot_pairs([o.image for o in obs], [[o.col, o.row] for o in obs], SAME_SPOT_PX)
     for a, b, d in pairs:
-        ctx.warnings.append(say.same_spot(obs[a].point, obs[b].point, obs[a].image, d))
+        if obs[a].point != obs[b].point:  # one point measured twice there is no mislabel
+            ctx.warnings.append(say.same_spot(obs[a].point, obs[b].point, obs[a].image, d))
 
 
 @dataclass(frozen=True)
