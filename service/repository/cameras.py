@@ -25,6 +25,9 @@ from service.repository.common import Page, commit_or_conflict, get_row, page
 from service.repository.projects import get_project
 from service.storage import ImageInfo, Storage, image_exif
 
+#: Tries of a camera from EXIF whose free name another request takes at the same moment.
+_FROM_IMAGE_ATTEMPTS = 3
+
 
 def _calibration(body: dict[str, Any]) -> CameraCalibration:
     try:
@@ -127,13 +130,24 @@ def camera_from_image(
         raise NotFound(f"image {img.name!r}: its file cannot be read ({exc})") from exc
     info = ImageInfo("", "", img.width, img.height, exif)
     calib = exif_calibration(img.name, info, name)
-    if name is None:
-        ident = identity_of_calibration(calib)
+    if name is not None:
+        return _add_camera(s, project_id, calib), True
+    ident = identity_of_calibration(calib)
+    for attempt in range(_FROM_IMAGE_ATTEMPTS):
         same = None if ident is None else exif_cameras(s, project_id).get(ident)
         if same is not None:
             return same, False
-        calib = dataclasses.replace(calib, name=free_name(s, project_id, calib.name, set()))
-    return _add_camera(s, project_id, calib), True
+        named = dataclasses.replace(calib, name=free_name(s, project_id, calib.name, set()))
+        try:
+            return _add_camera(s, project_id, named), True
+        except Conflict:
+            # Another request took the free name at the same moment, most likely for the
+            # camera of this very EXIF identity: look again (in a fresh transaction), and
+            # answer that camera, or take the next free name.
+            s.rollback()
+            if attempt + 1 == _FROM_IMAGE_ATTEMPTS:
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def create_camera(s: Session, project_id: str, body: dict[str, Any]) -> Camera:

@@ -334,3 +334,42 @@ def test_an_image_name_taken_at_the_same_moment_is_still_a_conflict(
     after = {p for p in env.data_dir.rglob("*") if p.is_file()}
     stored = [p for p in after - before if "images" in p.parts]
     assert len(stored) == 1, stored  # B's upload only
+
+
+def test_two_cameras_from_one_image_at_the_same_moment_are_one_camera(
+    env: Env, monkeypatch: Any
+) -> None:
+    """Two cameras:from-image requests for the same EXIF camera that both find none: the
+    second to write finds the name taken, looks again, and answers the first one's camera
+    with 200 (was 409 "exists already"). The race is made deterministic: the other request
+    runs start to end after this one has chosen the camera's name."""
+    from service.repository import cameras
+
+    pid = _project(env)
+    given = {
+        "name": "given",
+        "kind": "digital",
+        "focal_mm": 8.0,
+        "pixel_size_um": 2.0,
+        "sensor_px": [W, H],
+        "principal_point_mm": [0, 0],
+    }
+    cid = env.post(f"/v1/projects/{pid}/cameras", json=given).json()["id"]
+    r = _upload(env, pid, [("a.jpg", exif_jpeg(serial="R3"))], camera_id=cid)
+    assert r.status_code == 201, r.text
+    original = cameras.free_name
+    other: dict[str, Any] = {}
+
+    def racing(*args: Any, **kw: Any) -> Any:
+        name = original(*args, **kw)
+        if not other:
+            other["r"] = None  # the other request's own choice does not race again
+            other["r"] = env.post(f"/v1/projects/{pid}/cameras:from-image", json={"image": "a.jpg"})
+        return name
+
+    monkeypatch.setattr(cameras, "free_name", racing)
+    r = env.post(f"/v1/projects/{pid}/cameras:from-image", json={"image": "a.jpg"})
+    assert other["r"].status_code == 201, other["r"].text
+    assert r.status_code == 200, r.text
+    assert r.json()["id"] == other["r"].json()["id"]
+    assert len(_cameras(env, pid)) == 2  # "given" and the one from EXIF
