@@ -52,7 +52,7 @@ def obs_public(s: Session, rows: list[Observation]) -> list[ObservationPublic]:
 @router.post(
     "/points",
     response_model=Page[PointPublic],
-    responses=problems(404, 415, 422),
+    responses=problems(404, 409, 415, 422),
     openapi_extra=body_spec(PointsIn, POINT_COLUMNS),
 )
 async def upsert_points(project_id: str, request: Request, db: DatabaseDep) -> Page[PointPublic]:
@@ -95,7 +95,7 @@ def delete_point(project_id: str, point_id: str, s: SessionDep) -> Response:
 @router.post(
     "/observations",
     response_model=Page[ObservationPublic],
-    responses=problems(404, 415, 422),
+    responses=problems(404, 409, 415, 422),
     openapi_extra=body_spec(ObservationsIn, OBS_COLUMNS),
 )
 async def upsert_observations(
@@ -141,7 +141,7 @@ def delete_observation(project_id: str, observation_id: str, s: SessionDep) -> R
     "/imports/gcp-list",
     status_code=status.HTTP_201_CREATED,
     response_model=ImportSummary,
-    responses=problems(404, 422),
+    responses=problems(404, 409, 422),
     openapi_extra={
         "requestBody": {
             "required": True,

@@ -1,16 +1,20 @@
 """What the repository's modules share: paging by cursor, a row of a project by id, the
-check of a number, the commit that turns a unique-constraint race into a conflict."""
+check of a number, the commits that turn a unique-constraint race into a conflict and an
+update of a row deleted meanwhile into a 404, and the database's own upsert
+(``INSERT ... ON CONFLICT DO UPDATE``) for writes that add or update by a unique key."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 from sqlalchemy import ColumnElement, select
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.exc import StaleDataError
 
 from service.errors import Conflict, InvalidInput, NotFound
 from service.ids import is_id
@@ -65,3 +69,66 @@ def commit_or_conflict(s: Session, conflict: str) -> None:
     except IntegrityError as exc:
         s.rollback()
         raise Conflict(conflict) from exc
+
+
+def commit_or_gone(s: Session, gone: str) -> None:
+    """Commit the changes of rows read before; a row that another request deleted meanwhile
+    (its UPDATE matches no row) is :class:`NotFound` ``gone``, as the next request would say."""
+    try:
+        s.commit()
+    except StaleDataError as exc:
+        s.rollback()
+        raise NotFound(gone) from exc
+
+
+#: The dialects whose ``INSERT ... ON CONFLICT (key) DO UPDATE`` :func:`upsert` uses (both
+#: SQLAlchemy constructs take the same ``index_elements``, ``set_`` and ``excluded``).
+_UPSERT_INSERTS: dict[str, Callable[[Any], Any]] = {
+    "sqlite": sqlite.insert,
+    "postgresql": postgresql.insert,
+}
+
+
+def upsert(
+    s: Session,
+    model: type[T],
+    rows: Sequence[Mapping[str, Any]],
+    key: Sequence[str],
+    set_: Callable[[Any, Any], Mapping[str, Any]],
+    conflict: str,
+) -> dict[tuple[Any, ...], T]:
+    """Add each of ``rows`` (every column of a new row, its new id among them), or update the
+    row that has its ``key`` already, in one statement per batch, in the session's transaction
+    (not committed here); the rows as stored now, by their key's values.
+
+    ``set_(table_columns, excluded)`` gives the columns to change in an existing row (from
+    ``excluded``, the values offered for insertion, or from the existing row's own columns);
+    the others, its id and ``created_at`` among them, stay. The database decides between adding
+    and updating, atomically, so two requests writing the same key at once both succeed and
+    leave one row: the one that comes second updates what the first added (on PostgreSQL it
+    waits for the first's transaction; SQLite has one writer at a time). The rows are written
+    in the order of their keys, so that two transactions that write overlapping sets of rows
+    take the rows' locks in the same order (no deadlock). A foreign key that fails, e.g. the
+    project or an image deleted meanwhile, rolls back and is :class:`Conflict` ``conflict``.
+    """
+    if not rows:
+        return {}
+    dialect = s.get_bind().dialect.name
+    insert = _UPSERT_INSERTS.get(dialect)
+    if insert is None:
+        raise NotImplementedError(
+            f"upserts on {dialect!r}: the service runs on SQLite or PostgreSQL"
+        )
+    stmt = insert(model)
+    stmt = stmt.on_conflict_do_update(
+        index_elements=list(key), set_=dict(set_(stmt.table.c, stmt.excluded))
+    )
+    ordered = sorted(rows, key=lambda r: tuple(r[k] for k in key))
+    try:
+        written = s.scalars(
+            stmt.returning(model), ordered, execution_options={"populate_existing": True}
+        ).all()
+    except IntegrityError as exc:
+        s.rollback()
+        raise Conflict(conflict) from exc
+    return {tuple(getattr(r, k) for k in key): r for r in written}

@@ -15,7 +15,14 @@ from service.errors import Conflict, InvalidInput
 from service.formats.exif import exif_identity
 from service.ids import new_id, utcnow
 from service.repository.cameras import camera_row, exif_calibration, exif_cameras, free_name
-from service.repository.common import Page, commit_or_conflict, finite, get_row, page
+from service.repository.common import (
+    Page,
+    commit_or_conflict,
+    commit_or_gone,
+    finite,
+    get_row,
+    page,
+)
 from service.repository.projects import get_project
 from service.storage import ImageInfo, Storage, Upload, check_image_name, inspect_image
 
@@ -214,7 +221,7 @@ def set_fiducials(
             )
         out[mark] = [col, row]
     img.fiducials = out
-    s.commit()
+    commit_or_gone(s, f"image {image_id!r} not found (deleted meanwhile)")
     return img
 
 
@@ -231,5 +238,5 @@ def set_approximate(s: Session, project_id: str, image_id: str, body: dict[str, 
         if body.get(k) is not None and body[k] <= 0:
             raise InvalidInput(f"{k}: must be > 0", loc=["body", k])
     img.approximate = {k: v for k, v in body.items() if v is not None}
-    s.commit()
+    commit_or_gone(s, f"image {image_id!r} not found (deleted meanwhile)")
     return img

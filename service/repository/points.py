@@ -4,10 +4,10 @@ image measurements"): upsert as JSON or CSV, list, delete, and the gcp_list.txt 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.db.models import Image, Observation, Point
@@ -22,8 +22,11 @@ from service.formats.tables import (
     read_points_csv,
 )
 from service.ids import new_id, utcnow
-from service.repository.common import Page, commit_or_conflict, finite, get_row, page
+from service.repository.common import Page, finite, get_row, page, upsert
 from service.repository.projects import get_project
+
+#: What a point takes from a request when it exists already: all but its id and created_at.
+POINT_FIELDS = ("role", "X", "Y", "Z", "components", "sigma_xy_m", "sigma_z_m")
 
 
 def _at(source: str, index: int, line: int | None) -> str:
@@ -52,7 +55,13 @@ def upsert_points(
     source: str = "items",
     *,
     commit: bool = True,
+    set_: Callable[[Any, Any], dict[str, Any]] | None = None,
 ) -> list[Point]:
+    """Add the points, or update the point of the project that has the name already (its id
+    and ``created_at`` stay); the points in the order given. One statement of the database
+    decides between adding and updating (:func:`~service.repository.common.upsert`), so the
+    same request from two clients at once gives two successes and one point. ``set_`` (for
+    the gcp_list.txt import) says what an existing point takes instead of every field."""
     get_project(s, project_id)
     if not points:
         raise InvalidInput(f"{source}: no points given", loc=["body", "items"])
@@ -69,25 +78,33 @@ def upsert_points(
             )
         seen.add(p.name)
         _point_check(i, p, where)
-    existing = {
-        r.name: r
-        for r in s.scalars(
-            select(Point).where(Point.project_id == project_id, Point.name.in_(seen))
-        )
-    }
-    rows = []
-    for p in points:
-        row = existing.get(p.name) or Point(
-            id=new_id(), project_id=project_id, name=p.name, created_at=utcnow()
-        )
-        row.role, row.X, row.Y, row.Z = p.role, p.X, p.Y, p.Z
-        row.components, row.sigma_xy_m, row.sigma_z_m = p.components, p.sigma_xy_m, p.sigma_z_m
-        s.add(row)
-        rows.append(row)
+    values = [
+        {
+            "id": new_id(),
+            "project_id": project_id,
+            "name": p.name,
+            "role": p.role,
+            "X": p.X,
+            "Y": p.Y,
+            "Z": p.Z,
+            "components": p.components,
+            "sigma_xy_m": p.sigma_xy_m,
+            "sigma_z_m": p.sigma_z_m,
+            "created_at": utcnow(),
+        }
+        for p in points
+    ]
+    written = upsert(
+        s,
+        Point,
+        values,
+        ("project_id", "name"),
+        set_ or (lambda _c, new: {k: new[k] for k in POINT_FIELDS}),
+        f"project {project_id!r} was deleted meanwhile",  # the one foreign key of a point
+    )
+    rows = [written[(project_id, p.name)] for p in points]
     if commit:
-        commit_or_conflict(s, "a point was added concurrently")
-    else:
-        s.flush()
+        s.commit()
     return rows
 
 
@@ -111,6 +128,8 @@ def delete_point(s: Session, project_id: str, point_id: str) -> None:
 def upsert_observations(
     s: Session, project_id: str, items: Sequence[ImageObservation], source: str = "items"
 ) -> list[Observation]:
+    """Add the measurements, or update the one of the same image and point (its id and
+    ``created_at`` stay), in the order given, in one upsert as :func:`upsert_points`."""
     get_project(s, project_id)
     if not items:
         raise InvalidInput(f"{source}: no observations given", loc=["body", "items"])
@@ -139,25 +158,30 @@ def upsert_observations(
         if (o.image, o.point) in seen:
             raise InvalidInput(f"{where}: measured twice in this request", loc=loc)
         seen.add((o.image, o.point))
-    existing = {
-        (r.image_id, r.point_id): r
-        for r in s.scalars(select(Observation).where(Observation.project_id == project_id))
-    }
-    obs_rows: list[Observation] = []
-    for o in items:
-        key = (images[o.image].id, points[o.point].id)
-        ob = existing.get(key) or Observation(
-            id=new_id(),
-            project_id=project_id,
-            image_id=key[0],
-            point_id=key[1],
-            created_at=utcnow(),
-        )
-        ob.col, ob.row, ob.sigma_px = o.col, o.row, o.sigma_px
-        s.add(ob)
-        obs_rows.append(ob)
-    commit_or_conflict(s, "an observation was added concurrently")
-    return obs_rows
+    values = [
+        {
+            "id": new_id(),
+            "project_id": project_id,
+            "image_id": images[o.image].id,
+            "point_id": points[o.point].id,
+            "col": o.col,
+            "row": o.row,
+            "sigma_px": o.sigma_px,
+            "created_at": utcnow(),
+        }
+        for o in items
+    ]
+    written = upsert(
+        s,
+        Observation,
+        values,
+        ("image_id", "point_id"),
+        lambda _c, new: {k: new[k] for k in ("col", "row", "sigma_px")},
+        "an image or point of these observations (or the project) was deleted meanwhile",
+    )
+    rows = [written[(v["image_id"], v["point_id"])] for v in values]
+    s.commit()
+    return rows
 
 
 def observations_from_csv(text: str) -> list[ImageObservation]:
@@ -260,32 +284,33 @@ def import_gcp_list(
         )
     # The file has no roles: a new point is a control point, one already in the project keeps
     # its role (a check point stays one), components and sigmas; its coordinates are the file's.
-    known = {
-        r.name: r
-        for r in s.scalars(select(Point).where(Point.project_id == p.id, Point.name.in_(names)))
-    }
-    points = []
-    for n, (x, y, z) in zip(names, xyz, strict=True):
-        old_pt = known.get(n)
-        sxy = sigma_xy_m or (
-            old_pt.sigma_xy_m
-            if old_pt is not None and old_pt.sigma_xy_m is not None
-            else POINT_SIGMA_M
+    # What a new point is, is given as values; what an existing one keeps, is said to the
+    # database's upsert (`kept`), which decides atomically whether the point exists: a point
+    # that another request adds or changes meanwhile is kept as it then is.
+    points = [
+        PointRecord(
+            n,
+            role or "control",  # type: ignore[arg-type]
+            x,
+            y,
+            None if no_heights else z,
+            "xy" if no_heights else "xyz",
+            sigma_xy_m or POINT_SIGMA_M,
+            sigma_z_m or POINT_SIGMA_M,
         )
-        sz = sigma_z_m or (
-            old_pt.sigma_z_m
-            if old_pt is not None and old_pt.sigma_z_m is not None
-            else POINT_SIGMA_M
-        )
-        new_role = role or (old_pt.role if old_pt is not None else "control")
-        comps = old_pt.components if old_pt is not None else "xyz"
-        zz: float | None = z
-        if no_heights:
-            zz = old_pt.Z if old_pt is not None else None
-            comps = old_pt.components if old_pt is not None else "xy"
-        points.append(
-            PointRecord(n, new_role, x, y, zz, comps, sxy, sz)  # type: ignore[arg-type]
-        )
+        for n, (x, y, z) in zip(names, xyz, strict=True)
+    ]
+
+    def kept(c: Any, new: Any) -> dict[str, Any]:
+        out: dict[str, Any] = {"X": new.X, "Y": new.Y}
+        if not no_heights:
+            out["Z"] = new.Z
+        if role is not None:
+            out["role"] = new.role
+        for k, given in (("sigma_xy_m", sigma_xy_m), ("sigma_z_m", sigma_z_m)):
+            out[k] = new[k] if given is not None else func.coalesce(c[k], POINT_SIGMA_M)
+        return out
+
     obs = [ImageObservation(m.image, m.point, m.col, m.row) for m in gcp.measurements]
     # Both in one transaction: check the observations against the points before writing.
     images = set(s.scalars(select(Image.name).where(Image.project_id == p.id)))
@@ -297,7 +322,7 @@ def import_gcp_list(
                 loc=["body", f"line {m.line}"],
             )
     try:  # one transaction: a rejected file changes nothing
-        upsert_points(s, p.id, points, source="gcp_list.txt", commit=False)
+        upsert_points(s, p.id, points, source="gcp_list.txt", commit=False, set_=kept)
         upsert_observations(s, p.id, obs, source="gcp_list.txt")
     except BaseException:
         s.rollback()

@@ -3,8 +3,11 @@ OpenDroneMap gcp_list.txt import (0.5 px shift, CRS transform)."""
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 from pyproj import Transformer
+from sqlalchemy import event
 
 from tests.api.conftest import PROJECT_BODY, Block, Env, assert_problem, files_part, image_bytes
 
@@ -362,3 +365,56 @@ def test_gcp_list_query_is_documented(env: Env) -> None:
     op = doc["paths"]["/v1/projects/{project_id}/imports/gcp-list"]["post"]
     names = {p["name"] for p in op["parameters"]}
     assert {"sigma_xy_m", "sigma_z_m", "role"} <= names
+
+
+@pytest.mark.parametrize("path", ["points", "observations"])
+def test_the_same_upsert_from_many_clients_at_once_succeeds_for_each(
+    env: Env, block: Block, path: str
+) -> None:
+    """8 clients send the same new points (or measurements) at once, each one's first write
+    held until all have read what exists: 8 answers 200 with the same ids, one row each (was
+    409 "added concurrently" for all but one)."""
+    n = 8
+    if path == "points":
+        body = {
+            "items": [
+                {"name": f"R{k}", "role": "control", "X": k, "Y": 2, "Z": 3} for k in range(4)
+            ]
+        }
+    else:
+        env.post(
+            f"{block.base}/points",
+            json={"items": [{"name": "R0", "role": "check", "X": 1, "Y": 2, "Z": 3}]},
+        )
+        body = {
+            "items": [{"image": img, "point": "R0", "col": 3.5, "row": 4.5} for img in block.images]
+        }
+    before = env.get(block.base).json()["counts"][path]
+    barrier = threading.Barrier(n, timeout=30)
+    held: set[int] = set()
+
+    def hold_first_write(_conn: object, _cursor: object, statement: str, *_a: object) -> None:
+        me = threading.get_ident()
+        if me not in held and statement.lstrip().upper().startswith(("INSERT", "UPDATE")):
+            held.add(me)
+            barrier.wait()
+
+    answers: list[object] = [None] * n
+
+    def client(i: int) -> None:
+        answers[i] = env.post(f"{block.base}/{path}", json=body)
+
+    event.listen(env.db.engine, "before_cursor_execute", hold_first_write)
+    try:
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+    finally:
+        event.remove(env.db.engine, "before_cursor_execute", hold_first_write)
+    codes = [getattr(a, "status_code", None) for a in answers]
+    assert codes == [200] * n, [getattr(a, "text", a) for a in answers]
+    first = answers[0].json()["items"]  # type: ignore[attr-defined]
+    assert all(a.json()["items"] == first for a in answers)  # type: ignore[attr-defined]
+    assert env.get(block.base).json()["counts"][path] == before + len(body["items"])
