@@ -12,6 +12,8 @@ from typing import Any
 
 from fastapi import Depends, FastAPI
 from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
+from starlette.routing import BaseRoute
 
 from service.config import Settings
 from service.db import Database, open_database
@@ -19,7 +21,8 @@ from service.storage import Storage
 from service.versions import package_version
 
 from . import problems
-from .deps import KeyCache, require_key
+from .deps import require_key
+from .gate import Gate
 from .routes import cameras, images, jobs, points, projects, results, service
 from .routes._common import EXTRA_SCHEMAS
 
@@ -28,8 +31,10 @@ tie points by pycolmap, then interior orientation from fiducials, absolute orien
 collinearity bundle block adjustment with control and check points, blunder detection and
 full precision statistics out (JSON, CSV, OPK, LAS, HTML).
 
-Every route but /healthz and /readyz needs `Authorization: Bearer <api key>`. Errors are
-RFC 9457 `application/problem+json`; `detail` names the field, file, line or point."""
+Every route but /healthz and /readyz needs `Authorization: Bearer <api key>`, checked before
+a byte of the body is read. A JSON body is UTF-8 and at most 16 MiB, a CSV or text body at most
+64 MiB (configurable); past the limit it is refused with 413 as it streams. Errors are RFC 9457
+`application/problem+json`; `detail` names the field, file, line or point."""
 
 
 def create_app(settings: Settings | None = None, *, database: Database | None = None) -> FastAPI:
@@ -45,7 +50,6 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
         storage.ensure()
         storage.sweep_uploads()
         app.state.db, app.state.storage, app.state.settings = db, storage, settings
-        app.state.keys = KeyCache(settings.key_cache_seconds)
         try:
             yield
         finally:
@@ -58,8 +62,12 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
     problems.install(app)
     app.include_router(service.router)
     secured = [Depends(require_key)]
+    keyed: list[BaseRoute] = [r for r in service.router.routes if _needs_key(r)]
     for r in (projects, cameras, images, points, jobs, results):
         app.include_router(r.router, dependencies=secured)
+        keyed += r.router.routes
+    # The key before the body, and every body's limit while it streams (api/gate.py).
+    app.add_middleware(Gate, keyed=keyed, streamed=[images.upload_images])
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:
@@ -81,6 +89,16 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
                 responses = op.get("responses", {})
                 if "requestBody" in op and "415" not in responses:
                     responses["415"] = {"description": "Unsupported media type", "content": {}}
+                if "requestBody" in op and "400" not in responses:
+                    responses["400"] = {
+                        "description": "The body cannot be parsed (e.g. JSON nested too deeply)",
+                        "content": {},
+                    }
+                if "requestBody" in op and "413" not in responses:
+                    responses["413"] = {
+                        "description": "The body is larger than the configured limit",
+                        "content": {},
+                    }
                 for code, resp in responses.items():
                     if code.startswith("4") and "content" in resp:
                         resp["content"] = dict(problem_body)
@@ -89,3 +107,9 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+def _needs_key(route: BaseRoute) -> bool:
+    return isinstance(route, APIRoute) and any(
+        getattr(d, "dependency", None) is require_key for d in route.dependencies
+    )

@@ -3,13 +3,12 @@ settings, the API key, paging."""
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -49,39 +48,25 @@ DatabaseDep = Annotated[Database, Depends(get_db)]
 _bearer = HTTPBearer(auto_error=False, description="An API key (`aerotri keys create NAME`).")
 
 
-class KeyCache:
-    """Keys found valid in the last ``ttl`` seconds, by their hash: a status request then
-    costs no key query. A revoked key stops working within ``ttl`` (5 s) on every process."""
+#: The request state's entry of the caller's key id, set by the gate (api/gate.py).
+KEY_ID = "key_id"
 
-    def __init__(self, ttl: float = 5.0) -> None:
-        self.ttl = ttl
-        self._seen: dict[str, tuple[float, str]] = {}
-        self._lock = threading.Lock()
 
-    def lookup(self, key: str | None) -> str | None:
-        """The key's id when it was found valid within ``ttl``; None: ask :meth:`check`."""
-        if not key:
-            return None
-        with self._lock:
-            hit = self._seen.get(keys.key_digest(key))
-        if hit is not None and time.monotonic() - hit[0] < self.ttl:
-            return hit[1]
+def bearer_key(authorization: str | None) -> str | None:
+    """The key of an ``Authorization: Bearer <key>`` header (as :class:`HTTPBearer` reads it);
+    None for none or another scheme."""
+    scheme, credentials = get_authorization_scheme_param(authorization)
+    if not (scheme and credentials) or scheme.lower() != "bearer":
         return None
+    return credentials
 
-    def check(self, db: Database, key: str | None) -> str:
-        """The key's id; :class:`~service.errors.Unauthorized` for a missing or bad key."""
-        if not key:
-            with db.session() as s:
-                return keys.authenticate(s, None).id
-        digest = keys.key_digest(key)
-        now = time.monotonic()
-        with db.session() as s:
-            key_id = keys.authenticate(s, key).id
-        with self._lock:
-            if len(self._seen) > 10000:
-                self._seen.clear()
-            self._seen[digest] = (now, key_id)
-        return key_id
+
+def check_key(db: Database, key: str | None) -> str:
+    """The key's id; :class:`~service.errors.Unauthorized` for a missing, unknown or revoked
+    key. One query by the key's hash (a unique index) on every request, so a revoked key is
+    refused from the next request on, by every process of the server."""
+    with db.session() as s:
+        return keys.authenticate(s, key).id
 
 
 async def require_key(
@@ -89,13 +74,13 @@ async def require_key(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> str:
     """The id of the caller's API key from ``Authorization: Bearer <key>`` (401 without a
-    valid one). A key seen valid lately is answered from memory, on the event loop."""
-    cache: KeyCache = request.app.state.keys
+    valid one). The gate (api/gate.py) has checked it before the body was read; a request
+    that did not pass the gate is checked here."""
+    key_id: str | None = getattr(request.state, KEY_ID, None)
+    if key_id is not None:
+        return key_id
     key = credentials.credentials if credentials else None
-    hit = cache.lookup(key)
-    if hit is not None:
-        return hit
-    return await run_in_threadpool(cache.check, get_db(request), key)
+    return await run_in_threadpool(check_key, get_db(request), key)
 
 
 Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description="Items per page.")]

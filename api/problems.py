@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -43,6 +43,22 @@ def problem(
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 
 
+def problem_of(exc: ServiceError) -> JSONResponse:
+    """The problem of a service error (401 with ``WWW-Authenticate: Bearer``)."""
+    headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+    return problem(exc.status, exc.title, exc.detail, exc.slug, exc.errors, headers)
+
+
+class BodyRefused(HTTPException):
+    """A body refused while it streams (api/gate.py): past its size limit, or JSON that is not
+    UTF-8. An HTTPException, so that FastAPI's own body parsing lets it through (it answers
+    any other error of reading a body 400); answered as its service ``error``."""
+
+    def __init__(self, error: ServiceError) -> None:
+        super().__init__(status_code=error.status, detail=error.detail)
+        self.error = error
+
+
 def _loc_text(loc: Any) -> str:
     return ".".join(str(x) for x in loc if x not in ("body",)) or "body"
 
@@ -64,8 +80,11 @@ def validation_errors(errors: Any) -> tuple[str, list[dict[str, Any]]]:
 def install(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
-        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
-        return problem(exc.status, exc.title, exc.detail, exc.slug, exc.errors, headers)
+        return problem_of(exc)
+
+    @app.exception_handler(BodyRefused)
+    async def body_refused(_request: Request, exc: BodyRefused) -> JSONResponse:
+        return problem_of(exc.error)
 
     @app.exception_handler(RequestValidationError)
     async def request_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -84,11 +103,22 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        titles = {404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
+        titles = {
+            400: "Bad request",
+            404: "Not found",
+            405: "Method not allowed",
+            413: "Payload too large",
+        }
+        detail = str(exc.detail)
+        cause = exc.__cause__
+        if exc.status_code == 400 and cause is not None:
+            # FastAPI's own body parsing failed, not on bad JSON (a 422) but e.g. on JSON nested
+            # deeper than Python's recursion limit: say what failed.
+            detail = f"body: cannot be parsed ({type(cause).__name__}: {cause})"
         return problem(
             exc.status_code,
             titles.get(exc.status_code, "Error"),
-            str(exc.detail),
+            detail,
             f"http-{exc.status_code}",
             headers=getattr(exc, "headers", None),
         )

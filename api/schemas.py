@@ -14,6 +14,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    StrictBool,
     StrictFloat,
     StrictInt,
     ValidationInfo,
@@ -81,7 +82,7 @@ class ProjectCreate(In):
     name: str = Field(..., min_length=1, max_length=200)
     crs: CRSIn
     angle_unit: AngleUnit = "deg"
-    allow_ballpark_vertical: bool = Field(
+    allow_ballpark_vertical: StrictBool = Field(
         False, description="Accept PROJ's ballpark vertical step when the geoid grid is missing."
     )
 
@@ -90,7 +91,7 @@ class ProjectUpdate(In):
     name: str | None = Field(None, min_length=1, max_length=200)
     crs: CRSIn | None = None
     angle_unit: AngleUnit | None = None
-    allow_ballpark_vertical: bool | None = None
+    allow_ballpark_vertical: StrictBool | None = None
 
 
 class Counts(BaseModel):

@@ -30,8 +30,16 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(
         default=8 * 1024**3, gt=0, description="Largest accepted image upload (bytes); 413 above."
     )
+    max_json_bytes: int = Field(
+        default=16 * 1024**2,
+        gt=0,
+        description="Largest JSON body (bytes); 413 as soon as a body passes it.",
+    )
     max_body_bytes: int = Field(
-        default=64 * 1024**2, gt=0, description="Largest JSON or CSV body (bytes); 413 above."
+        default=64 * 1024**2,
+        gt=0,
+        description="Largest CSV or text body (points, observations, a calibration protocol, "
+        "gcp_list.txt) in bytes; 413 as soon as a body passes it.",
     )
     lease_seconds: float = Field(
         default=60.0, gt=0, description="A running job's lease; renewed by the heartbeat."
@@ -53,12 +61,6 @@ class Settings(BaseSettings):
         default=0.5, gt=0, description="How often the events stream looks at the job row."
     )
     sqlite_busy_timeout_ms: int = Field(default=30000, ge=0)
-    key_cache_seconds: float = Field(
-        default=5.0,
-        ge=0,
-        description="An API key found valid is trusted this long without a query (0: always "
-        "ask the database); a revoked key stops working within this time.",
-    )
 
     cache_dir: Path | None = Field(
         default=None,

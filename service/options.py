@@ -5,11 +5,23 @@ validated :class:`JobOptions` itself (frozen, so a stage cannot change them)."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from service.defaults import GNSS_SIGMA_M
+
+
+def _not_bool(v: object) -> object:
+    # A Literal of integers takes False for 0 and True for 1 even in strict mode (bool is an
+    # int in Python, and the literal's lookup is by equality): refuse them by name.
+    if isinstance(v, bool):
+        raise ValueError(f"a number, not the boolean {str(v).lower()}")
+    return v
+
+
+#: A quarter turn in degrees: 0, 90, 180 or 270 (a JSON number, never a boolean).
+QuarterTurn = Annotated[Literal[0, 90, 180, 270], BeforeValidator(_not_bool)]
 
 
 class _Options(BaseModel):
@@ -32,7 +44,7 @@ class InteriorJobOptions(_Options):
     distortion_use: Literal["mean", "per_diagonal"] = Field(
         "mean", description="The table's mean row, or each semi-diagonal by azimuth."
     )
-    scan_rotation_deg: Literal[0, 90, 180, 270] | None = Field(
+    scan_rotation_deg: QuarterTurn | None = Field(
         0,
         description="How the film lies on the scanner (None: detect; refused when the "
         "fiducial layout is symmetric).",

@@ -8,7 +8,7 @@ from typing import Any, TypeVar
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
 
-from service.errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from service.errors import InvalidInput, UnsupportedMediaType
 
 from ..problems import PROBLEM, validation_errors
 from ..schemas import Problem
@@ -23,9 +23,9 @@ def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
         401: "No or wrong API key",
         404: "Unknown id",
         409: "Conflict (duplicate name, state)",
-        413: "Too large",
+        413: "The body is larger than the configured limit",
         415: "Unsupported media type",
-        422: "Invalid input (the field, line or point is named)",
+        422: "Invalid input (the field, line or point is named; a body that is not UTF-8)",
         507: "The data folder's disk is full (nothing was kept)",
     }
     return {
@@ -39,25 +39,9 @@ def media_type(request: Request) -> str:
 
 
 async def read_body(request: Request) -> bytes:
-    """The request's body, refused with 413 past ``max_body_bytes`` (JSON and CSV bodies; the
-    images stream to disk instead, with their own limit)."""
-    cached: bytes | None = getattr(request, "_body", None)
-    if cached is not None:
-        return cached
-    limit: int = request.app.state.settings.max_body_bytes
-    declared = request.headers.get("content-length", "")
-    if declared.isdigit() and int(declared) > limit:
-        raise PayloadTooLarge(f"body: {declared} bytes, more than the limit of {limit} bytes")
-    chunks: list[bytes] = []
-    size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise PayloadTooLarge(f"body: more than the limit of {limit} bytes")
-        chunks.append(chunk)
-    body = b"".join(chunks)
-    request._body = body  # starlette's own cache: a second read gets the same bytes
-    return body
+    """The request's body (JSON and CSV bodies; the images stream to disk instead). The gate
+    (api/gate.py) has refused it with 413 as soon as it passed its limit."""
+    return await request.body()
 
 
 async def read_text(request: Request, what: str) -> str:

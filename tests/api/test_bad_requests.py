@@ -36,7 +36,7 @@ from tests.api.conftest import (
 from tests.api.test_results import succeeded_job
 
 LIMIT = 30_000  # max_upload_bytes of this app; the test images are about 9 kB
-BODY_LIMIT = 20_000  # max_body_bytes: JSON and CSV bodies
+BODY_LIMIT = 20_000  # max_json_bytes and max_body_bytes: JSON, CSV and text bodies
 
 PNG = image_bytes("png", seed=7)
 JPG = image_bytes("jpg", seed=8)
@@ -64,7 +64,8 @@ def world(
 
 @contextmanager
 def _world(root: Path, url: str | None, backend: str) -> Iterator[World]:
-    with running(root, url, backend, max_upload_bytes=LIMIT, max_body_bytes=BODY_LIMIT) as e:
+    limits = {"max_upload_bytes": LIMIT, "max_json_bytes": BODY_LIMIT, "max_body_bytes": BODY_LIMIT}
+    with running(root, url, backend, **limits) as e:
         b = make_block(e)
         ids = {
             "p": b.project_id,
@@ -263,6 +264,14 @@ CASES = [
                     '"allow_ballpark_vertical": NaN}')),
     C("project-broken-json", "POST", "/v1/projects", 422, "JSON",
       make=raw_json('{"name": "n", ')),
+    C("project-broken-json-no-key", "POST", "/v1/projects", 401, "API key",
+      make=raw_json('{"name": "n", '), auth="none"),
+    C("project-json-not-utf8", "POST", "/v1/projects", 422, "not UTF-8", "offset 11",
+      make=text(b'{"name": "n\xe9", "crs": {"horizontal": "EPSG:25833"}}', "application/json")),
+    C("project-over-body-limit", "POST", "/v1/projects", 413, str(BODY_LIMIT),
+      make=raw_json('{"name": "n"' + " " * 30_000 + "}")),
+    C("job-scan-rotation-false", "POST", f"{P}/jobs", 422, "scan_rotation_deg",
+      make=as_json({"options": {"interior": {"scan_rotation_deg": False}}})),
     C("project-json-array", "POST", "/v1/projects", 422, make=raw_json("[1, 2]")),
     C("project-text-plain", "POST", "/v1/projects", 415, "Content-Type",
       make=text(json.dumps({"name": "n", "crs": CRS_OK}))),

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from service.db import Database
@@ -81,11 +80,7 @@ def test_keys(env: Env, block: Block) -> None:
     assert env.client.get(url, headers=ok).status_code == 200
     with env.db.session() as s:
         assert keys.revoke_api_key(s, row.id) == 1
-    # A key found valid is trusted for key_cache_seconds (5 s by default) without a query.
-    cache = env.client.app.state.keys  # type: ignore[attr-defined]
-    assert env.client.get(url, headers=ok).status_code == 200
-    cache.ttl = 0.2
-    time.sleep(0.3)
+    # Refused on the very next request: every request asks the database.
     assert_problem(env.client.get(url, headers=ok), 401, "revoked")
     assert env.get(url).status_code == 200  # the first key still works
 
@@ -151,7 +146,7 @@ def test_openapi_document(env: Env) -> None:
                 content = op["responses"][c].get("content", {})
                 assert "application/problem+json" in content, f"{where} {c}: {content}"
             if "requestBody" in op:
-                assert "415" in codes, where
+                assert {"413", "415"} <= codes, where
             if "{" in path:
                 assert "404" in codes, where
             if op.get("requestBody") or op.get("parameters"):
