@@ -297,7 +297,7 @@ def _decode(path: str) -> None:
     t0 = time.perf_counter()
     wh = _decode_size(path, "tiff")
     dt = time.perf_counter() - t0
-    assert wh is not None
+    assert isinstance(wh, tuple), wh
     info = type("Info", (), {"width": wh[0], "height": wh[1]})
     peak = proc_status(os.getpid(), "VmHWM")
     print(json.dumps({"time": dt, "peak": peak, "width": info.width, "height": info.height}))

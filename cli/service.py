@@ -150,8 +150,12 @@ class _Workers(threading.Thread):
         self.stopping = threading.Event()
 
     def spawn(self) -> subprocess.Popen[bytes]:
+        from service.storage import opencv_environment
+
         env = {
             **os.environ,
+            # the pixel limit of the upload's check, so that a worker's OpenCV reads what it took
+            **opencv_environment(self.settings.max_image_pixels),
             "AEROTRI_DATA_DIR": str(self.settings.data_dir),
             "AEROTRI_SUPERVISOR_PID": str(os.getpid()),
         }

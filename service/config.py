@@ -12,6 +12,8 @@ from pathlib import Path
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from .defaults import MAX_IMAGE_PIXELS
+
 
 class Settings(BaseSettings):
     """Every knob of the service, validated on load; ``AEROTRI_<NAME>`` sets each."""
@@ -29,6 +31,15 @@ class Settings(BaseSettings):
     )
     max_upload_bytes: int = Field(
         default=8 * 1024**3, gt=0, description="Largest accepted image upload (bytes); 413 above."
+    )
+    max_image_pixels: int = Field(
+        default=MAX_IMAGE_PIXELS,
+        gt=0,
+        description="Largest accepted image (pixels, width x height, as its header claims "
+        "before any pixel is decoded); 422 above. The default, 35000 x 35000, covers a 23 cm "
+        "film frame scanned at 7 um with its margins (service.defaults.MAX_IMAGE_PIXELS); "
+        "the decoding process holds up to this many bytes (the image decoded grey) plus the "
+        "decoder's buffers.",
     )
     max_body_bytes: int = Field(
         default=64 * 1024**2, gt=0, description="Largest JSON or CSV body (bytes); 413 above."

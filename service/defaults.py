@@ -24,3 +24,15 @@ GNSS_SIGMA_M = 0.5
 #: File name suffixes of the images taken (compared in lower case): TIFF, JPEG and PNG, the
 #: formats the upload's decode check reads (:func:`service.storage.inspect_image`).
 IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
+
+#: Largest image taken, in pixels (the setting ``max_image_pixels``): 35000 x 35000 px. A
+#: 23 cm x 23 cm film frame scanned at 7 um, the finest resolution common for aerial
+#: triangulation, is 32 860 px a side, and a photogrammetric scanner scans the whole 24 cm of
+#: the film's width with the fiducials and the data strip: 240 mm / 7 um = 34 290 px. This is
+#: above OpenCV's own default cap of 2^30 px (32 768 x 32 768), which the service therefore
+#: raises to it (:func:`service.storage.opencv_environment`). Decoded grey, as the pipeline
+#: reads it, such an image is 1.2 GB (1 byte a pixel); at 16 bit 2.5 GB, in RGB 8 bit 3.7 GB.
+MAX_IMAGE_PIXELS = 35_000 * 35_000
+
+#: Longest side of an image taken (px): OpenCV's CV_IO_MAX_IMAGE_WIDTH and _HEIGHT, 2^20.
+MAX_IMAGE_SIDE = 1 << 20

@@ -65,10 +65,10 @@ async def upload_images(
     project_id: str, request: Request, db: DatabaseDep, storage: StorageDep, settings: SettingsDep
 ) -> ImageList:
     """Upload images (streamed to disk, checksummed, decoded once). A name already in the
-    project is 409; a file that is not a readable image is 422; beyond the configured size
-    413. Without camera_id the cameras are made from the images' EXIF (see camera_id); an
-    image without usable EXIF is 422. Either every file of the request (and every camera
-    made for it) is kept or none."""
+    project is 409; a file that is not a readable image, or whose header claims more pixels
+    than the configured limit, is 422; beyond the configured size 413. Without camera_id the
+    cameras are made from the images' EXIF (see camera_id); an image without usable EXIF is
+    422. Either every file of the request (and every camera made for it) is kept or none."""
 
     def exists() -> None:
         with db.session() as s:
@@ -81,7 +81,14 @@ async def upload_images(
 
     def keep() -> ImageList:
         with db.session() as s:
-            rows = repo.add_images(s, storage, project_id, form.fields.get("camera_id"), form.files)
+            rows = repo.add_images(
+                s,
+                storage,
+                project_id,
+                form.fields.get("camera_id"),
+                form.files,
+                max_pixels=settings.max_image_pixels,
+            )
             return ImageList.model_validate({"items": rows})
 
     return await run_in_threadpool(keep)

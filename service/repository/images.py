@@ -11,6 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.db.models import Camera, Image
+from service.defaults import MAX_IMAGE_PIXELS
 from service.errors import Conflict, InvalidInput
 from service.formats.exif import exif_identity
 from service.ids import new_id, utcnow
@@ -24,9 +25,16 @@ _EXIF_CAMERA_ATTEMPTS = 3
 
 
 def add_images(
-    s: Session, storage: Storage, project_id: str, camera_id: str | None, uploads: list[Upload]
+    s: Session,
+    storage: Storage,
+    project_id: str,
+    camera_id: str | None,
+    uploads: list[Upload],
+    *,
+    max_pixels: int = MAX_IMAGE_PIXELS,
 ) -> list[Image]:
-    """Check and keep uploaded images, all or none: names unique, each decoded once.
+    """Check and keep uploaded images, all or none: names unique, each judged by its header
+    (at most ``max_pixels``) and decoded once (:func:`service.storage.inspect_image`).
 
     Without ``camera_id`` each image's camera comes from its EXIF (the rules of
     :func:`service.repository.cameras.camera_from_image`): images of one EXIF identity share a
@@ -59,7 +67,10 @@ def add_images(
         )
         if taken:
             raise Conflict(f"image(s) already in the project: {', '.join(sorted(taken))}")
-        infos = [inspect_image(u.path, name=u.name, exif=cam is None) for u in uploads]
+        infos = [
+            inspect_image(u.path, name=u.name, exif=cam is None, max_pixels=max_pixels)
+            for u in uploads
+        ]
         if cam is not None:
             cams = [cam] * len(uploads)
             sensor = cam.body.get("sensor_px")

@@ -171,3 +171,33 @@ def test_a_full_disk_is_507_and_keeps_nothing(
     after = sorted(p.name for p in (env.data_dir / "projects").rglob("*") if p.is_file())
     assert after == before
     assert "g.png" not in [i["name"] for i in env.get(f"{block.base}/images").json()["items"]]
+
+
+def test_the_hostile_corpus_is_refused_through_the_api_and_nothing_is_kept(
+    env: Env, block: Block
+) -> None:
+    """Each file of tests/hostile_images.py: 422 problem+json naming it (never a 5xx), and not
+    a row or a file more, alone or beside good files; the good ones of the corpus are then
+    taken with their sizes (the polyglots among them, see the corpus)."""
+    from tests.api.conftest import snapshot
+    from tests.hostile_images import ACCEPTED, REFUSED
+
+    def post(parts: list[tuple[str, bytes]]) -> object:
+        return env.post(
+            f"{block.base}/images",
+            files=[files_part(n, b, "application/octet-stream") for n, b in parts],
+            data={"camera_id": block.film_id},
+        )
+
+    before = snapshot(env)
+    good = [(n, b) for n, b, _ in ACCEPTED]
+    for name, data, why in REFUSED:
+        assert_problem(post([(name, data)]), 422, name, why)
+        assert snapshot(env) == before, name
+    name, data, _ = REFUSED[0]
+    assert_problem(post([*good, (name, data)]), 422, name)  # all or nothing
+    assert snapshot(env) == before
+    r = post(good)
+    assert r.status_code == 201, r.text
+    sizes = {i["name"]: (i["width"], i["height"]) for i in r.json()["items"]}
+    assert sizes == {n: wh for n, _, wh in ACCEPTED}

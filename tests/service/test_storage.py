@@ -1,10 +1,12 @@
 """service.storage: client names never become paths, uploads stream with a size limit and a
-checksum, the decode check names what is wrong, and a crashing decoder costs a 422, not the
-server."""
+checksum, an image is judged by its header before any pixel is decoded, the decode check names
+what is wrong (the hostile corpus of tests/hostile_images.py), and a crashing decoder costs a
+422, not the server."""
 
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 from pathlib import Path
 
@@ -13,7 +15,9 @@ import numpy as np
 import pytest
 
 from service import storage as st
+from service.defaults import MAX_IMAGE_PIXELS
 from service.errors import InvalidInput, PayloadTooLarge
+from tests.hostile_images import ACCEPTED, REFUSED
 
 
 def _image(path: Path, w: int = 123, h: int = 77, ext: str = ".png") -> Path:
@@ -89,7 +93,7 @@ def test_inspect_reads_format_and_size(tmp_path: Path, ext: str) -> None:
     [
         (".jpg", 0.5, "truncated JPEG"),
         (".png", 0.5, "truncated PNG"),
-        (".tif", 0.5, "cannot be decoded"),
+        (".tif", 0.5, "truncated TIFF"),  # OpenCV writes the IFD last: it is cut off
         (".jpg", 1.0, None),
     ],
 )
@@ -170,24 +174,116 @@ def _ppid(proc: Path) -> int | None:
     return None
 
 
-def test_an_undecodable_jpeg_is_not_scanned_byte_by_byte(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # _jpeg_size walks the file a byte at a time until a start-of-frame marker: about 70 s per
-    # GB of a file that has none. A file OpenCV could not decode is refused without that walk.
+class _CountingReader(io.BytesIO):
+    reads = 0
+
+    def read(self, n: int | None = -1) -> bytes:
+        self.reads += 1
+        return super().read(n)
+
+
+@pytest.mark.parametrize(
+    ("middle", "why"),
+    [
+        (b"\x01" * (4 << 20), "no marker at byte 20"),  # garbage where a marker must be
+        (b"\xff" * (4 << 20) + b"\x01", "end of image comes before"),  # 4 MB of fill bytes
+        ((b"\xff\xfe\xff\xff" + b"\x00" * 65533) * 20, "end of image comes before"),  # COMs
+    ],
+)
+def test_an_undecodable_jpeg_is_not_scanned_byte_by_byte(middle: bytes, why: str) -> None:
+    # The walk to the frame header used to read a byte at a time until a start-of-frame marker
+    # (about 70 s per GB of a file that has none). Now each segment is skipped by its length
+    # and fill bytes a block at a time: megabytes of garbage cost a few reads.
+    data = b"\xff\xd8\xff\xe0\x00\x10" + b"\x00" * 14 + middle + b"\xff\xd9"
+    fh = _CountingReader(data)
+    with pytest.raises(st._Damaged, match=why):
+        st._jpeg_size(fh, len(data))
+    assert fh.reads < 2 * len(data) / 65536 + 50  # two reads a 64 KiB block, not one a byte
+
+
+def test_an_undecodable_jpeg_is_refused_with_its_name(tmp_path: Path) -> None:
     p = tmp_path / "g.jpg"
     p.write_bytes(b"\xff\xd8\xff\xe0\x00\x10" + b"\x00" * 14 + b"\x01" * 4096 + b"\xff\xd9")
-    walks: list[Path] = []
-    real = st._jpeg_size
-
-    def counted(path: Path) -> tuple[int, int] | None:
-        walks.append(path)
-        return real(path)
-
-    monkeypatch.setattr(st, "_jpeg_size", counted)
-    with pytest.raises(InvalidInput, match=r"g\.jpg: the JPEG image cannot be decoded"):
+    with pytest.raises(InvalidInput, match=r"g\.jpg: damaged JPEG: no marker at byte 20"):
         st.inspect_image(p, name="g.jpg")
-    assert walks == []
     good = _image(tmp_path / "a.jpg", 200, 150, ".jpg")
     assert st.inspect_image(good, name="a.jpg").width == 200  # a good one still reads its size
-    assert walks == [good]
+
+
+# ----------------------------------------------------------------------------- hostile corpus
+
+
+@pytest.mark.parametrize(("name", "data", "why"), REFUSED, ids=[c[0] for c in REFUSED])
+def test_the_hostile_corpus_is_refused_naming_the_file_and_the_fault(
+    tmp_path: Path, name: str, data: bytes, why: str
+) -> None:
+    p = tmp_path / "upload.part"
+    p.write_bytes(data)
+    with pytest.raises(InvalidInput) as exc:
+        st.inspect_image(p, name=name)
+    detail = str(exc.value)
+    assert detail.startswith(f"{name}: "), detail
+    assert why in detail, detail
+    assert exc.value.errors == [{"loc": ["files", name], "msg": detail}]
+    assert str(tmp_path) not in detail  # no path of the server
+    assert "upload.part" not in detail
+
+
+@pytest.mark.parametrize(("name", "data", "size"), ACCEPTED, ids=[c[0] for c in ACCEPTED])
+def test_good_images_are_taken_with_their_size_and_opencv_reads_them(
+    tmp_path: Path, name: str, data: bytes, size: tuple[int, int]
+) -> None:
+    p = tmp_path / name
+    p.write_bytes(data)
+    info = st.inspect_image(p, name=name)
+    assert (info.width, info.height) == size
+    assert info.suffix == {"tiff": ".tif", "jpeg": ".jpg", "png": ".png"}[info.format]
+    for flag in (cv2.IMREAD_UNCHANGED, cv2.IMREAD_GRAYSCALE):  # as ingest and interior read
+        img = cv2.imread(str(p), flag)
+        assert img is not None
+        assert (img.shape[1], img.shape[0]) == size
+
+
+def test_a_bomb_is_refused_from_its_header_without_a_decode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_decode(*args: object, **kw: object) -> None:
+        raise AssertionError("decoded")
+
+    monkeypatch.setattr(st, "_decode_isolated", no_decode)
+    for name, data, why in REFUSED:
+        if "px" in why:  # the bombs, the long side, the zero dimensions
+            p = tmp_path / name
+            p.write_bytes(data)
+            with pytest.raises(InvalidInput, match=why):
+                st.inspect_image(p, name=name)
+    ok = tmp_path / "ok.png"
+    _image(ok, 123, 77)
+    over = r"123 x 77 px \(9,471 pixels\), over the limit of 9,470"
+    with pytest.raises(InvalidInput, match=over):
+        st.inspect_image(ok, name="ok.png", max_pixels=123 * 77 - 1)
+
+
+def test_the_limit_covers_a_film_frame_at_7_um_and_opencv_is_given_it(tmp_path: Path) -> None:
+    side = round(240 / 0.007)  # the whole 24 cm of the film's width at 7 um
+    assert side * side <= MAX_IMAGE_PIXELS
+    assert side * side > 1 << 30  # over OpenCV's own default cap
+    # The decoding process's OpenCV has the service's limit, not its own 2^30: with a limit
+    # below an image's size, OpenCV there refuses it too.
+    png = _image(tmp_path / "a.png", 123, 77)
+    refused = st._decode_isolated(png, "png", max_pixels=1000)
+    assert isinstance(refused, str)
+    assert "CV_IO_MAX_IMAGE_PIXELS" in refused
+    assert st._decode_isolated(png, "png") == (123, 77)  # and the default limit again
+    assert st.opencv_environment(MAX_IMAGE_PIXELS) == {
+        "OPENCV_IO_MAX_IMAGE_PIXELS": str(MAX_IMAGE_PIXELS)
+    }
+
+
+def test_the_header_readers_agree_with_opencv(tmp_path: Path) -> None:
+    for name, data, size in ACCEPTED:
+        p = tmp_path / name
+        p.write_bytes(data)
+        fmt, wh = st._header_size(p)
+        assert wh == size, name
+        assert fmt == {"tif": "tiff", "jpg": "jpeg", "png": "png"}[name.rsplit(".", 1)[1]]
