@@ -8,8 +8,9 @@ once into a temporary folder. Measured for each, as medians of ``--runs``:
   decoding process, the size compared), with the decoding process already started;
 - baseline: ``cv2.imread`` of the file in this process, as the interior stage reads it (grey),
   the decode that the check cannot avoid;
-- peak: the decoding process's peak resident memory (VmHWM) after decoding that file, against
-  the decoded image (1 byte a pixel).
+- peak: the decoding process's peak resident memory (VmHWM) after decoding that file, less
+  that of a decoding process after a 10 x 10 TIFF (its own: Python, numpy, OpenCV), in bytes
+  a pixel (the decoded grey image is 1).
 
 Printed: the times, the check's overhead over the baseline (the check minus the decode:
 process hand-over, header, messages), and the peak memory. The files sit in the page cache
@@ -78,6 +79,10 @@ def main() -> None:
                 files.append((f"{bits}-bit grey, {comp}", p))
             del img
         del ramp
+        tiny = Path(tmp) / "tiny.tif"
+        assert cv2.imwrite(str(tiny), np.zeros((10, 10), np.uint8))
+        own = int(str(st._decode_isolated(tiny, "tiff", _peak, max_pixels=n * n + 99)))
+        print(f"decoding process's own peak: {own / 1e6:.0f} MB")
         t0 = time.perf_counter()
         st._decode_isolated(files[0][1], "tiff")
         print(f"decoding process start + first decode: {time.perf_counter() - t0:.2f} s")
@@ -95,7 +100,7 @@ def main() -> None:
             print(
                 f"{label:22s} {p.stat().st_size / 1e6:7.1f} {header * 1e3:7.2f}ms "
                 f"{check:7.2f}s {base:7.2f}s {check - base:+8.2f}s "
-                f"{peak / n / n:6.2f}B/px"
+                f"{(peak - own) / n / n:6.2f}B/px"
             )
 
 

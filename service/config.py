@@ -37,9 +37,9 @@ class Settings(BaseSettings):
         gt=0,
         description="Largest accepted image (pixels, width x height, as its header claims "
         "before any pixel is decoded); 422 above. The default, 35000 x 35000, covers a 23 cm "
-        "film frame scanned at 7 um with its margins (service.defaults.MAX_IMAGE_PIXELS); "
-        "the decoding process holds up to this many bytes (the image decoded grey) plus the "
-        "decoder's buffers.",
+        "film frame scanned at 7 um with its margins (service.defaults.MAX_IMAGE_PIXELS). "
+        "The upload's decoding process needs about 2 bytes a pixel for 8-bit images, 3 for "
+        "16-bit ones (2.5 and 3.7 GB at the default).",
     )
     max_body_bytes: int = Field(
         default=64 * 1024**2, gt=0, description="Largest JSON or CSV body (bytes); 413 above."

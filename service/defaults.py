@@ -31,7 +31,9 @@ IMAGE_SUFFIXES = (".tif", ".tiff", ".jpg", ".jpeg", ".png")
 #: the film's width with the fiducials and the data strip: 240 mm / 7 um = 34 290 px. This is
 #: above OpenCV's own default cap of 2^30 px (32 768 x 32 768), which the service therefore
 #: raises to it (:func:`service.storage.opencv_environment`). Decoded grey, as the pipeline
-#: reads it, such an image is 1.2 GB (1 byte a pixel); at 16 bit 2.5 GB, in RGB 8 bit 3.7 GB.
+#: reads it, such an image is 1.2 GB (1 byte a pixel); the upload's decoding process peaks at
+#: about 2.5 GB for 8-bit samples and 3.7 GB for 16-bit ones
+#: (:func:`service.storage._decode_isolated`).
 MAX_IMAGE_PIXELS = 35_000 * 35_000
 
 #: Longest side of an image taken (px): OpenCV's CV_IO_MAX_IMAGE_WIDTH and _HEIGHT, 2^20.

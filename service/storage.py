@@ -418,12 +418,13 @@ def _decode_isolated(
 
     The server's memory stays flat whatever the image, and a decoder that crashes on a hostile
     file takes down that process, not the server: then ``"crashed"`` is returned and the next
-    call starts a new process. The decoding process holds one image at a time: the grey
-    image, one byte per pixel, so at most ``max_pixels`` bytes (1.2 GB at the default
-    limit), plus its decoder's buffers: for a TIFF one strip or tile in its stored form
-    (OpenCV refuses one of 1 GiB or more), for a progressive JPEG libjpeg's coefficients of
-    the whole image (2 bytes a sample: 3.7 GB for a 4:2:0 colour JPEG at the limit); libpng
-    decodes row by row into the image. Its header was checked against the limit first
+    call starts a new process. The decoding process holds one image at a time, decoded grey
+    (1 byte a pixel): measured on 10000 x 10000 TIFFs (bench/upload_check.py) its peak is
+    about 60 MB of its own plus 2 bytes a pixel for 8-bit samples (the grey image and one
+    copy of it inside OpenCV; grey or RGB alike, OpenCV converts a tile at a time) and 3 for
+    16-bit ones: at the default limit of 1.225e9 px, 2.5 GB and 3.7 GB. A progressive JPEG
+    adds libjpeg's coefficients of the whole image (2 bytes a sample: 3.7 GB more for a 4:2:0
+    colour JPEG at the limit). Its header was checked against the limit first
     (:func:`inspect_image`), so no file makes the decoder allocate more than that."""
     global _decoder, _decoder_pixels
     with _decoder_lock:
