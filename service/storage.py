@@ -36,7 +36,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
 
 from .defaults import IMAGE_SUFFIXES, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
 from .errors import InvalidInput, PayloadTooLarge
@@ -96,9 +96,20 @@ class _Damaged(Exception):
     """What is wrong with a file's structure, in words for the client (without its name)."""
 
 
-def _png_size(fh: BinaryIO) -> tuple[int, int]:
+#: Samples a pixel of each PNG colour type (ISO/IEC 15948:2004, 11.2.2).
+_PNG_SAMPLES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+
+#: Deflate's largest expansion: a match of at most 258 bytes is at least 2 bits (a length and
+#: a distance code of 1 bit each; RFC 1951, 3.2.5), so compressed data holds at most 1032
+#: times its size.
+_DEFLATE_MAX_RATIO = 1032
+
+
+def _png_size(fh: BinaryIO) -> tuple[int, int, int]:
     """Width and height from a PNG's IHDR chunk, which must come first and whose CRC must
-    match (PNG, ISO/IEC 15948:2004, 5.3 and 11.2.2)."""
+    match (PNG, ISO/IEC 15948:2004, 5.3 and 11.2.2), and the least number of bytes of
+    compressed data that can hold that image (its filtered rows over deflate's largest
+    ratio)."""
     fh.seek(8)
     ihdr = fh.read(25)
     if len(ihdr) < 25:
@@ -108,8 +119,9 @@ def _png_size(fh: BinaryIO) -> tuple[int, int]:
         raise _Damaged("damaged PNG: the first chunk is not a 13-byte IHDR chunk")
     if zlib.crc32(ihdr[4:21]) != struct.unpack(">I", ihdr[21:25])[0]:
         raise _Damaged("damaged PNG: the CRC of its IHDR chunk does not match")
-    width, height = struct.unpack(">II", ihdr[8:16])
-    return int(width), int(height)
+    width, height, depth, colour = struct.unpack(">IIBB", ihdr[8:18])
+    row = 1 + -(-width * depth * _PNG_SAMPLES.get(colour, 1) // 8)  # its filter byte, samples
+    return int(width), int(height), -(-height * row // _DEFLATE_MAX_RATIO)
 
 
 def _png_damage(fh: BinaryIO, size: int) -> str | None:
@@ -147,8 +159,17 @@ def _read_exactly(fh: BinaryIO, n: int) -> bytes:
 _JPEG_SEGMENTS = frozenset(range(0xC0, 0xD0)) | frozenset(range(0xDB, 0xFF))
 
 
-def _jpeg_size(fh: BinaryIO, size: int) -> tuple[int, int]:
-    """Width and height from a JPEG's start-of-frame segment (ITU-T T.81, B.1.1 and B.2.2).
+#: Start-of-frame markers of Huffman-coded JPEG (T.81 table B.1: SOF0-3, SOF5-7), in which
+#: every 8 x 8 block of a component takes at least one bit (its DC difference's code; a
+#: Huffman code is 1 to 16 bits, C.2), so a frame of B blocks needs at least B / 8 bytes.
+#: Arithmetic coding (SOF9-11, SOF13-15) has no such bound.
+_JPEG_HUFFMAN = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7))
+
+
+def _jpeg_size(fh: BinaryIO, size: int) -> tuple[int, int, int]:
+    """Width and height from a JPEG's start-of-frame segment (ITU-T T.81, B.1.1 and B.2.2),
+    and the least number of bytes that can hold the frame's full-resolution component (for
+    Huffman coding, see ``_JPEG_HUFFMAN``; 0 for arithmetic coding).
 
     The markers before the frame are walked segment by segment (each skipped by its length;
     fill bytes 0xFF are skipped a block at a time), so a hostile file costs a few reads, not
@@ -187,7 +208,8 @@ def _jpeg_size(fh: BinaryIO, size: int) -> tuple[int, int]:
             if length < 8:
                 raise _Damaged(f"damaged JPEG: a frame header of {length} bytes")
             _precision, height, width = struct.unpack(">BHH", _read_exactly(fh, 5))
-            return int(width), int(height)
+            blocks = -(-width // 8) * -(-height // 8)
+            return int(width), int(height), -(-blocks // 8) if marker in _JPEG_HUFFMAN else 0
         fh.seek(length - 2, os.SEEK_CUR)
 
 
@@ -251,9 +273,17 @@ def _tiff_size(fh: BinaryIO, size: int) -> tuple[int, int]:
     return int(found[256]), int(found[257])
 
 
-def _header_size(path: Path) -> tuple[str, tuple[int, int]]:
-    """The format and the (width, height) a file's header claims, read without decoding a
-    pixel; :class:`_Damaged` when it is not a TIFF, JPEG or PNG header that can be read."""
+class _Header(NamedTuple):
+    format: str
+    width: int
+    height: int
+    #: The least file size that can hold an image of that size in that format (0: no bound).
+    least_bytes: int
+
+
+def _header_size(path: Path) -> _Header:
+    """The format and the size a file's header claims, read without decoding a pixel;
+    :class:`_Damaged` when it is not a TIFF, JPEG or PNG header that can be read."""
     size = path.stat().st_size
     with path.open("rb") as fh:
         kind = _format(fh.read(16))
@@ -261,10 +291,10 @@ def _header_size(path: Path) -> tuple[str, tuple[int, int]]:
             raise _Damaged("not a TIFF, JPEG or PNG image")
         fmt = kind[0]
         if fmt == "png":
-            return fmt, _png_size(fh)
+            return _Header(fmt, *_png_size(fh))
         if fmt == "jpeg":
-            return fmt, _jpeg_size(fh, size)
-        return fmt, _tiff_size(fh, size)
+            return _Header(fmt, *_jpeg_size(fh, size))
+        return _Header(fmt, *_tiff_size(fh, size), 0)  # compressions without a bound: no rule
 
 
 #: The lines of libjpeg's warnings (jerror.h JWRN_HIT_MARKER, JWRN_EXTRANEOUS_DATA,
@@ -457,7 +487,10 @@ def inspect_image(
        the TIFF's first IFD, the PNG's IHDR or the JPEG's frame header. No pixel, or more
        than ``max_pixels`` (the setting ``max_image_pixels``) or a side over OpenCV's
        2^20 px, is refused here: a few hundred bytes claiming 100000 x 100000 px are never
-       handed to a decoder.
+       handed to a decoder. Nor is a PNG or Huffman-coded JPEG smaller than any file of its
+       claimed size can be (the bounds of deflate and of Huffman coding): a 600-byte JPEG
+       claiming 34000 x 34000 px, under the limit, would cost the decoder 5 s and 2.4 GB to
+       fill with grey.
     2. The whole image decoded, in full, in a separate process (:func:`_decode_isolated`),
        as the pipeline reads it: a truncated or damaged file is refused (also a JPEG that
        libjpeg finishes with a warning and grey), and the decoded size must be the header's.
@@ -467,10 +500,11 @@ def inspect_image(
     there, and the file is kept byte for byte under an id, read only as an image and never
     served, so a file that is also a ZIP is an image to the service and nothing else."""
     loc: list[str | int] = ["files", name]
-    if path.stat().st_size == 0:
+    size = path.stat().st_size
+    if size == 0:
         raise InvalidInput(f"{name}: the file is empty", loc=loc)
     try:
-        fmt, (width, height) = _header_size(path)
+        fmt, width, height, least = _header_size(path)
     except _Damaged as exc:
         raise InvalidInput(f"{name}: {exc}", loc=loc) from None
     kind = fmt.upper()
@@ -486,6 +520,14 @@ def inspect_image(
             "side (the setting max_image_pixels); it is not decoded",
             loc=loc,
         )
+    if size < least:
+        raise InvalidInput(
+            f"{name}: the {kind} header claims {width} x {height} px, which a {kind} file "
+            f"cannot hold in {size:,} bytes (at least {least:,}: "
+            + ("1 bit for each 8 x 8 block" if fmt == "jpeg" else "deflate's largest ratio")
+            + "); it is truncated or its header lies, and it is not decoded",
+            loc=loc,
+        )
     decoded = _decode_isolated(path, fmt, max_pixels=max_pixels)
     if decoded == _CRASHED:
         raise InvalidInput(
@@ -495,7 +537,7 @@ def inspect_image(
         why = decoded or f"the {kind} image cannot be decoded"
         if fmt == "png" and why.startswith("the PNG image cannot be decoded"):
             with path.open("rb") as fh:  # libpng gave no reason: is it cut short?
-                why = _png_damage(fh, path.stat().st_size) or why
+                why = _png_damage(fh, size) or why
         raise InvalidInput(f"{name}: {why}", loc=loc)
     if decoded != (width, height):
         raise InvalidInput(

@@ -199,10 +199,16 @@ def _build() -> tuple[list[tuple[str, bytes, str]], list[tuple[str, bytes, tuple
         ("bomb.jpg", jpeg_claiming(small_jpg, 65535, 65535), "65535 x 65535 px"),
         ("bomb-60k.jpg", jpeg_claiming(small_jpg, 60000, 60000), "60000 x 60000 px"),
         ("long-side.png", png(1 << 21, 1, b""), "2097152 x 1 px"),
+        # under the limit, but more pixels than any file of that size can hold (the bounds of
+        # deflate and of Huffman coding): never decoded (the JPEG would cost 5 s and 2.4 GB)
+        ("bomb-34k.jpg", jpeg_claiming(small_jpg, 34000, 34000), "34000 x 34000 px, which"),
+        ("bomb-34k.png", png(34000, 34000, tiny), "34000 x 34000 px, which"),
         # headers that lie about the size
-        ("lie.png", png(2000, 2000, tiny), "Not enough image data"),
+        ("lie.png", png(2000, 2000, tiny), "2000 x 2000 px, which a PNG file cannot hold"),
+        ("lie-200.png", png(200, 200, tiny), "Not enough image data"),
         ("lie.tif", tiff(2000, 2000, noise(10, 10, 1).tobytes()), "cannot be decoded"),
-        ("lie.jpg", jpeg_claiming(small_jpg, 2000, 2000), "JPEG"),
+        ("lie.jpg", jpeg_claiming(small_jpg, 2000, 2000), "2000 x 2000 px, which a JPEG"),
+        ("lie-bigger.jpg", jpeg_claiming(good_jpg, 400, 300), "damaged JPEG"),
         ("lie-small.jpg", jpeg_claiming(good_jpg, 48, 32), "JPEG"),
         # truncated, each format
         ("half.png", good_png[: len(good_png) // 2], "truncated PNG"),

@@ -284,6 +284,7 @@ def test_the_header_readers_agree_with_opencv(tmp_path: Path) -> None:
     for name, data, size in ACCEPTED:
         p = tmp_path / name
         p.write_bytes(data)
-        fmt, wh = st._header_size(p)
-        assert wh == size, name
-        assert fmt == {"tif": "tiff", "jpg": "jpeg", "png": "png"}[name.rsplit(".", 1)[1]]
+        head = st._header_size(p)
+        assert (head.width, head.height) == size, name
+        assert p.stat().st_size >= head.least_bytes, name
+        assert head.format == {"tif": "tiff", "jpg": "jpeg", "png": "png"}[name.rsplit(".", 1)[1]]
