@@ -12,6 +12,8 @@ from pathlib import Path
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from .defaults import MAX_IMAGE_PIXELS
+
 
 class Settings(BaseSettings):
     """Every knob of the service, validated on load; ``AEROTRI_<NAME>`` sets each."""
@@ -34,6 +36,15 @@ class Settings(BaseSettings):
         default=16 * 1024**2,
         gt=0,
         description="Largest JSON body (bytes); 413 as soon as a body passes it.",
+    )
+    max_image_pixels: int = Field(
+        default=MAX_IMAGE_PIXELS,
+        gt=0,
+        description="Largest accepted image (pixels, width x height, as its header claims "
+        "before any pixel is decoded); 422 above. The default, 35000 x 35000, covers a 23 cm "
+        "film frame scanned at 7 um with its margins (service.defaults.MAX_IMAGE_PIXELS). "
+        "The upload's decoding process needs about 2 bytes a pixel for 8-bit images, 3 for "
+        "16-bit ones (2.5 and 3.7 GB at the default).",
     )
     max_body_bytes: int = Field(
         default=64 * 1024**2,
