@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -39,6 +40,17 @@ def process(
     cache_max_bytes: Annotated[
         int, typer.Option(help="Size limit of --cache (bytes; least recently used go first).")
     ] = CACHE_MAX_BYTES,
+    proj_data_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--proj-data-dir",
+            envvar="AEROTRI_PROJ_DATA_DIR",
+            exists=True,
+            file_okay=False,
+            help="A folder of PROJ grids besides PROJ's own (e.g. a geoid grid for the "
+            "project's vertical datum), as the service's setting of that name.",
+        ),
+    ] = None,
 ) -> None:
     """Run the aerial triangulation on a block folder and write the results to OUT/results:
     exterior.csv, exterior.opk, points.csv, tie_points.npz and report.json, the files a
@@ -51,7 +63,7 @@ def process(
             "expected exhaustive, sequential or spatial", param_hint="strategy"
         )
     try:
-        inputs = read_block(block)
+        inputs = dataclasses.replace(read_block(block), proj_data_dir=proj_data_dir)
     except PipelineError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc

@@ -73,6 +73,13 @@ class Settings(BaseSettings):
     )
     sqlite_busy_timeout_ms: int = Field(default=30000, ge=0)
 
+    proj_data_dir: Path | None = Field(
+        default=None,
+        description="A folder of PROJ grids (e.g. geoid grids such as cz_cuzk_CR-2005.tif from "
+        "the PROJ-data distribution) that the service uses besides PROJ's own data folders, for "
+        "every project: a vertical datum whose grid is there is transformed exactly (checked "
+        "when a project is created or changed, used by the workers).",
+    )
     cache_dir: Path | None = Field(
         default=None,
         description="Folder of the cache of stage outputs (features, matches, SfM model) that "
@@ -101,6 +108,16 @@ class Settings(BaseSettings):
     @classmethod
     def _absolute_cache(cls, v: Path | None) -> Path | None:
         return None if v is None else v.expanduser().resolve()
+
+    @field_validator("proj_data_dir")
+    @classmethod
+    def _grid_folder(cls, v: Path | None) -> Path | None:
+        if v is None:
+            return None
+        v = v.expanduser().resolve()
+        if not v.is_dir():
+            raise ValueError(f"not a folder: {str(v)!r}")
+        return v
 
     @property
     def cache_path(self) -> Path:

@@ -295,7 +295,7 @@ def _choose_operation(pcrs: ProjectCRS, aoi: AreaOfInterest | None) -> _Operatio
                 transformer = Transformer.from_pipeline(definition)
             except ProjError as exc:
                 raise CRSError(
-                    f"crs.proj_data_dir: PROJ cannot use the grid(s) of {op.name!r} found in "
+                    f"proj_data_dir: PROJ cannot use the grid(s) of {op.name!r} found in "
                     f"{folder}: {exc}"
                 ) from None
             local.append((rank, _Operation(transformer, op.name, False, ())))
@@ -312,9 +312,9 @@ def _choose_operation(pcrs: ProjectCRS, aoi: AreaOfInterest | None) -> _Operatio
         )
     )
     where = (
-        f"PROJ's data folders or crs.proj_data_dir ({pcrs.proj_data_dir})"
+        f"PROJ's data folders or the grid folder proj_data_dir ({pcrs.proj_data_dir})"
         if pcrs.proj_data_dir is not None
-        else "PROJ's data folders (no crs.proj_data_dir given)"
+        else "PROJ's data folders (no grid folder proj_data_dir set)"
     )
     if local and local[0][0] == 0 and not group.best_available:
         return local[0][1]
@@ -345,7 +345,8 @@ def _choose_operation(pcrs: ProjectCRS, aoi: AreaOfInterest | None) -> _Operatio
         raise VerticalGridMissing(
             f"crs.vertical: {pcrs.vertical} ({pcrs.vertical_name}) needs {grids}. Without it "
             "PROJ would use a ballpark step (H copied into h), tens of metres off on a global "
-            "ellipsoid. Install the grid (PROJ data folder or crs.proj_data_dir), or set "
+            "ellipsoid. Install the grid in PROJ's data folder or in the service's grid folder "
+            "(the setting proj_data_dir, AEROTRI_PROJ_DATA_DIR), or set "
             "allow_ballpark_vertical=True to run with ellipsoidal heights and a warning."
         )
     note = (
@@ -429,7 +430,7 @@ class ProjectCRS:
         if proj_data_dir is not None:
             path = Path(proj_data_dir)
             if not path.is_dir():
-                raise CRSError(f"crs.proj_data_dir: not a folder: {str(path)!r}")
+                raise CRSError(f"proj_data_dir: not a folder: {str(path)!r}")
             folder = str(path.resolve())
         draft = cls(
             horizontal=horizontal,

@@ -179,6 +179,8 @@ def stage_reads(
                 n: dataclasses.asdict(a) for n, a in sorted(inputs.approximate.items())
             }
             out["crs"] = [inputs.crs_horizontal, inputs.crs_vertical]
+            if inputs.proj_data_dir is not None:  # its grids place the positions' heights
+                out["proj_data_dir"] = str(inputs.proj_data_dir)
         return out
     if stage == "sfm":
         everything = options.model_dump(mode="json")

@@ -334,7 +334,9 @@ def run_job(
             block = WorkDir(workdir).block
             write_job_block(db, storage, job, block)
             inputs = dataclasses.replace(
-                read_block(block), image_sizes=known_sizes(db, storage, job, block)
+                read_block(block),
+                image_sizes=known_sizes(db, storage, job, block),
+                proj_data_dir=settings.proj_data_dir,
             )
             result = run_pipeline(
                 inputs,

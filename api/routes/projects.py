@@ -8,7 +8,7 @@ from sqlalchemy.orm import Session
 from service.db import Project
 from service.repository import projects as repo
 
-from ..deps import Cursor, Limit, SessionDep, StorageDep
+from ..deps import Cursor, Limit, SessionDep, SettingsDep, StorageDep
 from ..schemas import Counts, CRSOut, Page, ProjectCreate, ProjectPublic, ProjectUpdate
 from ._common import problems
 
@@ -35,7 +35,9 @@ def public(s: Session, p: Project) -> ProjectPublic:
     response_model=ProjectPublic,
     responses=problems(409, 422),
 )
-def create_project(body: ProjectCreate, s: SessionDep, response: Response) -> ProjectPublic:
+def create_project(
+    body: ProjectCreate, s: SessionDep, settings: SettingsDep, response: Response
+) -> ProjectPublic:
     """Create a project; an unknown or unusable CRS is 422, a name in use 409."""
     p = repo.create_project(
         s,
@@ -44,6 +46,7 @@ def create_project(body: ProjectCreate, s: SessionDep, response: Response) -> Pr
         vertical=body.crs.vertical,
         angle_unit=body.angle_unit,
         allow_ballpark_vertical=body.allow_ballpark_vertical,
+        proj_data_dir=settings.proj_data_dir,
     )
     response.headers["Location"] = f"/v1/projects/{p.id}"
     return public(s, p)
@@ -61,13 +64,15 @@ def get_project(project_id: str, s: SessionDep) -> ProjectPublic:
 
 
 @router.patch("/{project_id}", response_model=ProjectPublic, responses=problems(404, 409, 422))
-def update_project(project_id: str, body: ProjectUpdate, s: SessionDep) -> ProjectPublic:
+def update_project(
+    project_id: str, body: ProjectUpdate, s: SessionDep, settings: SettingsDep
+) -> ProjectPublic:
     """Change the name, CRS, angle unit or the ballpark switch (not while a job runs)."""
     changes = body.model_dump(exclude_unset=True)
     for key in ("name", "angle_unit", "allow_ballpark_vertical", "crs"):
         if key in changes and changes[key] is None:
             del changes[key]
-    return public(s, repo.update_project(s, project_id, changes))
+    return public(s, repo.update_project(s, project_id, changes, settings.proj_data_dir))
 
 
 @router.delete(

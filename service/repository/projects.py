@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import func, select
@@ -15,10 +16,15 @@ from service.repository.common import ACTIVE, Page, commit_or_conflict, get_row,
 from service.storage import Storage
 
 
-def _check_crs(horizontal: str, vertical: str, allow_ballpark: bool) -> None:
+def _check_crs(
+    horizontal: str, vertical: str, allow_ballpark: bool, proj_data_dir: Path | None
+) -> None:
     try:
         ProjectCRS.create(
-            horizontal=horizontal, vertical=vertical, allow_ballpark_vertical=allow_ballpark
+            horizontal=horizontal,
+            vertical=vertical,
+            allow_ballpark_vertical=allow_ballpark,
+            proj_data_dir=proj_data_dir,
         )
     except CRSError as exc:
         text = str(exc)
@@ -34,8 +40,9 @@ def create_project(
     vertical: str,
     angle_unit: str,
     allow_ballpark_vertical: bool,
+    proj_data_dir: Path | None = None,
 ) -> Project:
-    _check_crs(horizontal, vertical, allow_ballpark_vertical)
+    _check_crs(horizontal, vertical, allow_ballpark_vertical, proj_data_dir)
     if s.scalar(select(Project.id).where(Project.name == name)):
         raise Conflict(f"a project named {name!r} exists already")
     row = Project(
@@ -60,7 +67,9 @@ def list_projects(s: Session, *, limit: int, cursor: str | None) -> Page[Project
     return page(s, Project, [], limit, cursor)
 
 
-def update_project(s: Session, project_id: str, changes: dict[str, Any]) -> Project:
+def update_project(
+    s: Session, project_id: str, changes: dict[str, Any], proj_data_dir: Path | None = None
+) -> Project:
     p = get_project(s, project_id)
     busy = any(s.scalars(select(Job.id).where(Job.project_id == p.id, Job.status.in_(ACTIVE))))
     if busy and set(changes) - {"name"}:
@@ -69,7 +78,7 @@ def update_project(s: Session, project_id: str, changes: dict[str, Any]) -> Proj
     v = changes.get("crs", {}).get("vertical", p.crs_vertical)
     ballpark = changes.get("allow_ballpark_vertical", p.allow_ballpark_vertical)
     if "crs" in changes or "allow_ballpark_vertical" in changes:
-        _check_crs(h, v, ballpark)
+        _check_crs(h, v, ballpark, proj_data_dir)
     if "name" in changes and changes["name"] != p.name:
         if s.scalar(select(Project.id).where(Project.name == changes["name"])):
             raise Conflict(f"a project named {changes['name']!r} exists already")

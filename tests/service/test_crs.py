@@ -364,7 +364,7 @@ def test_grid_from_proj_data_dir_is_applied(
 
 
 def test_missing_proj_data_dir_is_an_error(tmp_path: Path) -> None:
-    with pytest.raises(CRSError, match=r"crs\.proj_data_dir: not a folder"):
+    with pytest.raises(CRSError, match=r"proj_data_dir: not a folder"):
         ProjectCRS.create(
             horizontal="EPSG:25833", vertical="ellipsoidal", proj_data_dir=tmp_path / "nope"
         )

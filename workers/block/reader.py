@@ -107,6 +107,9 @@ class BlockInputs:
     #: upload decoded each image once and stored its size (the worker passes them). The ingest
     #: stage decodes only the others (a block folder on disk).
     image_sizes: dict[str, tuple[int, int]] = field(default_factory=dict)
+    #: A folder of PROJ grids besides PROJ's own (the service's setting proj_data_dir; the
+    #: worker and ``aerotri process --proj-data-dir`` pass it).
+    proj_data_dir: Path | None = None
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -159,6 +162,7 @@ class BlockInputs:
                 horizontal=self.crs_horizontal,
                 vertical=self.crs_vertical,
                 allow_ballpark_vertical=self.allow_ballpark_vertical,
+                proj_data_dir=self.proj_data_dir,
             )
         except CRSError as exc:
             raise InputError(f"project.json: {exc}", stage="ingest") from exc
