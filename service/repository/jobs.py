@@ -10,8 +10,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.datum import datum_of, datum_refusal
-from service.db.models import Image, Job, Observation, Point
-from service.errors import Conflict, InvalidInput
+from service.db.models import Image, Job, Observation, Point, Project
+from service.errors import Conflict, InvalidInput, NotFound
 from service.ids import new_id, utcnow
 from service.repository.common import ACTIVE, Page, get_row, page
 from service.repository.projects import get_project
@@ -26,16 +26,19 @@ def create_job(
     idempotency_key: str | None,
 ) -> tuple[Job, bool]:
     """Queue a job; with an Idempotency-Key already used in this project, the job made then
-    (and False: not new). The project must have images and enough control or GNSS."""
+    (and False: not new), or 409 if it was made with other options (:func:`_replay`). The
+    project must have images and enough control or GNSS.
+
+    Two requests with one new key at once both find no job and both insert; the unique key
+    refuses the second, which then answers by the same rule the job the first made. A project
+    deleted meanwhile (the insert refused by its foreign key) is 404, as the next request
+    would say."""
     p = get_project(s, project_id)
+    pid = p.id  # kept: a rollback expires ``p``, and its row may be gone
     if idempotency_key is not None:
-        old = s.scalar(
-            select(Job).where(Job.project_id == p.id, Job.idempotency_key == idempotency_key)
-        )
+        old = _keyed(s, pid, idempotency_key)
         if old is not None:
-            if old.options != options:
-                raise Conflict("Idempotency-Key: used before with other options")
-            return old, False
+            return _replay(old, options, idempotency_key)
     n_images = (
         s.scalar(select(func.count()).select_from(Image).where(Image.project_id == p.id)) or 0
     )
@@ -80,13 +83,30 @@ def create_job(
         s.commit()
     except IntegrityError:
         s.rollback()
-        old = s.scalar(
-            select(Job).where(Job.project_id == p.id, Job.idempotency_key == idempotency_key)
-        )
-        if old is None:
+        if s.scalar(select(Project.id).where(Project.id == pid)) is None:
+            raise NotFound(f"project {project_id!r} not found") from None
+        if idempotency_key is None or (old := _keyed(s, pid, idempotency_key)) is None:
             raise
-        return old, False
+        return _replay(old, options, idempotency_key)
     return job, True
+
+
+def _keyed(s: Session, project_id: str, idempotency_key: str) -> Job | None:
+    return s.scalar(
+        select(Job).where(Job.project_id == project_id, Job.idempotency_key == idempotency_key)
+    )
+
+
+def _replay(old: Job, options: dict[str, Any], idempotency_key: str) -> tuple[Job, bool]:
+    """The one rule of a key used before, whether found first or after losing the race to
+    insert: the same request (same project: keys are per project; same options) is answered
+    the job made then (202 again), another is 409 naming the key."""
+    if old.options != options:
+        raise Conflict(
+            f"Idempotency-Key {idempotency_key!r}: used before in this project with other "
+            f"options (job {old.id})"
+        )
+    return old, False
 
 
 def get_job(s: Session, job_id: str) -> Job:

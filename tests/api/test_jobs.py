@@ -85,7 +85,7 @@ def test_idempotency_key(env: Env, block: Block) -> None:
     assert b.headers["location"] == f"/v1/jobs/{a.json()['id']}"
     assert len(env.get(f"{block.base}/jobs").json()["items"]) == 1
     c = queue(env, block, json={"options": {"adjustment": {"robust": "cauchy"}}}, headers=key)
-    assert_problem(c, 409, "Idempotency-Key")
+    assert_problem(c, 409, "Idempotency-Key", "run-2026-01")
     d = queue(env, block, json=body, headers={"Idempotency-Key": "other"})
     assert d.status_code == 202
     assert d.json()["id"] != a.json()["id"]
