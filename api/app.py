@@ -34,7 +34,9 @@ full precision statistics out (JSON, CSV, OPK, LAS, HTML).
 Every route but /healthz and /readyz needs `Authorization: Bearer <api key>`, checked before
 a byte of the body is read. A JSON body is UTF-8 and at most 16 MiB, a CSV or text body at most
 64 MiB (configurable); past the limit it is refused with 413 as it streams. Errors are RFC 9457
-`application/problem+json`; `detail` names the field, file, line or point."""
+`application/problem+json`; `detail` names the field, file, line or point. A method a path has
+no operation for is answered 405 with `Allow` naming every method of the path (the response
+`MethodNotAllowed` of the components: it belongs to no operation)."""
 
 
 def create_app(settings: Settings | None = None, *, database: Database | None = None) -> FastAPI:
@@ -59,13 +61,17 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
     app = FastAPI(
         title="aerotri", version=package_version(), description=DESCRIPTION, lifespan=lifespan
     )
-    problems.install(app)
     app.include_router(service.router)
     secured = [Depends(require_key)]
     keyed: list[BaseRoute] = [r for r in service.router.routes if _needs_key(r)]
+    # Every route, for the Allow header of a 405 (the docs and those of each router).
+    every: list[BaseRoute] = [r for r in app.router.routes if hasattr(r, "methods")]
+    every += service.router.routes
     for r in (projects, cameras, images, points, jobs, results):
         app.include_router(r.router, dependencies=secured)
         keyed += r.router.routes
+        every += r.router.routes
+    problems.install(app, every)
     # The key before the body, and every body's limit while it streams (api/gate.py).
     app.add_middleware(Gate, keyed=keyed, streamed=[images.upload_images])
 
@@ -102,6 +108,13 @@ def create_app(settings: Settings | None = None, *, database: Database | None = 
                 for code, resp in responses.items():
                     if code.startswith("4") and "content" in resp:
                         resp["content"] = dict(problem_body)
+        # A 405 answers a method the path has no operation for, so no operation can list it as
+        # its own: it is documented once, as a response of the components.
+        doc["components"].setdefault("responses", {})["MethodNotAllowed"] = {
+            "description": "Method not allowed: 405, `Allow` names every method of the path",
+            "headers": {"Allow": {"schema": {"type": "string"}, "example": "GET, POST"}},
+            "content": dict(problem_body),
+        }
         app.openapi_schema = doc
         return doc
 

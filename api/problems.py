@@ -8,6 +8,7 @@ anything else as a logged 500 problem (a bug, never an answer to bad input).
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
@@ -15,6 +16,8 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match
+from starlette.types import Scope
 
 from service.errors import ServiceError
 
@@ -77,7 +80,24 @@ def validation_errors(errors: Any) -> tuple[str, list[dict[str, Any]]]:
     return f"{_loc_text(first['loc'])}: {first['msg']}{more}", items
 
 
-def install(app: FastAPI) -> None:
+def allowed_methods(routes: Sequence[BaseRoute], scope: Scope) -> str:
+    """The ``Allow`` header of a 405 (RFC 9110 section 15.5.6): every method of every route
+    whose path matches. Starlette's router hands a wrong method to the first route of the path,
+    which names only its own methods; here the routes of one path are one per method. The
+    methods are the routes' own: HEAD where a route has it (Starlette's, e.g. /openapi.json;
+    FastAPI's routes answer no HEAD), no OPTIONS (the app has no handler for it)."""
+    methods: set[str] = set()
+    for route in routes:
+        if route.matches(scope)[0] is not Match.NONE:
+            methods |= getattr(route, "methods", None) or set()
+    return ", ".join(sorted(methods))
+
+
+def install(app: FastAPI, routes: Sequence[BaseRoute]) -> None:
+    """The exception handlers; ``routes`` are every route of the app (those of the included
+    routers, which FastAPI's router holds wrapped) for the ``Allow`` header of a 405."""
+    routes = list(routes)
+
     @app.exception_handler(ServiceError)
     async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         return problem_of(exc)
@@ -102,7 +122,7 @@ def install(app: FastAPI) -> None:
         return problem(422, "Invalid input", detail, "invalid-input", items)
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         titles = {
             400: "Bad request",
             404: "Not found",
@@ -115,12 +135,15 @@ def install(app: FastAPI) -> None:
             # FastAPI's own body parsing failed, not on bad JSON (a 422) but e.g. on JSON nested
             # deeper than Python's recursion limit: say what failed.
             detail = f"body: cannot be parsed ({type(cause).__name__}: {cause})"
+        headers = getattr(exc, "headers", None)
+        if exc.status_code == 405:
+            headers = {**(headers or {}), "Allow": allowed_methods(routes, request.scope)}
         return problem(
             exc.status_code,
             titles.get(exc.status_code, "Error"),
             detail,
             f"http-{exc.status_code}",
-            headers=getattr(exc, "headers", None),
+            headers=headers,
         )
 
     @app.exception_handler(Exception)
