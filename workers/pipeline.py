@@ -197,14 +197,16 @@ def run_pipeline(
     code = code_digest()
     stale = False  # a stage of the work folder was written by other code: recompute from it
     for name, weight in STAGES:
-        if store.done(name) and not stale:
+        resume = store.done(name) and not stale
+        if resume:
             meta, _ = store.load(name)
             if meta.get("_code") != code:
                 # Written by another version of the code, whose outputs this one may not read
                 # (or not read the same): it and every stage after it run again.
                 log.warning("stage %s of %s was written by other code: running it again", name, wd)
                 stale = True
-        if store.done(name) and not stale:
+                resume = False
+        if resume:
             resumed.append(name)
             timings[name] = float(meta.get("_seconds", 0.0))
             reports.append(

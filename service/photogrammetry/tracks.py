@@ -23,14 +23,7 @@ def images_per_point(
     obs_point: ArrayLike, obs_image: ArrayLike, n_points: int
 ) -> NDArray[np.int64]:
     """The number of different images that see each of ``n_points`` points."""
-    p = np.asarray(obs_point, dtype=np.int64)
-    i = np.asarray(obs_image, dtype=np.int64)
-    if p.shape != i.shape or p.ndim != 1:
-        raise ValueError(f"obs_point and obs_image: 1-D of one length, got {p.shape}, {i.shape}")
-    if len(p) == 0:
-        return np.zeros(n_points, dtype=np.int64)
-    first = _first_per_image(p, i)
-    return np.bincount(p[first], minlength=n_points).astype(np.int64)
+    return seen_in_two_images(obs_point, obs_image, n_points)[1]
 
 
 def _first_per_image(p: NDArray[np.int64], i: NDArray[np.int64]) -> NDArray[np.bool_]:
